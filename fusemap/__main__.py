@@ -1,0 +1,5 @@
+import sys
+
+from fusemap.cli import main
+
+sys.exit(main())

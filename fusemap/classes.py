@@ -1,0 +1,62 @@
+"""The class list FuseMap speaks: BenchBot's 30 object classes plus ``background``.
+
+The order is BenchBot's, so a probability vector from FuseMap lines up with one from the RVSU
+challenge without reordering. Synonyms are BenchBot's too; they are used to reconcile the class
+lists of results and ground truth and to map other label sets (COCO) onto ours.
+"""
+
+from __future__ import annotations
+
+CLASS_LIST: tuple[str, ...] = (
+    "bottle", "cup", "knife", "bowl", "wine glass", "fork", "spoon", "banana",
+    "apple", "orange", "cake", "potted plant", "mouse", "keyboard", "laptop",
+    "cell phone", "book", "clock", "chair", "table", "couch", "bed", "toilet",
+    "tv", "microwave", "toaster", "refrigerator", "oven", "sink", "person",
+    "background",
+)
+
+BACKGROUND = "background"
+CLASS_IDS: dict[str, int] = {name: i for i, name in enumerate(CLASS_LIST)}
+OBJECT_CLASSES: tuple[str, ...] = CLASS_LIST[:-1]
+
+SYNONYMS: dict[str, str] = {
+    "television": "tv",
+    "tvmonitor": "tv",
+    "tv monitor": "tv",
+    "computer monitor": "tv",
+    "coffee table": "table",
+    "dining table": "table",
+    "kitchen table": "table",
+    "desk": "table",
+    "stool": "chair",
+    "sofa": "couch",
+    "diningtable": "table",
+    "pottedplant": "potted plant",
+    "plant": "potted plant",
+    "cellphone": "cell phone",
+    "mobile phone": "cell phone",
+    "mobilephone": "cell phone",
+    "wineglass": "wine glass",
+    "none": "background",
+    "bg": "background",
+    "__background__": "background",
+}
+
+# Classes whose geometry the fused pipeline takes from the 3D branch (the paper's size rule):
+# furniture and appliances that span many depth pixels and are often larger than one 2D view.
+LARGE_CLASSES: frozenset[str] = frozenset({
+    "chair", "table", "couch", "bed", "toilet", "tv", "refrigerator", "oven", "sink",
+    "person", "microwave", "potted plant",
+})
+SMALL_CLASSES: frozenset[str] = frozenset(OBJECT_CLASSES) - LARGE_CLASSES
+
+
+def canonical_class(name: str, synonyms: dict[str, str] | None = None) -> str | None:
+    """The class-list name ``name`` stands for (synonyms honoured, case ignored), or None."""
+    table = SYNONYMS if synonyms is None else {**SYNONYMS, **synonyms}
+    key = name.strip().lower()
+    seen = set()
+    while key not in CLASS_IDS and key in table and key not in seen:
+        seen.add(key)
+        key = table[key]
+    return key if key in CLASS_IDS else None

@@ -1,0 +1,196 @@
+"""Geometry shared by every part of FuseMap: cameras, rigid transforms, axis-aligned cuboids.
+
+Conventions (see DESIGN.md): the camera frame is OpenCV's (x right, y down, z forward), the
+map frame is right-handed with z up, both in metres; a pose is the 4x4 ``T_map_cam`` that maps
+camera-frame points into the map frame. A cuboid is axis-aligned in the map frame and given by
+its ``centroid`` and full ``extent`` (BenchBot's convention).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+class GeometryError(ValueError):
+    """An array handed to a geometry function has the wrong shape or is not what it claims."""
+
+
+def _as_matrix(name: str, a, shape: tuple[int, int]) -> np.ndarray:
+    m = np.asarray(a, dtype=np.float64)
+    if m.shape != shape:
+        raise GeometryError(f"{name} must have shape {shape}, got {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise GeometryError(f"{name} has non-finite entries")
+    return m
+
+
+def check_intrinsics(K) -> np.ndarray:
+    """K as a float64 3x3 pinhole matrix; raises GeometryError when it is not one."""
+    K = _as_matrix("K", K, (3, 3))
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+        raise GeometryError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    return K
+
+
+def check_pose(T, name: str = "T_map_cam", tol: float = 1e-4) -> np.ndarray:
+    """T as a float64 4x4 rigid transform (rotation with det +1, last row 0 0 0 1)."""
+    T = _as_matrix(name, T, (4, 4))
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=tol):
+        raise GeometryError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    if not np.allclose(R @ R.T, np.eye(3), atol=tol) or abs(np.linalg.det(R) - 1.0) > tol:
+        raise GeometryError(f"{name} is not rigid: its rotation block is not orthonormal with det +1")
+    return T
+
+
+def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def intrinsics_for_fov(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    """A centred pinhole camera with square pixels and the given horizontal field of view."""
+    f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2.0)
+    return intrinsics(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+def scale_intrinsics(K, sx: float, sy: float) -> np.ndarray:
+    """K for the same camera after resizing the image by (sx, sy) (pixel centres kept)."""
+    K = np.array(K, dtype=np.float64)
+    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    return S @ K
+
+
+def transform_points(T, points) -> np.ndarray:
+    """Apply a 4x4 transform to an (N, 3) array of points."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise GeometryError(f"points must have shape (N, 3), got {P.shape}")
+    T = np.asarray(T, dtype=np.float64)
+    return P @ T[:3, :3].T + T[:3, 3]
+
+
+def invert_pose(T) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    Ti = np.eye(4)
+    Ti[:3, :3] = T[:3, :3].T
+    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return Ti
+
+
+def pixel_rays(K, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) camera-frame ray directions with z = 1, one per pixel centre."""
+    K = check_intrinsics(K)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x, y, np.ones_like(x)], axis=-1)
+
+
+def backproject(depth, K, mask=None) -> np.ndarray:
+    """Camera-frame points (N, 3) of the pixels with a valid depth (metres, > 0, finite).
+
+    ``mask`` (H, W bool) selects pixels; points come in row-major pixel order.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise GeometryError(f"depth must be an (H, W) image, got shape {depth.shape}")
+    K = check_intrinsics(K)
+    valid = np.isfinite(depth) & (depth > 0)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != depth.shape:
+            raise GeometryError(f"mask shape {mask.shape} differs from depth shape {depth.shape}")
+        valid &= mask
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(np.float64)
+    y = (v - K[1, 2]) / K[1, 1] * z
+    x = (u - K[0, 2] - K[0, 1] * (y / z)) / K[0, 0] * z
+    return np.stack([x, y, z], axis=1)
+
+
+def project(points_cam, K) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) as (u, v) and depths (N,) of camera-frame points."""
+    P = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    K = check_intrinsics(K)
+    z = P[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (P @ K.T)[:, :2] / z[:, None]
+    return uv, z
+
+
+# ---------------------------------------------------------------------------------------------
+# Axis-aligned cuboids
+
+
+def _boxes(name: str, a) -> np.ndarray:
+    b = np.asarray(a, dtype=np.float64)
+    if b.ndim == 1:
+        b = b[None]
+    if b.ndim != 2 or b.shape[1] != 3:
+        raise GeometryError(f"{name} must have shape (N, 3), got {np.shape(a)}")
+    return b
+
+
+def cuboid_from_points(points) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid and full extent of the axis-aligned box bounding (N, 3) points (N >= 1)."""
+    P = _boxes("points", points)
+    if len(P) == 0:
+        raise GeometryError("cannot fit a cuboid to zero points")
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    return (lo + hi) / 2.0, hi - lo
+
+
+def cuboid_corners(centroid, extent) -> np.ndarray:
+    """The 8 corners (8, 3) of an axis-aligned cuboid."""
+    c = np.asarray(centroid, dtype=np.float64)
+    h = np.asarray(extent, dtype=np.float64) / 2.0
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    return c + signs * h
+
+
+def cuboid_volume(extent) -> np.ndarray:
+    return np.prod(np.clip(np.asarray(extent, dtype=np.float64), 0, None), axis=-1)
+
+
+def intersection_volume(centroids_a, extents_a, centroids_b, extents_b) -> np.ndarray:
+    """(A, B) volumes of intersection between two sets of axis-aligned cuboids."""
+    ca, ea = _boxes("centroids_a", centroids_a), _boxes("extents_a", extents_a)
+    cb, eb = _boxes("centroids_b", centroids_b), _boxes("extents_b", extents_b)
+    lo = np.maximum((ca - ea / 2)[:, None, :], (cb - eb / 2)[None, :, :])
+    hi = np.minimum((ca + ea / 2)[:, None, :], (cb + eb / 2)[None, :, :])
+    return np.prod(np.clip(hi - lo, 0, None), axis=2)
+
+
+def iou_matrix(centroids_a, extents_a, centroids_b, extents_b) -> np.ndarray:
+    """(A, B) 3D IoU between two sets of axis-aligned cuboids; 0 where both are empty."""
+    inter = intersection_volume(centroids_a, extents_a, centroids_b, extents_b)
+    va = cuboid_volume(_boxes("extents_a", extents_a))
+    vb = cuboid_volume(_boxes("extents_b", extents_b))
+    union = va[:, None] + vb[None, :] - inter
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = np.where(union > 0, inter / union, 0.0)
+    return iou
+
+
+def iou(centroid_a, extent_a, centroid_b, extent_b) -> float:
+    """3D IoU of two axis-aligned cuboids."""
+    return float(iou_matrix(centroid_a, extent_a, centroid_b, extent_b)[0, 0])
+
+
+def nms_3d(centroids, extents, scores, iou_threshold: float) -> np.ndarray:
+    """Indices of the cuboids kept by greedy 3D non-maximum suppression, best score first."""
+    c, e = _boxes("centroids", centroids), _boxes("extents", extents)
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(c) == 0:
+        return np.zeros(0, dtype=np.int64)
+    if not (len(c) == len(e) == len(s)):
+        raise GeometryError("centroids, extents and scores must have the same length")
+    order = np.argsort(-s, kind="stable")
+    ious = iou_matrix(c, e, c, e)
+    suppressed = np.zeros(len(c), dtype=bool)
+    keep = []
+    for i in order:
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        suppressed |= ious[i] > iou_threshold
+    return np.asarray(keep, dtype=np.int64)
