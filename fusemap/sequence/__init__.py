@@ -1,0 +1,68 @@
+"""Recorded RGB-D sequences: FuseMap's own layout, ScanNet exports and TUM RGB-D.
+
+>>> from fusemap.sequence import open_sequence
+>>> seq = open_sequence("/data/office_run1")        # layout detected from the folder
+>>> for frame in seq:                               # fusemap.frame.Frame, read lazily
+...     ...
+
+``open_sequence`` recognises, in this order: a folder with ``sequence.json`` (native, see
+``docs/sequence-format.md``), a folder with ``rgb.txt``, ``depth.txt`` and ``groundtruth.txt``
+(TUM RGB-D) and a folder with ``color/``, ``depth/``, ``pose/`` and ``intrinsic/`` (ScanNet's
+SensReader export). All readers share the :class:`Sequence` interface and raise
+:class:`SequenceError` (a ``ValueError``) naming the bad file. :class:`SequenceWriter` writes the
+native layout.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fusemap.sequence.base import Sequence
+from fusemap.sequence.errors import SequenceError
+from fusemap.sequence.native import FORMAT, FRAMES_FILE, SEQUENCE_FILE, VERSION, NativeSequence
+from fusemap.sequence.scannet import ScanNetSequence, looks_like_scannet
+from fusemap.sequence.tum import TUM_CAMERAS, TumSequence, looks_like_tum
+from fusemap.sequence.writer import SequenceWriter
+
+LAYOUTS = {"native": NativeSequence, "tum": TumSequence, "scannet": ScanNetSequence}
+
+__all__ = [
+    "FORMAT", "LAYOUTS", "NativeSequence", "ScanNetSequence", "Sequence", "SequenceError",
+    "SequenceWriter", "TUM_CAMERAS", "TumSequence", "VERSION", "detect_layout", "open_sequence",
+]
+
+
+def detect_layout(path: str | Path) -> str:
+    """``"native"``, ``"tum"`` or ``"scannet"`` for a sequence folder; SequenceError otherwise."""
+    root = Path(path)
+    if not root.exists():
+        raise SequenceError(root, "no such sequence folder")
+    if not root.is_dir():
+        raise SequenceError(root, "a sequence is a folder, not a file")
+    if (root / SEQUENCE_FILE).is_file() or (root / FRAMES_FILE).is_file():
+        return "native"  # frames.jsonl alone: an unfinished recording, which the reader explains
+    if looks_like_tum(root):
+        return "tum"
+    if looks_like_scannet(root):
+        return "scannet"
+    raise SequenceError(root, "not a recognised sequence: expected sequence.json (FuseMap), "
+                              "rgb.txt + depth.txt + groundtruth.txt (TUM RGB-D) or color/ + "
+                              "depth/ + pose/ + intrinsic/ (ScanNet export)")
+
+
+def open_sequence(path: str | Path, layout: str | None = None, **options) -> Sequence:
+    """Open the sequence at ``path``; ``layout`` forces one, ``options`` go to its reader.
+
+    ``path`` may also be a native sequence's ``sequence.json``. Reader options:
+    native ``check_files``; TUM ``intrinsics``, ``camera``, ``max_difference``,
+    ``depth_scale``; ScanNet ``fps``, ``invalid_poses``; TUM and ScanNet ``name``,
+    ``class_list``.
+    """
+    root = Path(path)
+    if root.name == SEQUENCE_FILE and root.is_file():
+        root = root.parent
+    if layout is None:
+        layout = detect_layout(root)
+    elif layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; one of {sorted(LAYOUTS)}")
+    return LAYOUTS[layout](root, **options)
