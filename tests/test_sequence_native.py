@@ -337,3 +337,21 @@ def test_unrecognised_folders(tmp_path):
     assert detect_layout(tmp_path / "s") == "native"
     with pytest.raises(ValueError, match="unknown layout"):
         open_sequence(tmp_path / "s", layout="kitti")
+
+
+def test_cli_info_and_check(tmp_path, capsys):
+    import argparse
+
+    from fusemap.sequence import cli
+
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    write_sequence(tmp_path / "s", n=2)
+    args = parser.parse_args(["sequence", "info", str(tmp_path / "s"), "--check", "--json"])
+    assert args.func(args) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["layout"] == "native" and info["frames"] == info["checked_frames"] == 2
+    (tmp_path / "s" / "depth" / "000002.png").write_bytes(b"broken")
+    args = parser.parse_args(["sequence", "info", str(tmp_path / "s"), "--check"])
+    assert args.func(args) == 2
+    assert "depth/000002.png" in capsys.readouterr().err

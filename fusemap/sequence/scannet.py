@@ -46,7 +46,8 @@ REQUIRED_DIRS = ("color", "depth", "pose", "intrinsic")
 
 
 def looks_like_scannet(path: Path) -> bool:
-    return all((Path(path) / d).is_dir() for d in REQUIRED_DIRS)
+    """Has ScanNet's pose/ or intrinsic/ folder (the reader then says what else is missing)."""
+    return any((Path(path) / d).is_dir() for d in ("pose", "intrinsic"))
 
 
 def _numbered(folder: Path, suffixes: tuple[str, ...]) -> dict[int, Path]:

@@ -56,7 +56,8 @@ _CAMERA_IN_NAME = re.compile(r"(?:freiburg|fr)([123])(?![0-9])", re.IGNORECASE)
 
 
 def looks_like_tum(path: Path) -> bool:
-    return all((Path(path) / f).is_file() for f in ("rgb.txt", "depth.txt", "groundtruth.txt"))
+    """Has TUM's list files (any one: the reader then says which others are missing)."""
+    return any((Path(path) / f).is_file() for f in ("rgb.txt", "depth.txt", "groundtruth.txt"))
 
 
 def camera_from_name(name: str) -> str | None:

@@ -1,0 +1,69 @@
+"""``fusemap sequence``: inspect and verify a recorded sequence from the command line.
+
+    fusemap sequence info PATH [--check] [--json] [--layout L] [--camera C]
+                              [--intrinsics FX FY CX CY]
+
+Prints the layout, name, size, intrinsics and frame count. ``--check`` also reads every frame
+(decoding every image), so a broken file is found before a long run. ``--camera`` and
+``--intrinsics`` choose the camera of a TUM RGB-D folder whose name does not say it.
+
+Exit codes: 0 fine; 2 a broken or unrecognised sequence, reported as one line on stderr that
+names the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["register", "run"]
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``sequence`` subcommand to a ``fusemap`` subparsers object."""
+    p = subparsers.add_parser("sequence", help="inspect and check recorded sequences",
+                              description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="sequence_command", required=True, metavar="ACTION")
+    info = sub.add_parser("info", help="describe a sequence (and with --check, read it all)")
+    info.add_argument("path", help="sequence folder (FuseMap, ScanNet export or TUM RGB-D)")
+    info.add_argument("--check", action="store_true", help="read and validate every frame")
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    info.add_argument("--layout", choices=["native", "scannet", "tum"], help="skip detection")
+    info.add_argument("--camera", help="TUM camera: freiburg1, freiburg2, freiburg3, ros_default")
+    info.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                      help="TUM intrinsics override")
+    info.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from fusemap.geometry import intrinsics
+    from fusemap.sequence import SequenceError, open_sequence
+
+    options = {}
+    if args.camera:
+        options["camera"] = args.camera
+    if args.intrinsics:
+        options["intrinsics"] = intrinsics(*args.intrinsics)
+    try:
+        seq = open_sequence(args.path, layout=args.layout, **options)
+        checked = seq.check() if args.check else None
+    except (SequenceError, TypeError) as e:
+        print(f"fusemap sequence: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    info = {"path": str(seq.path), "layout": seq.layout, "name": seq.name,
+            "width": seq.width, "height": seq.height, "intrinsics": seq.K.tolist(),
+            "frames": len(seq), "has_ground_truth": seq.ground_truth is not None,
+            "metadata": seq.metadata}
+    if checked is not None:
+        info["checked_frames"] = checked
+    if args.json:
+        print(json.dumps(info))
+    else:
+        for key, value in info.items():
+            print(f"{key:17} {value}")
+    return EXIT_OK
