@@ -29,7 +29,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     """Add the ``eval`` subcommand to a ``fusemap`` subparsers object."""
     p = subparsers.add_parser(
         "eval", help="score a results object map against ground truth (OMQ)",
-        description=__doc__.splitlines()[0],
+        description="Score a BenchBot results object map against ground truth with OMQ "
+                    "(Object Map Quality, as the RVSU challenge scores it).",
         epilog="Repeat --results and --ground-truth (in matching order) to score several "
                "environments; exit status 2 means malformed input.")
     p.add_argument("--results", action="append", required=True, metavar="R.json",

@@ -82,6 +82,9 @@ class EvalInputError(ValueError):
     def __str__(self) -> str:
         return self._message()
 
+    def __reduce__(self):  # picklable across processes despite the custom signature
+        return (EvalInputError, (self.document, self.field, self.problem, self.source))
+
     def with_source(self, source: str) -> "EvalInputError":
         return EvalInputError(self.document, self.field, self.problem, source)
 
