@@ -106,8 +106,8 @@ def test_writer_instances_late_per_frame_K_and_jpeg(tmp_path):
     f1.K = K2
     w.write(f0)
     w.write(f1)
-    w.instances = {7: "chair"}
-    w.close(metadata={"seed": 3})
+    w.instances = {np.int64(7): "chair"}
+    w.close(metadata={"seed": np.int64(3)})  # numpy scalars are stored as plain numbers
     assert w.close() == tmp_path / "s"  # closing twice is harmless
     seq = open_sequence(tmp_path / "s" / "sequence.json")
     assert seq.instance_classes == {7: "chair"} and seq.metadata == {"seed": 3}
@@ -171,6 +171,8 @@ def test_writer_refuses_bad_frames(tmp_path):
     with pytest.raises(SequenceError, match="instance id"):
         w.instances = {0: "chair"}
     w.close()
+    with pytest.raises(SequenceError, match="metadata is not JSON"):
+        SequenceWriter(tmp_path / "m", K, W, H, metadata={"when": object()})
     with pytest.raises(SequenceError, match="closed"):
         w.write(make_frame(rng, 9))
     with pytest.raises(SequenceError, match="already holds a sequence"):
@@ -355,3 +357,26 @@ def test_cli_info_and_check(tmp_path, capsys):
     args = parser.parse_args(["sequence", "info", str(tmp_path / "s"), "--check"])
     assert args.func(args) == 2
     assert "depth/000002.png" in capsys.readouterr().err
+
+
+def test_hand_written_minimal_sequence_from_the_spec(tmp_path):
+    """What docs/sequence-format.md asks of a recorder that does not use SequenceWriter."""
+    root = tmp_path / "robot"
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    write_rgb(root / "rgb" / "a.png", np.full((H, W, 3), 50, np.uint8))
+    write_gray16(root / "depth" / "a.png", np.full((H, W), 1500, np.uint16))
+    line = {"seq": 0, "stamp": 1718000000.033, "rgb": "rgb/a.png", "depth": "depth/a.png",
+            "T_map_cam": [1, 0, 0, 0.5, 0, 0, 1, 0.2, 0, -1, 0, 1.1, 0, 0, 0, 1],
+            "future_field": "ignored"}
+    (root / "frames.jsonl").write_text(json.dumps(line) + "\n\n")
+    (root / "sequence.json").write_text(json.dumps(
+        {"format": "fusemap-sequence", "version": 1, "width": W, "height": H,
+         "intrinsics": K.tolist(), "frame_count": 1}))
+    seq = open_sequence(root)
+    assert seq.name == "robot" and seq.class_list == CLASS_LIST and seq.metadata == {}
+    f = seq.frame(0)
+    assert np.allclose(f.depth, 1.5) and f.instance is None and f.semantic is None
+    # camera 1.1 m up looking along map +y: its optical axis is map +y, its "down" map -z
+    assert np.allclose(f.T_map_cam[:3, 2], [0, 1, 0])
+    assert np.allclose(f.T_map_cam[:3, 1], [0, 0, -1])

@@ -67,3 +67,15 @@ def run(args: argparse.Namespace) -> int:
         for key, value in info.items():
             print(f"{key:17} {value}")
     return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m fusemap.sequence.cli info PATH``: the same without the ``fusemap`` command."""
+    parser = argparse.ArgumentParser(prog="fusemap")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["sequence", *(sys.argv[1:] if argv is None else argv)])
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

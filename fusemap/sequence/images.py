@@ -152,7 +152,7 @@ def decode_depth(units: np.ndarray, scale: float) -> np.ndarray:
 
 
 def resample_nearest(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """``image`` sampled at integer index maps ``rows``/``cols`` (each (H, W)), clamped to its edge."""
+    """``image`` sampled at integer index maps ``rows``/``cols`` (H, W), clamped to its edge."""
     r = np.clip(rows, 0, image.shape[0] - 1)
     c = np.clip(cols, 0, image.shape[1] - 1)
     return image[r, c]

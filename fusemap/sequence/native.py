@@ -84,8 +84,8 @@ def check_instances(instances, class_list: tuple[str, ...], where: Path | None) 
         except (TypeError, ValueError):
             iid = None
         if iid is None or isinstance(key, bool) or not 1 <= iid <= MAX_INSTANCE_ID:
-            raise SequenceError(where, f"instance id {key!r} must be an integer 1..{MAX_INSTANCE_ID} "
-                                       "(0 means no object)")
+            raise SequenceError(where, f"instance id {key!r} must be an integer "
+                                       f"1..{MAX_INSTANCE_ID} (0 means no object)")
         if name not in class_list:
             raise SequenceError(where, f"instance {iid} has class {name!r}, not in class_list")
         out[iid] = name

@@ -32,9 +32,22 @@ from fusemap.sequence.native import (
 IMAGE_DIRS = ("rgb", "depth", "instance")
 
 
+def _plain(value):
+    """json ``default`` hook: numpy scalars and arrays become Python numbers and lists."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
+
+
+def _dumps(value, **kwargs) -> str:
+    return json.dumps(value, allow_nan=False, default=_plain, **kwargs)
+
+
 def _json_ready(value, what: str, where: Path) -> None:
     try:
-        json.dumps(value, allow_nan=False)
+        _dumps(value)
     except (TypeError, ValueError) as e:
         raise SequenceError(where, f"{what} is not JSON-serialisable: {e}") from None
 
@@ -186,7 +199,7 @@ class SequenceWriter:
         if not isinstance(doc, dict):
             raise SequenceError(where, f"ground truth must be a dict, got {type(doc).__name__}")
         _json_ready(doc, "ground truth", where)
-        _atomic_write(where, json.dumps(doc, indent=1))
+        _atomic_write(where, _dumps(doc, indent=1))
 
     def header(self) -> dict:
         """The ``sequence.json`` document as it stands now."""
@@ -213,7 +226,7 @@ class SequenceWriter:
             self.metadata.update(metadata)
         _json_ready(self.metadata, "metadata", self.path / SEQUENCE_FILE)
         self._frames.close()
-        _atomic_write(self.path / SEQUENCE_FILE, json.dumps(self.header(), indent=1))
+        _atomic_write(self.path / SEQUENCE_FILE, _dumps(self.header(), indent=1))
         self._closed = True
         return self.path
 
