@@ -1,0 +1,61 @@
+"""Writing a world's passive trajectory as a recorded sequence (see docs/sequence-format.md)."""
+
+from __future__ import annotations
+
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from fusemap.classes import CLASS_LIST
+from fusemap.progress import Progress
+from fusemap.sequence import SequenceWriter
+from fusemap.sim.world import DEFAULT_SIZE, World
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"320x240"`` → (320, 240); raises ValueError naming the bad value."""
+    w, sep, h = str(text).lower().partition("x")
+    if not sep or not w.isdigit() or not h.isdigit() or int(w) < 16 or int(h) < 16:
+        raise ValueError(f"image size must be WIDTHxHEIGHT with both at least 16, as in 320x240; got {text!r}")
+    return int(w), int(h)
+
+
+def generate_sequence(scene: str, out_dir, seed: int = 0, n_frames: int | None = None,
+                      size: tuple[int, int] = DEFAULT_SIZE, time_of_day: str | None = None,
+                      overwrite: bool = False, progress: bool = True) -> Path:
+    """Render ``scene``'s trajectory into a sequence folder with its ground truth; returns the path."""
+    world = World.build(scene, seed, time_of_day)
+    width, height = size
+    n = world.default_frame_count() if n_frames is None else int(n_frames)
+    if n < 1:
+        raise ValueError(f"frame count must be at least 1, got {n}")
+    K = world.intrinsics(width, height)
+    visible = np.zeros(max(world.instance_classes, default=0) + 1, np.int64)
+    writer = SequenceWriter(out_dir, K, width, height, CLASS_LIST, name=world.name.replace(":", "_"),
+                            instances=world.instance_classes, overwrite=overwrite)
+    bar = Progress(f"generate {world.name}", n, enabled=progress)
+    with writer:
+        writer.write_ground_truth(world.ground_truth())
+        # encoding and writing the images of frame i overlaps rendering frame i + 1
+        with ThreadPoolExecutor(max_workers=1) as io:
+            pending: deque = deque()
+            for frame in world.frames(n, width, height):
+                pending.append(io.submit(writer.write, frame))
+                visible += np.bincount(frame.instance.ravel(), minlength=len(visible))[: len(visible)]
+                while len(pending) > 2 or (pending and pending[0].done()):
+                    pending.popleft().result()
+                    bar.update()
+            while pending:
+                pending.popleft().result()
+                bar.update()
+        writer.metadata = {
+            "generator": "fusemap.sim", "scene": world.name, "environment": world.scene.environment,
+            "variation": world.scene.variation, "seed": world.seed, "time_of_day": world.time_of_day,
+            "room": {"width": world.room.width, "depth": world.room.depth, "height": world.room.height},
+            "hard_cases": world.hard_cases(),
+            "visible_pixels": {str(i): int(visible[i]) for i in world.instance_classes},
+        }
+    bar.close()
+    return Path(out_dir)
