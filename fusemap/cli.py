@@ -13,11 +13,13 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     from fusemap.eval import cli as eval_cli
+    from fusemap.sequence import cli as sequence_cli
     from fusemap.sim import cli as sim_cli
 
     parser = argparse.ArgumentParser(prog="fusemap", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     sim_cli.register(sub)
+    sequence_cli.register(sub)
     eval_cli.register(sub)
     return parser
 

@@ -1,0 +1,46 @@
+# FuseMap: `make demo` and `make test` work on a fresh machine (they install what is needed).
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+OUT    ?= out
+DEMO_SCENE ?= office:1
+DEMO_SIZE  ?= 320x240
+DEMO_FRAMES ?= 60
+
+.PHONY: install system-deps demo test test-fast bench clean
+
+install: $(VENV)/.installed
+
+# open3d's wheel links libusb-1.0 at import time; Debian ships it as libusb-1.0-0.
+system-deps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	fi
+
+$(VENV)/.installed: requirements.txt pyproject.toml | system-deps
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -r requirements.txt
+	$(BIN)/python -m pip install -q --no-deps -e .
+	touch $@
+
+demo: install
+	$(BIN)/fusemap sim generate --scene $(DEMO_SCENE) --size $(DEMO_SIZE) --frames $(DEMO_FRAMES) \
+	    --out $(OUT)/demo/sequence --overwrite
+	$(BIN)/fusemap sim preview --scene $(DEMO_SCENE) --out $(OUT)/demo/preview.png
+	$(BIN)/fusemap sequence info $(OUT)/demo/sequence --objects
+	@echo "ground truth: $(OUT)/demo/sequence/ground_truth.json   preview: $(OUT)/demo/preview.png"
+
+test: install
+	$(BIN)/python -m pytest
+
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow"
+
+bench: install
+	$(BIN)/python bench/bench_sim.py
+
+clean:
+	rm -rf $(OUT) .pytest_cache
