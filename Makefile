@@ -7,9 +7,10 @@ DEMO_SCENE ?= office:1
 DEMO_SIZE  ?= 320x240
 DEMO_FRAMES ?= 60
 
-.PHONY: install system-deps demo test test-fast bench clean
+.PHONY: install install-train system-deps demo test test-fast bench train train-2d train-3d clean
 
 install: $(VENV)/.installed
+install-train: $(VENV)/.installed-train
 
 # open3d's wheel links libusb-1.0 at import time; Debian ships it as libusb-1.0-0.
 system-deps:
@@ -26,6 +27,11 @@ $(VENV)/.installed: requirements.txt pyproject.toml | system-deps
 	$(BIN)/python -m pip install -q --no-deps -e .
 	touch $@
 
+# torch and torchvision: training, ONNX export and the Mask R-CNN export test; never run time.
+$(VENV)/.installed-train: requirements-train.txt $(VENV)/.installed
+	$(BIN)/python -m pip install -q -r requirements-train.txt
+	touch $@
+
 demo: install
 	$(BIN)/fusemap sim generate --scene $(DEMO_SCENE) --size $(DEMO_SIZE) --frames $(DEMO_FRAMES) \
 	    --out $(OUT)/demo/sequence --overwrite
@@ -33,11 +39,21 @@ demo: install
 	$(BIN)/fusemap sequence info $(OUT)/demo/sequence --objects
 	@echo "ground truth: $(OUT)/demo/sequence/ground_truth.json   preview: $(OUT)/demo/preview.png"
 
-test: install
+test: install install-train
 	$(BIN)/python -m pytest
 
-test-fast: install
+test-fast: install install-train
 	$(BIN)/python -m pytest -m "not slow"
+
+# Reproducible training from fixed seeds on the CPU; each writes the ONNX file and its model card.
+train: train-2d train-3d
+
+train-2d: install-train
+	$(BIN)/python -m training.train_instance2d --out fusemap/models/weights/instance2d.onnx
+
+train-3d: install-train
+	$(BIN)/python -m training.train_pointcls --out fusemap/models/weights/pointcls.onnx
+	$(BIN)/python -m training.train_votenet --out fusemap/models/weights/votenet.onnx
 
 bench: install
 	$(BIN)/python bench/bench_sim.py

@@ -13,6 +13,7 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     from fusemap.eval import cli as eval_cli
+    from fusemap.models import cli as models_cli
     from fusemap.sequence import cli as sequence_cli
     from fusemap.sim import cli as sim_cli
 
@@ -21,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_cli.register(sub)
     sequence_cli.register(sub)
     eval_cli.register(sub)
+    models_cli.register(sub)
     return parser
 
 

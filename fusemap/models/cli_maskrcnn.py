@@ -1,0 +1,5 @@
+"""Placeholder module: its owner adds the subcommands here."""
+
+
+def register(subparsers) -> None:
+    return None
