@@ -1,0 +1,97 @@
+"""Key expressions of the FuseMap bus (all under ``fusemap/``), as DESIGN.md lists them.
+
+Job, worker, service and instance ids are single key chunks: letters, digits, ``-``, ``_`` and
+``.``; anything else (``/``, wildcards, ``$``, spaces) is refused so an id can never widen a
+subscription or address another job.
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "fusemap"
+WORKER_KINDS = ("detector2d", "detector3d")
+_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+
+def check_id(what: str, value: str) -> str:
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(f"{what} must be 1-128 letters, digits, '.', '_' or '-' (starting with a letter or "
+                         f"digit), got {value!r}")
+    return value
+
+
+def _kind(kind: str) -> str:
+    if kind not in WORKER_KINDS:
+        raise ValueError(f"worker kind must be one of {WORKER_KINDS}, got {kind!r}")
+    return kind
+
+
+def frames(job: str) -> str:
+    return f"{PREFIX}/jobs/{check_id('job id', job)}/frames"
+
+
+def fused(job: str) -> str:
+    return f"{PREFIX}/jobs/{check_id('job id', job)}/fused"
+
+
+def map_(job: str) -> str:
+    return f"{PREFIX}/jobs/{check_id('job id', job)}/map"
+
+
+def map_updates(job: str) -> str:
+    return f"{PREFIX}/jobs/{check_id('job id', job)}/map/updates"
+
+
+def control(job: str) -> str:
+    return f"{PREFIX}/jobs/{check_id('job id', job)}/control"
+
+
+def worker(kind: str, worker_id: str) -> str:
+    """The liveliness token of a live worker."""
+    return f"{PREFIX}/workers/{_kind(kind)}/{check_id('worker id', worker_id)}"
+
+
+def worker_infer(kind: str, worker_id: str) -> str:
+    """The queryable a worker answers frames on."""
+    return worker(kind, worker_id) + "/infer"
+
+
+def workers(kind: str) -> str:
+    """Selector of every live worker of a kind (for liveliness subscriptions and gets)."""
+    return f"{PREFIX}/workers/{_kind(kind)}/*"
+
+
+def alive(service: str, instance: str) -> str:
+    return f"{PREFIX}/alive/{check_id('service', service)}/{check_id('instance id', instance)}"
+
+
+ALL_ALIVE = f"{PREFIX}/alive/*/*"
+ALL_JOB_FRAMES = f"{PREFIX}/jobs/*/frames"
+ALL_JOB_FUSED = f"{PREFIX}/jobs/*/fused"
+ALL_JOB_CONTROL = f"{PREFIX}/jobs/*/control"
+ALL_JOB_MAPS = f"{PREFIX}/jobs/*/map"
+
+
+def parse_worker(key: str) -> tuple[str, str]:
+    """(kind, worker id) of a worker liveliness key; ValueError for any other key."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != PREFIX or parts[1] != "workers":
+        raise ValueError(f"not a worker key: {key!r}")
+    return _kind(parts[2]), check_id("worker id", parts[3])
+
+
+def parse_job(key: str) -> str:
+    """The job id in a ``fusemap/jobs/{job}/...`` key."""
+    parts = str(key).split("/")
+    if len(parts) < 4 or parts[0] != PREFIX or parts[1] != "jobs":
+        raise ValueError(f"not a job key: {key!r}")
+    return check_id("job id", parts[2])
+
+
+def parse_alive(key: str) -> tuple[str, str]:
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != PREFIX or parts[1] != "alive":
+        raise ValueError(f"not a liveliness key: {key!r}")
+    return check_id("service", parts[2]), check_id("instance id", parts[3])

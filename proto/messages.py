@@ -1,0 +1,387 @@
+"""The message types of DESIGN.md, each with ``encode() -> bytes`` and ``decode(bytes)``.
+
+Per-object quantities of 3D proposals, fused objects and map objects travel as stacked arrays
+(``centroids`` (N, 3), ``probs`` (N, C), ...) rather than one map per object: one validation per
+field instead of per object, and no per-object msgpack overhead. 2D instances travel one map
+each because their masks differ in size: each mask is cropped to its box and bit-packed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fusemap.classes import CLASS_LIST
+from fusemap.geometry import GeometryError, check_intrinsics, check_pose
+from proto import keys
+from proto.codec import Fields, ProtoError, decode, encode
+
+# Class lists by id: a frame names the list its probability vectors are over.
+CLASS_LISTS = {"benchbot": CLASS_LIST}
+MAX_SIDE = 8192
+
+
+def _class_list(f: Fields, key: str = "class_list") -> str:
+    return f.str(key, choices=CLASS_LISTS)
+
+
+def _job(f: Fields) -> str:
+    return f.str("job", check=lambda v: keys.check_id("job id", v))
+
+
+@dataclass
+class Frame:
+    job: str
+    seq: int
+    stamp: float
+    rgb: np.ndarray                 # (H, W, 3) uint8
+    depth: np.ndarray               # (H, W) uint16 millimetres or float32 metres, 0 = no return
+    K: np.ndarray                   # (3, 3)
+    T_map_cam: np.ndarray           # (4, 4) rigid
+    class_list: str = "benchbot"
+    TYPE = "frame"
+
+    def depth_m(self) -> np.ndarray:
+        """Depth in float32 metres (NaN and negative values read as no return)."""
+        if self.depth.dtype == np.uint16:
+            return self.depth.astype(np.float32) / 1000.0
+        d = self.depth.astype(np.float32, copy=True)
+        d[~np.isfinite(d) | (d < 0)] = 0.0
+        return d
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "job": self.job, "seq": int(self.seq), "stamp": float(self.stamp),
+                       "rgb": self.rgb, "depth": self.depth,
+                       "depth_unit": "mm" if self.depth.dtype == np.uint16 else "m",
+                       "K": np.asarray(self.K, np.float64), "T_map_cam": np.asarray(self.T_map_cam, np.float64),
+                       "class_list": self.class_list})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Frame":
+        f = decode(payload, cls.TYPE)
+        rgb = f.array("rgb", dtypes=[np.uint8], shape=(None, None, 3))
+        h, w = rgb.shape[:2]
+        if not (1 <= h <= MAX_SIDE and 1 <= w <= MAX_SIDE):
+            raise ProtoError("rgb", f"image size {w}x{h} outside 1..{MAX_SIDE}")
+        unit = f.str("depth_unit", choices=("mm", "m"))
+        depth = f.array("depth", dtypes=[np.uint16] if unit == "mm" else [np.float32], shape=(h, w))
+        K = f.array("K", dtypes=[np.float64], shape=(3, 3), finite=True)
+        T = f.array("T_map_cam", dtypes=[np.float64], shape=(4, 4), finite=True)
+        try:
+            check_intrinsics(K)
+        except GeometryError as e:
+            raise ProtoError("K", str(e)) from None
+        try:
+            check_pose(T)
+        except GeometryError as e:
+            raise ProtoError("T_map_cam", str(e)) from None
+        return cls(_job(f), f.int("seq", lo=0), f.float("stamp"), rgb, depth, K, T, _class_list(f))
+
+
+def pack_mask(mask: np.ndarray) -> dict:
+    m = np.asarray(mask, bool)
+    return {"shape": list(m.shape), "bits": np.packbits(m, axis=None).tobytes()}
+
+
+def unpack_mask(f: Fields, key: str, shape: tuple[int, int]) -> np.ndarray:
+    m = f.map(key)
+    shp = m.raw("shape", optional=False)
+    bits = m.raw("bits", optional=False)
+    if not isinstance(shp, list) or [int(s) for s in shp] != list(shape) or not all(isinstance(s, int) for s in shp):
+        raise ProtoError(m.path + ".shape", f"must equal the box size {list(shape)}, got {shp!r}")
+    if not isinstance(bits, (bytes, bytearray)) or len(bits) != (shape[0] * shape[1] + 7) // 8:
+        raise ProtoError(m.path + ".bits", f"must be {(shape[0] * shape[1] + 7) // 8} bytes of packed bits")
+    return np.unpackbits(np.frombuffer(bits, np.uint8), count=shape[0] * shape[1]).reshape(shape).astype(bool)
+
+
+@dataclass
+class Detection2D:
+    box: tuple[int, int, int, int]        # x0, y0, x1, y1 pixels, x1 > x0, y1 > y0
+    mask: np.ndarray                      # (y1 - y0, x1 - x0) bool, cropped to the box
+    probs: np.ndarray                     # (C,) float32, sums to 1
+    score: float
+
+
+def _probs(f: Fields, key: str, n_classes: int, rows: int | None = None) -> np.ndarray:
+    shape = (n_classes,) if rows is None else (rows, n_classes)
+    p = f.array(key, dtypes=[np.float32], shape=shape, finite=True, lo=0.0, hi=1.0 + 1e-4)
+    s = p.sum(axis=-1)
+    if p.size and np.any(np.abs(s - 1.0) > 1e-3):
+        raise ProtoError(f"{f.path + '.' if f.path else ''}{key}", "probability rows must sum to 1")
+    return p
+
+
+@dataclass
+class Detections2D:
+    job: str
+    seq: int
+    width: int
+    height: int
+    instances: list[Detection2D]
+    model: str = ""
+    worker: str = ""
+    seconds: float = 0.0
+    class_list: str = "benchbot"
+    TYPE = "detections2d"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "job": self.job, "seq": int(self.seq), "width": int(self.width),
+                       "height": int(self.height), "model": self.model, "worker": self.worker,
+                       "seconds": float(self.seconds), "class_list": self.class_list,
+                       "instances": [{"box": [int(v) for v in d.box], "mask": pack_mask(d.mask),
+                                      "probs": np.asarray(d.probs, np.float32), "score": float(d.score)}
+                                     for d in self.instances]})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Detections2D":
+        f = decode(payload, cls.TYPE)
+        width, height = f.int("width", 1, MAX_SIDE), f.int("height", 1, MAX_SIDE)
+        cl = _class_list(f)
+        n = len(CLASS_LISTS[cl])
+        out = []
+        for d in f.list("instances", max_len=10_000):
+            box = d.raw("box", optional=False)
+            if (not isinstance(box, list) or len(box) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) for v in box)
+                    or not (0 <= box[0] < box[2] <= width and 0 <= box[1] < box[3] <= height)):
+                raise ProtoError(d.path + ".box", f"must be 4 integers x0 < x1 <= {width}, y0 < y1 <= {height}; got {box!r}")
+            mask = unpack_mask(d, "mask", (box[3] - box[1], box[2] - box[0]))
+            out.append(Detection2D(tuple(box), mask, _probs(d, "probs", n), d.float("score", 0.0, 1.0)))
+        return cls(_job(f), f.int("seq", lo=0), width, height, out, f.str("model", optional=True, default=""),
+                   f.str("worker", optional=True, default=""), f.float("seconds", lo=0.0, optional=True, default=0.0), cl)
+
+    @classmethod
+    def from_instances(cls, job: str, seq: int, inst, worker: str = "") -> "Detections2D":
+        """From a ``fusemap.models.types.Instances2D`` (full-image masks are cropped to boxes)."""
+        height, width = inst.masks.shape[1:] if inst.masks.ndim == 3 else (0, 0)
+        dets = []
+        for box, mask, p, s in zip(inst.boxes, inst.masks, inst.probs, inst.scores):
+            x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
+            x1, y1 = int(np.ceil(box[2])), int(np.ceil(box[3]))
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(max(x1, x0 + 1), width), min(max(y1, y0 + 1), height)
+            dets.append(Detection2D((x0, y0, x1, y1), mask[y0:y1, x0:x1], p, float(s)))
+        return cls(job, seq, width, height, dets, inst.model, worker, inst.seconds)
+
+    def full_masks(self) -> np.ndarray:
+        """(N, H, W) bool masks in the full image."""
+        m = np.zeros((len(self.instances), self.height, self.width), bool)
+        for i, d in enumerate(self.instances):
+            x0, y0, x1, y1 = d.box
+            m[i, y0:y1, x0:x1] = d.mask
+        return m
+
+
+def _boxes(f: Fields, n_classes: int, with_support: bool = False):
+    c = f.array("centroids", dtypes=[np.float64], shape=(None, 3), finite=True)
+    n = len(c)
+    e = f.array("extents", dtypes=[np.float64], shape=(n, 3), finite=True, lo=0.0)
+    p = _probs(f, "probs", n_classes, rows=n)
+    s = f.array("scores", dtypes=[np.float32], shape=(n,), finite=True, lo=0.0, hi=1.0)
+    sup = f.array("support", dtypes=[np.int64], shape=(n,), lo=0) if with_support else None
+    return c, e, p, s, sup
+
+
+@dataclass
+class Detections3D:
+    job: str
+    seq: int
+    centroids: np.ndarray            # (N, 3) map frame
+    extents: np.ndarray              # (N, 3)
+    probs: np.ndarray                # (N, C) float32
+    scores: np.ndarray               # (N,) float32
+    support: np.ndarray              # (N,) int64 points behind each proposal
+    method: str = ""
+    worker: str = ""
+    seconds: float = 0.0
+    class_list: str = "benchbot"
+    TYPE = "detections3d"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "job": self.job, "seq": int(self.seq), "method": self.method,
+                       "worker": self.worker, "seconds": float(self.seconds), "class_list": self.class_list,
+                       "centroids": np.asarray(self.centroids, np.float64).reshape(-1, 3),
+                       "extents": np.asarray(self.extents, np.float64).reshape(-1, 3),
+                       "probs": np.asarray(self.probs, np.float32), "scores": np.asarray(self.scores, np.float32),
+                       "support": np.asarray(self.support, np.int64)})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Detections3D":
+        f = decode(payload, cls.TYPE)
+        cl = _class_list(f)
+        c, e, p, s, sup = _boxes(f, len(CLASS_LISTS[cl]), with_support=True)
+        return cls(_job(f), f.int("seq", lo=0), c, e, p, s, sup, f.str("method", optional=True, default=""),
+                   f.str("worker", optional=True, default=""), f.float("seconds", lo=0.0, optional=True, default=0.0), cl)
+
+
+PROVENANCE = ("2d", "3d", "both")
+
+
+@dataclass
+class FusedDetections:
+    job: str
+    seq: int
+    stamp: float
+    mode: str
+    centroids: np.ndarray
+    extents: np.ndarray
+    probs: np.ndarray
+    scores: np.ndarray
+    provenance: list[str]
+    late: list[str] = field(default_factory=list)        # branches that missed the deadline
+    timings: dict = field(default_factory=dict)          # stage -> seconds
+    class_list: str = "benchbot"
+    TYPE = "fused"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "job": self.job, "seq": int(self.seq), "stamp": float(self.stamp),
+                       "mode": self.mode, "class_list": self.class_list,
+                       "centroids": np.asarray(self.centroids, np.float64).reshape(-1, 3),
+                       "extents": np.asarray(self.extents, np.float64).reshape(-1, 3),
+                       "probs": np.asarray(self.probs, np.float32), "scores": np.asarray(self.scores, np.float32),
+                       "provenance": list(self.provenance), "late": list(self.late),
+                       "timings": {str(k): float(v) for k, v in self.timings.items()}})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "FusedDetections":
+        f = decode(payload, cls.TYPE)
+        cl = _class_list(f)
+        c, e, p, s, _ = _boxes(f, len(CLASS_LISTS[cl]))
+        prov = f.strs("provenance")
+        if len(prov) != len(c) or any(x not in PROVENANCE for x in prov):
+            raise ProtoError("provenance", f"must be {len(c)} entries of {PROVENANCE}")
+        late = f.strs("late", optional=True) or []
+        tm = f.map("timings", optional=True)
+        timings = {k: tm.float(k, lo=0.0) for k in tm.body} if tm is not None else {}
+        return cls(_job(f), f.int("seq", lo=0), f.float("stamp"), f.str("mode"), c, e, p, s, prov, late, timings, cl)
+
+
+@dataclass
+class MapObject:
+    id: int
+    centroid: np.ndarray
+    extent: np.ndarray
+    probs: np.ndarray
+    observations: int
+    first_seq: int
+    last_seq: int
+
+
+def _map_objects(f: Fields, n_classes: int) -> list[MapObject]:
+    c, e, p, s, _ = _boxes(f, n_classes)
+    n = len(c)
+    ids = f.array("ids", dtypes=[np.int64], shape=(n,), lo=0)
+    obs = f.array("observations", dtypes=[np.int64], shape=(n,), lo=1)
+    first = f.array("first_seq", dtypes=[np.int64], shape=(n,), lo=0)
+    last = f.array("last_seq", dtypes=[np.int64], shape=(n,), lo=0)
+    if np.any(last < first):
+        raise ProtoError("last_seq", "must not be before first_seq")
+    return [MapObject(int(ids[i]), c[i], e[i], p[i], int(obs[i]), int(first[i]), int(last[i])) for i in range(n)]
+
+
+def _pack_objects(objects: list[MapObject]) -> dict:
+    return {"ids": np.array([o.id for o in objects], np.int64),
+            "centroids": np.array([o.centroid for o in objects], np.float64).reshape(-1, 3),
+            "extents": np.array([o.extent for o in objects], np.float64).reshape(-1, 3),
+            "probs": np.array([o.probs for o in objects], np.float32).reshape(len(objects), -1) if objects
+            else np.zeros((0, len(CLASS_LIST)), np.float32),
+            "scores": np.ones(len(objects), np.float32),
+            "observations": np.array([o.observations for o in objects], np.int64),
+            "first_seq": np.array([o.first_seq for o in objects], np.int64),
+            "last_seq": np.array([o.last_seq for o in objects], np.int64)}
+
+
+@dataclass
+class MapUpdate:
+    job: str
+    seq: int
+    changed: list[MapObject]
+    removed: list[int] = field(default_factory=list)
+    class_list: str = "benchbot"
+    TYPE = "map_update"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "job": self.job, "seq": int(self.seq), "class_list": self.class_list,
+                       **_pack_objects(self.changed), "removed": np.array(self.removed, np.int64)})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "MapUpdate":
+        f = decode(payload, cls.TYPE)
+        cl = _class_list(f)
+        objs = _map_objects(f, len(CLASS_LISTS[cl]))
+        removed = f.array("removed", dtypes=[np.int64], shape=(None,), lo=0)
+        return cls(_job(f), f.int("seq", lo=0), objs, [int(x) for x in removed], cl)
+
+
+@dataclass
+class MapSnapshot:
+    job: str
+    objects: list[MapObject]
+    frames: int = 0
+    complete: bool = False
+    class_list: str = "benchbot"
+    TYPE = "map_snapshot"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "job": self.job, "frames": int(self.frames), "complete": bool(self.complete),
+                       "class_list": self.class_list, **_pack_objects(self.objects)})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "MapSnapshot":
+        f = decode(payload, cls.TYPE)
+        cl = _class_list(f)
+        complete = f.raw("complete", optional=False)
+        if not isinstance(complete, bool):
+            raise ProtoError("complete", "must be true or false")
+        return cls(_job(f), _map_objects(f, len(CLASS_LISTS[cl])), f.int("frames", lo=0), complete, cl)
+
+    def object_map(self) -> dict:
+        """The BenchBot ``object_map`` results document of this snapshot."""
+        names = list(CLASS_LISTS[self.class_list])
+        return {"objects": [{"label_probs": [float(x) for x in o.probs], "centroid": [float(x) for x in o.centroid],
+                             "extent": [float(x) for x in o.extent]} for o in self.objects],
+                "class_list": names}
+
+
+CONTROL_ACTIONS = ("start", "end-of-stream", "cancel")
+
+
+@dataclass
+class Control:
+    job: str
+    action: str
+    options: dict = field(default_factory=dict)        # pipeline mode and its settings (start)
+    frames: int | None = None                          # frames sent (end-of-stream)
+    TYPE = "control"
+
+    def encode(self) -> bytes:
+        body = {"type": self.TYPE, "job": self.job, "action": self.action, "options": self.options}
+        if self.frames is not None:
+            body["frames"] = int(self.frames)
+        return encode(body)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Control":
+        f = decode(payload, cls.TYPE)
+        opts = f.map("options", optional=True)
+        return cls(_job(f), f.str("action", choices=CONTROL_ACTIONS), dict(opts.body) if opts else {},
+                   f.int("frames", lo=0, optional=True))
+
+
+@dataclass
+class ErrorReply:
+    message: str
+    field: str = ""
+    code: str = "bad_request"
+    TYPE = "error"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "message": self.message, "field": self.field, "code": self.code})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "ErrorReply":
+        f = decode(payload, cls.TYPE)
+        return cls(f.str("message"), f.str("field", optional=True, default=""), f.str("code", optional=True, default=""))
+
+
+MESSAGE_TYPES = {m.TYPE: m for m in (Frame, Detections2D, Detections3D, FusedDetections, MapUpdate, MapSnapshot,
+                                     Control, ErrorReply)}

@@ -1,0 +1,165 @@
+"""The wire contract: every message round-trips, and every malformed one is rejected with an
+error naming the bad field."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+import proto
+from proto import ProtoError, keys
+from proto.messages import Detection2D, MapObject
+
+C = 31
+
+
+def _probs(n, rng):
+    p = rng.random((n, C)).astype(np.float32)
+    return (p / p.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+def _frame(rng, depth_mm=True):
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 1.2]
+    depth = (rng.integers(0, 5000, (48, 64)).astype(np.uint16) if depth_mm
+             else rng.random((48, 64)).astype(np.float32) * 4)
+    return proto.Frame("job-1", 7, 12.5, rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), depth,
+                       np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]), T)
+
+
+def _messages(rng):
+    masks = [rng.random((5, 7)) > 0.5, rng.random((3, 2)) > 0.5]
+    d2 = proto.Detections2D("job-1", 7, 64, 48, [Detection2D((1, 2, 8, 7), masks[0], _probs(1, rng)[0], 0.9),
+                                                  Detection2D((60, 40, 62, 43), masks[1], _probs(1, rng)[0], 0.3)],
+                            model="instance2d", worker="w1", seconds=0.02)
+    d3 = proto.Detections3D("job-1", 7, rng.random((3, 3)), rng.random((3, 3)), _probs(3, rng),
+                            rng.random(3).astype(np.float32), np.array([10, 20, 30]), method="segments")
+    fused = proto.FusedDetections("job-1", 7, 12.5, "fused+propsel", rng.random((2, 3)), rng.random((2, 3)),
+                                  _probs(2, rng), np.array([0.5, 0.7], np.float32), ["2d", "both"],
+                                  late=["detector3d"], timings={"fusion": 0.01})
+    objs = [MapObject(4, rng.random(3), rng.random(3), _probs(1, rng)[0], 3, 0, 7)]
+    return [
+        _frame(rng), _frame(rng, depth_mm=False), d2, d3, fused,
+        proto.MapUpdate("job-1", 7, objs, removed=[2]), proto.MapSnapshot("job-1", objs, frames=8, complete=True),
+        proto.Control("job-1", "start", {"mode": "fused+propsel"}), proto.Control("job-1", "end-of-stream", frames=8),
+        proto.ErrorReply("bad frame", "rgb"),
+        proto.Detections2D("job-1", 8, 64, 48, []), proto.Detections3D("job-1", 8, np.zeros((0, 3)), np.zeros((0, 3)),
+                                                                       np.zeros((0, C), np.float32), np.zeros(0, np.float32),
+                                                                       np.zeros(0, np.int64)),
+    ]
+
+
+def _equal(a, b):
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+    if hasattr(a, "__dataclass_fields__"):
+        return type(a) is type(b) and all(_equal(getattr(a, k), getattr(b, k)) for k in a.__dataclass_fields__)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    return a == b
+
+
+def test_every_message_round_trips_exactly():
+    rng = np.random.default_rng(0)
+    for m in _messages(rng):
+        back = type(m).decode(m.encode())
+        assert _equal(m, back), type(m).__name__
+
+
+def test_frames_carry_arrays_as_raw_bytes_not_lists():
+    rng = np.random.default_rng(1)
+    body = msgpack.unpackb(_frame(rng).encode(), raw=False)
+    assert body["schema"] == proto.SCHEMA_VERSION and body["type"] == "frame"
+    assert set(body["rgb"]) == {"dtype", "shape", "data"} and isinstance(body["rgb"]["data"], bytes)
+    assert body["depth_unit"] == "mm" and body["depth"]["dtype"] == "<u2"
+
+
+def test_depth_in_metres_from_either_unit():
+    rng = np.random.default_rng(2)
+    mm = _frame(rng)
+    assert np.allclose(mm.depth_m(), mm.depth / 1000.0)
+    m = _frame(rng, depth_mm=False)
+    m.depth[0, 0] = np.nan
+    assert m.depth_m()[0, 0] == 0.0
+
+
+def test_detections2d_masks_are_cropped_bit_packed_and_restored_in_the_full_image():
+    rng = np.random.default_rng(3)
+    d2 = _messages(rng)[2]
+    body = msgpack.unpackb(d2.encode(), raw=False)
+    assert len(body["instances"][0]["mask"]["bits"]) == (5 * 7 + 7) // 8
+    full = proto.Detections2D.decode(d2.encode()).full_masks()
+    assert full.shape == (2, 48, 64)
+    assert np.array_equal(full[0, 2:7, 1:8], d2.instances[0].mask) and full[0].sum() == d2.instances[0].mask.sum()
+
+
+def _tamper(msg, **changes):
+    body = msgpack.unpackb(msg.encode(), raw=False)
+    for k, v in changes.items():
+        path = k.split("__")
+        target = body
+        for p in path[:-1]:
+            target = target[int(p)] if p.isdigit() else target[p]
+        if v is ...:
+            del target[path[-1]]
+        else:
+            target[path[-1]] = v
+    return msgpack.packb(body, use_bin_type=True)
+
+
+@pytest.mark.parametrize("make, changes, field, words", [
+    (lambda r: _frame(r), {"schema": 99}, "schema", "unsupported schema version 99"),
+    (lambda r: _frame(r), {"type": "fused"}, "type", "expected a 'frame' message"),
+    (lambda r: _frame(r), {"seq": -1}, "seq", "outside"),
+    (lambda r: _frame(r), {"seq": ...}, "seq", "missing"),
+    (lambda r: _frame(r), {"job": "a/b"}, "job", "job id must be"),
+    (lambda r: _frame(r), {"job": "**"}, "job", "job id must be"),
+    (lambda r: _frame(r), {"rgb__shape": [48, 64, 4]}, "rgb", "do not fill shape"),
+    (lambda r: _frame(r), {"rgb__dtype": "<f4"}, "rgb", "not allowed here"),
+    (lambda r: _frame(r), {"depth_unit": "m"}, "depth", "not allowed here"),
+    (lambda r: _frame(r), {"depth_unit": "cm"}, "depth_unit", "is not one of"),
+    (lambda r: _frame(r), {"K__data": np.zeros((3, 3)).tobytes()}, "K", "fx, fy > 0"),
+    (lambda r: _frame(r), {"T_map_cam__data": np.diag([2.0, 2.0, 2.0, 1.0]).tobytes()}, "T_map_cam", "not rigid"),
+    (lambda r: _frame(r), {"stamp": float("nan")}, "stamp", "finite"),
+    (lambda r: _frame(r), {"class_list": "coco"}, "class_list", "is not one of"),
+    (lambda r: _messages(r)[2], {"instances__0__box": [5, 2, 3, 7]}, "instances[0].box", "x0 < x1"),
+    (lambda r: _messages(r)[2], {"instances__0__box": [1, 2, 80, 7]}, "instances[0].box", "x0 < x1"),
+    (lambda r: _messages(r)[2], {"instances__1__mask__bits": b"\x00" * 9}, "instances[1].mask.bits", "packed bits"),
+    (lambda r: _messages(r)[2], {"instances__0__probs__data": np.full(C, 0.5, np.float32).tobytes()},
+     "instances[0].probs", "must sum to 1"),
+    (lambda r: _messages(r)[2], {"instances__0__probs__data": np.full(C, 2.0, np.float32).tobytes()},
+     "instances[0].probs", "values above"),
+    (lambda r: _messages(r)[2], {"instances__0__score": 1.5}, "instances[0].score", "outside"),
+    (lambda r: _messages(r)[3], {"extents__shape": [2, 3]}, "extents", "do not fill shape"),
+    (lambda r: _messages(r)[3], {"support__dtype": "<f8"}, "support", "not allowed here"),
+    (lambda r: _messages(r)[4], {"provenance": ["2d", "laser"]}, "provenance", "entries of"),
+    (lambda r: _messages(r)[5], {"last_seq__data": np.array([-1], np.int64).tobytes()}, "last_seq", "below"),
+    (lambda r: _messages(r)[7], {"action": "explode"}, "action", "is not one of"),
+])
+def test_malformed_messages_are_rejected_naming_the_field(make, changes, field, words):
+    msg = make(np.random.default_rng(4))
+    with pytest.raises(ProtoError) as e:
+        type(msg).decode(_tamper(msg, **changes))
+    assert e.value.field == field and words in str(e.value)
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xc1garbage", b"\x93\x01\x02\x03", msgpack.packb({"type": "frame"}), "text"])
+def test_garbage_payloads_are_rejected(payload):
+    with pytest.raises(ProtoError):
+        proto.Frame.decode(payload)
+
+
+def test_key_expressions_and_their_parsers():
+    assert keys.frames("j1") == "fusemap/jobs/j1/frames"
+    assert keys.worker_infer("detector2d", "w-3") == "fusemap/workers/detector2d/w-3/infer"
+    assert keys.parse_worker("fusemap/workers/detector3d/abc") == ("detector3d", "abc")
+    assert keys.parse_job(keys.map_updates("j.2")) == "j.2"
+    assert keys.parse_alive(keys.alive("mapper", "m1")) == ("mapper", "m1")
+    for bad in ("", "a/b", "*", "a b", "$x", "-x"):
+        with pytest.raises(ValueError):
+            keys.frames(bad)
+    with pytest.raises(ValueError):
+        keys.worker("detector9", "w")
