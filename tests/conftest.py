@@ -1,0 +1,43 @@
+"""Shared fixtures: a real zenoh router on a free loopback port, and sessions connected to it."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+@pytest.fixture
+def router():
+    from fusemap.bus import open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_router([endpoint])
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture
+def bus(router):
+    """A factory of client sessions on the test router; every session is closed at the end."""
+    from fusemap.bus import BusConfig, open_session
+
+    sessions = []
+
+    def make():
+        s = open_session(BusConfig(mode="client", connect=[router]))
+        sessions.append(s)
+        return s
+
+    yield make
+    for s in sessions:
+        if not s.is_closed():
+            s.close()
