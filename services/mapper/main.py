@@ -1,0 +1,160 @@
+"""The mapper service: one global map per job, built from the fused detections of its frames.
+
+    python -m services.mapper.main
+
+Subscribes ``fusemap/jobs/*/fused`` and ``fusemap/jobs/*/control``; answers
+``fusemap/jobs/{job}/map`` with the current MapSnapshot; publishes MapUpdate on
+``fusemap/jobs/{job}/map/updates``. Every job's map is saved under ``FUSEMAP_STATE_DIR``
+(default ``./state/mapper``) after each change, and loaded back at start, so a restarted mapper
+has every map it had. A job completes when end-of-stream has come and every frame it announced
+has been integrated, or ``FUSEMAP_MAPPER_GRACE`` seconds (default 30) after end-of-stream.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+from fusemap.mapping import MapperSettings, ObjectMap
+from fusemap.service import Service, env_float, env_int, log_event, setup_logging
+from proto import Control, ErrorReply, FusedDetections, MapSnapshot, MapUpdate, ProtoError, keys
+from proto.messages import CLASS_LISTS, MapObject
+
+
+class MapperService(Service):
+    name = "mapper"
+
+    def __init__(self, state_dir: str | os.PathLike | None = None, grace: float | None = None, **kw):
+        super().__init__(**kw)
+        self.state_dir = Path(state_dir or os.environ.get("FUSEMAP_STATE_DIR", "state/mapper"))
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        self.grace = env_float("FUSEMAP_MAPPER_GRACE", 30.0) if grace is None else grace
+        self.settings = MapperSettings(min_observations=env_int("FUSEMAP_MAPPER_MIN_OBSERVATIONS", 2))
+        self.lock = threading.RLock()
+        self.maps: dict[str, ObjectMap] = {}
+        self.expected: dict[str, tuple[int, float]] = {}      # job -> (frames announced, when)
+        self._load()
+        self.declare(self.session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused))
+        self.declare(self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control))
+        self.declare(self.session.declare_queryable(keys.ALL_JOB_MAPS, self._on_map_query))
+        self._timer = threading.Thread(target=self._watch_grace, daemon=True)
+        self._timer.start()
+
+    # -- persistence -------------------------------------------------------------------------
+    def _path(self, job: str) -> Path:
+        return self.state_dir / f"{keys.check_id('job id', job)}.json"
+
+    def _load(self) -> None:
+        for p in sorted(self.state_dir.glob("*.json")):
+            try:
+                m = ObjectMap.load(p, self.settings)
+                self.maps[m.job] = m
+            except Exception as e:        # a damaged file must not stop the other maps loading
+                log_event(self.log, logging.ERROR, "could not load map", file=str(p), error=str(e))
+        self.metrics.set("maps", len(self.maps), help="maps held")
+
+    def _save(self, m: ObjectMap) -> None:
+        m.save(self._path(m.job))
+
+    # -- handlers ----------------------------------------------------------------------------
+    def _map(self, job: str) -> ObjectMap:
+        if job not in self.maps:
+            self.maps[job] = ObjectMap(job, CLASS_LISTS["benchbot"], self.settings)
+            self.metrics.set("maps", len(self.maps))
+        return self.maps[job]
+
+    def _on_fused(self, sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = FusedDetections.decode(sample.payload.to_bytes())
+            if msg.job != keys.parse_job(key):
+                raise ProtoError("job", f"{msg.job!r} does not match the key's job")
+        except (ProtoError, ValueError) as e:
+            self.bad_message(key, e)
+            return
+        with self.lock:
+            m = self._map(msg.job)
+            if m.complete:
+                return
+            t0 = time.perf_counter()
+            changed, new = m.integrate(msg.seq, msg.centroids, msg.extents, msg.probs, msg.scores)
+            self.metrics.inc("frames_integrated_total", help="fused frames integrated into maps")
+            self.metrics.inc("seconds_integrating_total", time.perf_counter() - t0)
+            self._save(m)
+            self._publish(m, msg.seq, changed + new, [])
+            self._maybe_finish(msg.job)
+
+    def _on_control(self, sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = Control.decode(sample.payload.to_bytes())
+        except (ProtoError, ValueError) as e:
+            self.bad_message(key, e)
+            return
+        with self.lock:
+            if msg.action == "start":
+                m = self._map(msg.job)
+                self._save(m)
+            elif msg.action == "end-of-stream":
+                self.expected[msg.job] = (msg.frames or 0, time.monotonic())
+                self._maybe_finish(msg.job)
+            elif msg.action == "cancel":
+                self.expected.pop(msg.job, None)
+
+    def _maybe_finish(self, job: str, force: bool = False) -> None:
+        if job not in self.expected:
+            return
+        frames, _ = self.expected[job]
+        m = self._map(job)
+        if m.complete or (m.frames < frames and not force):
+            return
+        removed = m.finish()
+        del self.expected[job]
+        self._save(m)
+        self._publish(m, max(m.seqs, default=0), [o["id"] for o in m.snapshot()], removed)
+        self.metrics.inc("jobs_completed_total", help="maps finished at end of stream")
+        log_event(self.log, logging.INFO, "map complete", job=job, objects=len(m.objects), frames=m.frames)
+
+    def _watch_grace(self) -> None:
+        while not self.stopped.wait(0.5):
+            with self.lock:
+                for job, (_, since) in list(self.expected.items()):
+                    if time.monotonic() - since > self.grace:
+                        self._maybe_finish(job, force=True)
+
+    def _publish(self, m: ObjectMap, seq: int, ids, removed) -> None:
+        objs = {o["id"]: o for o in m.snapshot()}
+        changed = [_map_object(objs[i]) for i in sorted(set(ids)) if i in objs]
+        self.session.put(keys.map_updates(m.job), MapUpdate(m.job, seq, changed, sorted(removed)).encode())
+
+    def _on_map_query(self, query) -> None:
+        key = str(query.key_expr)
+        try:
+            job = keys.parse_job(key)
+        except ValueError as e:
+            query.reply_err(ErrorReply(str(e), "key").encode())
+            return
+        with self.lock:
+            m = self.maps.get(job)
+            if m is None:
+                query.reply_err(ErrorReply(f"no map for job {job!r}", "job", "not_found").encode())
+                return
+            snap = MapSnapshot(job, [_map_object(o) for o in m.snapshot()], m.frames, m.complete)
+        query.reply(query.key_expr, snap.encode())
+
+
+def _map_object(o: dict) -> MapObject:
+    return MapObject(o["id"], o["centroid"], o["extent"], o["probs"].astype("float32"), o["observations"],
+                     o["first_seq"], o["last_seq"])
+
+
+def main() -> None:
+    setup_logging()
+    MapperService().run_forever()
+
+
+if __name__ == "__main__":
+    main()
