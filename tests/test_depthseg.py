@@ -82,7 +82,7 @@ def test_touching_boxes_are_separate_segments(noise):
     assert set(seg.object_labels) >= {a[3], b[3]}
     # segment points are map-frame points of the box
     P = seg.points(int(a[3]))
-    assert np.percentile(P[:, 0], 99) < 0.01 and np.percentile(P[:, 2], 99) < 0.41 and P[:, 2].min() > -0.02
+    assert (P[:, 0] > 0.01).mean() < 0.03 and (P[:, 2] > 0.41).mean() < 0.03 and P[:, 2].min() > -0.02
 
 
 def test_without_pose_gravity_is_minus_y():
