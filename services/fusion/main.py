@@ -1,0 +1,151 @@
+"""The fusion service: joins each frame with its branches' results and fuses them.
+
+    python -m services.fusion.main
+
+Subscribes ``fusemap/jobs/*/frames`` and ``fusemap/jobs/*/control`` (a job's start control
+carries its pipeline mode and fusion settings). For each frame it sends the frame to one live
+worker of each branch its mode needs (load-balanced, re-sent on timeout or a lost worker: see
+``fusemap.bus.Dispatcher``), waits for both up to ``FUSEMAP_BRANCH_DEADLINE`` seconds (default
+30), fuses what it has (a late branch is recorded in the message's ``late``) and publishes
+FusedDetections on ``fusemap/jobs/{job}/fused``. Frames are keyed by (job, seq): a frame that
+arrives twice is fused once.
+
+Settings: ``FUSEMAP_FUSION_THREADS`` frames fused at once (default 4),
+``FUSEMAP_WORKER_TIMEOUT`` seconds before a worker's reply counts as lost and the frame is
+re-sent (default 10), ``FUSEMAP_WORKER_INFLIGHT`` requests in flight per worker (default 2).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor, wait
+
+import numpy as np
+
+from fusemap.bus import DispatchError, Dispatcher
+from fusemap.fusion import BRANCHES, FusionSettings, fuse_frame
+from fusemap.service import Service, env_float, env_int, log_event, setup_logging
+from proto import Control, Detections2D, Detections3D, Frame, FusedDetections, ProtoError, keys
+
+
+class _Instances:
+    """The 2D branch's result as fuse_frame reads it (full-image masks)."""
+
+    def __init__(self, det: Detections2D):
+        self.masks = det.full_masks()
+        self.probs = np.array([d.probs for d in det.instances], np.float32).reshape(len(det.instances), -1)
+        self.scores = np.array([d.score for d in det.instances], np.float32)
+
+
+class FusionService(Service):
+    name = "fusion"
+
+    def __init__(self, deadline: float | None = None, worker_timeout: float | None = None, **kw):
+        super().__init__(**kw)
+        self.deadline = env_float("FUSEMAP_BRANCH_DEADLINE", 30.0) if deadline is None else deadline
+        timeout = env_float("FUSEMAP_WORKER_TIMEOUT", 10.0) if worker_timeout is None else worker_timeout
+        inflight = env_int("FUSEMAP_WORKER_INFLIGHT", 2)
+        self.dispatch = {kind: Dispatcher(self.session, kind, timeout=timeout, max_in_flight=inflight)
+                         for kind in keys.WORKER_KINDS}
+        self.pool = ThreadPoolExecutor(env_int("FUSEMAP_FUSION_THREADS", 4), thread_name_prefix="fuse")
+        self.lock = threading.Lock()
+        self.settings: dict[str, FusionSettings] = {}
+        self.seen: OrderedDict[tuple[str, int], None] = OrderedDict()
+        self.max_seen = 100_000
+        self.declare(self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control))
+        self.declare(self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame))
+
+    def _on_control(self, sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = Control.decode(sample.payload.to_bytes())
+            if msg.action == "start":
+                settings = FusionSettings.from_options(msg.options)
+                with self.lock:
+                    self.settings[msg.job] = settings
+        except (ProtoError, ValueError) as e:
+            self.bad_message(key, e)
+
+    def _on_frame(self, sample) -> None:
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        try:
+            frame = Frame.decode(payload)
+            if frame.job != keys.parse_job(key):
+                raise ProtoError("job", f"{frame.job!r} does not match the key's job")
+        except (ProtoError, ValueError) as e:
+            self.bad_message(key, e)
+            return
+        with self.lock:
+            ident = (frame.job, frame.seq)
+            if ident in self.seen:
+                self.metrics.inc("duplicate_frames_total", help="frames received again and fused once")
+                return
+            self.seen[ident] = None
+            while len(self.seen) > self.max_seen:
+                self.seen.popitem(last=False)
+            settings = self.settings.get(frame.job)
+        if settings is None:
+            settings = FusionSettings()
+            log_event(self.log, logging.WARNING, "frame of a job with no start control; default mode", job=frame.job)
+        self.metrics.inc("frames_received_total", help="frames received")
+        self.pool.submit(self._process, frame, payload, settings)
+
+    def _process(self, frame: Frame, payload: bytes, settings: FusionSettings) -> None:
+        t0 = time.perf_counter()
+        try:
+            kinds = BRANCHES[settings.mode]
+            futures = {k: self.dispatch[k].submit(payload) for k in kinds}
+            wait(list(futures.values()), timeout=self.deadline)
+            instances = proposals = None
+            late, timings = [], {}
+            for kind, fut in futures.items():
+                if not fut.done():
+                    late.append(kind)
+                    self.metrics.inc("late_branches_total", help="branch results that missed the deadline", branch=kind)
+                    continue
+                try:
+                    reply = fut.result()
+                except DispatchError as e:
+                    late.append(kind)
+                    self.metrics.inc("branch_errors_total", help="branch requests that failed", branch=kind)
+                    log_event(self.log, logging.WARNING, "branch failed", job=frame.job, seq=frame.seq, branch=kind,
+                              error=str(e))
+                    continue
+                if kind == "detector2d":
+                    det = Detections2D.decode(reply)
+                    instances = _Instances(det)
+                    timings["detector2d"] = det.seconds
+                else:
+                    det3 = Detections3D.decode(reply)
+                    proposals = det3
+                    timings["detector3d"] = det3.seconds
+            timings["wait"] = time.perf_counter() - t0
+            fused, steps = fuse_frame(frame.depth_m(), frame.K, frame.T_map_cam, settings, instances, proposals)
+            timings.update(steps)
+            msg = FusedDetections(frame.job, frame.seq, frame.stamp, settings.mode, fused.centroids, fused.extents,
+                                  fused.probs, fused.scores, fused.provenance, late, timings)
+            self.session.put(keys.fused(frame.job), msg.encode())
+            self.metrics.inc("frames_fused_total", help="frames fused and published")
+            self.metrics.inc("seconds_fusing_total", time.perf_counter() - t0)
+        except Exception as e:  # one bad frame never stops the service
+            self.metrics.inc("frame_errors_total", help="frames that could not be fused")
+            log_event(self.log, logging.ERROR, "could not fuse frame", job=frame.job, seq=frame.seq, error=str(e))
+
+    def close(self) -> None:
+        for d in self.dispatch.values():
+            d.close()
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        super().close()
+
+
+def main() -> None:
+    setup_logging()
+    FusionService().run_forever()
+
+
+if __name__ == "__main__":
+    main()
