@@ -12,6 +12,7 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from fusemap import cli_stack
     from fusemap.eval import cli as eval_cli
     from fusemap.models import cli as models_cli
     from fusemap.sequence import cli as sequence_cli
@@ -23,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     sequence_cli.register(sub)
     eval_cli.register(sub)
     models_cli.register(sub)
+    cli_stack.register(sub)
     return parser
 
 

@@ -1,0 +1,125 @@
+# FuseMap on one host: `docker compose up --build`, then the API is on http://localhost:8000.
+# More detector workers: `docker compose up --scale detector2d=3 --scale detector3d=2`.
+# `fusemap up` runs the same services, with the same commands and FUSEMAP_* environment, as
+# local processes (the router as a Python zenoh session in router mode).
+name: fusemap
+
+services:
+  router:
+    image: "eclipse/zenoh:1.10.2"
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+
+  detector2d:
+    build:
+      context: "."
+      dockerfile: "services/detector2d/Dockerfile"
+    command: ["python", "-m", "services.detector2d.main"]
+    environment:
+      FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
+      FUSEMAP_DETECTOR2D_MODEL: "instance2d"
+      FUSEMAP_THREADS: "1"
+      FUSEMAP_LOG_LEVEL: "WARNING"
+    volumes:
+      - "models:/models"
+    deploy:
+      replicas: 2
+    depends_on:
+      - router
+    healthcheck:
+      test: ["CMD", "python", "-m", "fusemap.healthcheck", "detector2d"]
+      interval: "15s"
+      timeout: "10s"
+      retries: 3
+    restart: unless-stopped
+
+  detector3d:
+    build:
+      context: "."
+      dockerfile: "services/detector3d/Dockerfile"
+    command: ["python", "-m", "services.detector3d.main"]
+    environment:
+      FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
+      FUSEMAP_DETECTOR3D_METHOD: "segments"
+      FUSEMAP_THREADS: "1"
+      FUSEMAP_LOG_LEVEL: "WARNING"
+    deploy:
+      replicas: 1
+    depends_on:
+      - router
+    healthcheck:
+      test: ["CMD", "python", "-m", "fusemap.healthcheck", "detector3d"]
+      interval: "15s"
+      timeout: "10s"
+      retries: 3
+    restart: unless-stopped
+
+  fusion:
+    build:
+      context: "."
+      dockerfile: "services/fusion/Dockerfile"
+    command: ["python", "-m", "services.fusion.main"]
+    environment:
+      FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
+      FUSEMAP_FUSION_THREADS: "4"
+      FUSEMAP_BRANCH_DEADLINE: "30"
+      FUSEMAP_WORKER_TIMEOUT: "10"
+      FUSEMAP_LOG_LEVEL: "WARNING"
+    depends_on:
+      - router
+    healthcheck:
+      test: ["CMD", "python", "-m", "fusemap.healthcheck", "fusion"]
+      interval: "15s"
+      timeout: "10s"
+      retries: 3
+    restart: unless-stopped
+
+  mapper:
+    build:
+      context: "."
+      dockerfile: "services/mapper/Dockerfile"
+    command: ["python", "-m", "services.mapper.main"]
+    environment:
+      FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
+      FUSEMAP_STATE_DIR: "/state/mapper"
+      FUSEMAP_LOG_LEVEL: "WARNING"
+    volumes:
+      - "mapper-state:/state"
+    depends_on:
+      - router
+    healthcheck:
+      test: ["CMD", "python", "-m", "fusemap.healthcheck", "mapper"]
+      interval: "15s"
+      timeout: "10s"
+      retries: 3
+    restart: unless-stopped
+
+  api:
+    build:
+      context: "."
+      dockerfile: "services/api/Dockerfile"
+    command: ["python", "-m", "services.api.main"]
+    environment:
+      FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
+      FUSEMAP_DATA_ROOT: "/data"
+      FUSEMAP_API_PORT: "8000"
+      FUSEMAP_LOG_LEVEL: "WARNING"
+    ports:
+      - "8000:8000"
+    volumes:
+      - "data:/data"
+    depends_on:
+      - router
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/jobs', timeout=5)"]
+      interval: "15s"
+      timeout: "10s"
+      retries: 3
+    restart: unless-stopped
+
+volumes:
+  data: {}
+  models: {}
+  mapper-state: {}

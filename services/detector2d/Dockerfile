@@ -1,0 +1,12 @@
+# The detector2d service. Build from the repository root: docker build -f services/detector2d/Dockerfile .
+FROM python:3.11-slim
+WORKDIR /app
+ENV PYTHONUNBUFFERED=1 PYTHONPATH=/app PIP_NO_CACHE_DIR=1
+COPY services/detector2d/requirements.txt /app/requirements.txt
+RUN pip install -r /app/requirements.txt
+COPY fusemap /app/fusemap
+COPY proto /app/proto
+COPY services/__init__.py /app/services/__init__.py
+COPY services/detector2d /app/services/detector2d
+USER nobody
+CMD ["python", "-m", "services.detector2d.main"]

@@ -1,0 +1,13 @@
+# The mapper service. Build from the repository root: docker build -f services/mapper/Dockerfile .
+FROM python:3.11-slim
+WORKDIR /app
+ENV PYTHONUNBUFFERED=1 PYTHONPATH=/app PIP_NO_CACHE_DIR=1
+COPY services/mapper/requirements.txt /app/requirements.txt
+RUN pip install -r /app/requirements.txt
+COPY fusemap /app/fusemap
+COPY proto /app/proto
+COPY services/__init__.py /app/services/__init__.py
+COPY services/mapper /app/services/mapper
+RUN mkdir -p /state/mapper && chown -R nobody /state
+USER nobody
+CMD ["python", "-m", "services.mapper.main"]
