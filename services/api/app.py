@@ -22,7 +22,7 @@ from pydantic import BaseModel, Field
 
 from fusemap.bus import BusConfig, WorkerTracker, open_session, payload_bytes
 from fusemap.classes import CLASS_LIST, canonical_class
-from fusemap.service import METRICS_PREFIX, Metrics, instance_id, log_event
+from fusemap.service import METRICS_PREFIX, Metrics, env_float, env_int, instance_id
 from proto import keys
 from services.api.jobs import MODES, JobError, JobManager
 
@@ -75,11 +75,12 @@ class Liveness:
 
 
 def create_app(bus: BusConfig | None = None, data_root: str | os.PathLike | None = None, token: str | None = None,
-               window: int | None = None) -> FastAPI:
+               window: int | None = None, stall_timeout: float | None = None) -> FastAPI:
     data_root = Path(data_root or os.environ.get("FUSEMAP_DATA_ROOT", "data"))
     data_root.mkdir(parents=True, exist_ok=True)
     token = token if token is not None else os.environ.get("FUSEMAP_API_TOKEN") or None
-    window = window or int(os.environ.get("FUSEMAP_JOB_WINDOW", "4"))
+    window = window or env_int("FUSEMAP_JOB_WINDOW", 4)
+    stall_timeout = stall_timeout or env_float("FUSEMAP_JOB_STALL_TIMEOUT", 120.0)
     state: dict = {}
     metrics = Metrics("api", instance_id())
 
@@ -88,7 +89,7 @@ def create_app(bus: BusConfig | None = None, data_root: str | os.PathLike | None
         session = open_session(bus or BusConfig.from_env())
         state["session"] = session
         state["token"] = session.liveliness().declare_token(keys.alive("api", metrics.instance))
-        state["jobs"] = JobManager(session, data_root, window=window)
+        state["jobs"] = JobManager(session, data_root, window=window, stall_timeout=stall_timeout)
         state["live"] = Liveness(session)
         try:
             yield
@@ -164,7 +165,6 @@ def create_app(bus: BusConfig | None = None, data_root: str | os.PathLike | None
     def get_objects(job_id: str, class_: str | None = Query(None, alias="class", description="class name or synonym"),
                     region: str | None = Query(None, description="x0,y0,z0,x1,y1,z1: objects whose centroid is inside"),
                     min_probability: float = Query(0.0, ge=0.0, le=1.0)):
-        snap = snapshot(job_id)
         want = None
         if class_ is not None:
             want = canonical_class(class_)
@@ -178,6 +178,7 @@ def create_app(bus: BusConfig | None = None, data_root: str | os.PathLike | None
                 box = []
             if len(box) != 6 or any(box[i] > box[i + 3] for i in range(3)):
                 raise JobError("region", "must be x0,y0,z0,x1,y1,z1 with x0<=x1, y0<=y1, z0<=z1")
+        snap = snapshot(job_id)
         out = []
         for o in snap.objects:
             probs = [float(x) for x in o.probs]
