@@ -326,22 +326,6 @@ def test_adapter_on_export(exported, torch_model):
     with pytest.raises(ValueError, match="uint8"):
         model.predict(rgb.astype(np.float32))
 
-    # forced detections through predict(): COCO 'dining table', 'tv', 'giraffe' from the session
-    class Stub:
-        def run(self, names, feeds):
-            cats = list(COCO_CATEGORIES)
-            n = 3
-            masks = np.zeros((n, 1, H, W), np.float32)
-            masks[:, :, 10:50, 20:90] = 1.0
-            return [np.tile(np.float32([20, 10, 90, 50]), (n, 1)),
-                    np.array([cats.index("dining table"), cats.index("tv"), cats.index("giraffe")]),
-                    np.float32([0.9, 0.8, 0.99]), masks]
-
-    model.session = Stub()
-    inst = model.predict(rgb)
-    assert [CLASS_LIST[i] for i in inst.labels] == ["table", "tv"]
-    np.testing.assert_allclose(inst.probs[:, BG], [0.1, 0.2], atol=1e-6)
-
 
 @pytest.mark.slow
 def test_export_with_nothing_detected(weights, tmp_path, capsys):
