@@ -11,6 +11,11 @@ Fusion: an object keeps the bounds of its last ``history`` observations and repo
 a low percentile of their minima and a high percentile of their maxima, so partial views grow
 the box while a single outlier does not; its label distribution is the score-weighted mean of its
 observations' distributions.
+
+Order independence: frames may reach the mapper in any order (several workers, re-sent frames),
+so the map keeps every frame's detections and, at end of stream, rebuilds itself from them in
+``seq`` order before merging and pruning. The completed map depends only on the frames, not on
+when they arrived; the live map during a job is the arrival-order approximation.
 """
 
 from __future__ import annotations
@@ -91,6 +96,7 @@ class ObjectMap:
         self.frames = 0
         self.seqs: set[int] = set()
         self.complete = False
+        self.log: dict[int, list] = {}     # seq -> [centroids, extents, probs, scores] as lists
 
     # -- updates -----------------------------------------------------------------------------
     def integrate(self, seq: int, centroids, extents, probs, scores) -> tuple[list[int], list[int]]:
@@ -105,6 +111,11 @@ class ObjectMap:
         e = np.asarray(extents, np.float64).reshape(-1, 3)
         p = np.asarray(probs, np.float64).reshape(len(c), -1)
         sc = np.asarray(scores, np.float64).reshape(-1)
+        self.log[int(seq)] = [c.tolist(), e.tolist(), p.tolist(), sc.tolist()]
+        return self._associate(seq, c, e, p, sc)
+
+    def _associate(self, seq, c, e, p, sc) -> tuple[list[int], list[int]]:
+        s = self.settings
         keep = (sc >= s.min_score) & np.all(e > 0, axis=1)
         c, e, p, sc = c[keep], e[keep], p[keep], sc[keep]
         ids = list(self.objects)
@@ -144,10 +155,20 @@ class ObjectMap:
         obj.last_seq = max(obj.last_seq, seq)
 
     def finish(self) -> list[int]:
-        """End of stream: merge same-class duplicates, prune objects seen too rarely; returns the
-        removed ids."""
+        """End of stream: rebuild from every frame in seq order, merge same-class duplicates,
+        prune objects seen too rarely; returns the ids of the live map no longer in the result."""
         s = self.settings
-        removed = []
+        before = set(self.objects)
+        self.objects, self.next_id = {}, 1
+        for seq in sorted(self.log):
+            c, e, p, sc = (np.asarray(x, np.float64) for x in self.log[seq])
+            self._associate(seq, c.reshape(-1, 3), e.reshape(-1, 3), p.reshape(len(c), -1), sc.reshape(-1))
+        self._merge_and_prune()
+        self.complete = True
+        return sorted(before - set(self.objects))
+
+    def _merge_and_prune(self) -> None:
+        s = self.settings
         ids = sorted(self.objects, key=lambda i: -self.objects[i].observations)
         for i in list(ids):
             if i not in self.objects:
@@ -169,14 +190,10 @@ class ObjectMap:
                     a.observations += b.observations
                     a.first_seq, a.last_seq = min(a.first_seq, b.first_seq), max(a.last_seq, b.last_seq)
                     del self.objects[j]
-                    removed.append(j)
                     ca, ea = a.cuboid(s)
         for i in list(self.objects):
             if self.objects[i].observations < s.min_observations:
                 del self.objects[i]
-                removed.append(i)
-        self.complete = True
-        return removed
 
     # -- views -------------------------------------------------------------------------------
     def snapshot(self) -> list[dict]:
@@ -198,6 +215,7 @@ class ObjectMap:
     def to_dict(self) -> dict:
         return {"job": self.job, "class_list": list(self.class_list), "next_id": self.next_id, "frames": self.frames,
                 "seqs": sorted(self.seqs), "complete": self.complete,
+                "log": {str(k): v for k, v in self.log.items()},
                 "objects": [{"id": o.id, "lows": o.lows, "highs": o.highs, "label_sum": o.label_sum.tolist(),
                              "weight": o.weight, "observations": o.observations, "first_seq": o.first_seq,
                              "last_seq": o.last_seq} for o in self.objects.values()]}
@@ -206,6 +224,7 @@ class ObjectMap:
     def from_dict(cls, d: dict, settings: MapperSettings | None = None) -> "ObjectMap":
         m = cls(d["job"], d["class_list"], settings)
         m.next_id, m.frames, m.seqs, m.complete = int(d["next_id"]), int(d["frames"]), set(d["seqs"]), bool(d["complete"])
+        m.log = {int(k): v for k, v in d.get("log", {}).items()}
         for o in d["objects"]:
             m.objects[int(o["id"])] = TrackedObject(int(o["id"]), o["lows"], o["highs"], np.array(o["label_sum"]),
                                                     float(o["weight"]), int(o["observations"]), int(o["first_seq"]),

@@ -87,3 +87,17 @@ def test_the_map_survives_a_save_and_load(tmp_path):
     assert back.object_map() == m.object_map() and back.seqs == m.seqs and back.next_id == m.next_id
     back.integrate(5, *_noisy_detections(gt, rng))
     assert back.frames == 6
+
+
+def test_the_completed_map_does_not_depend_on_the_order_frames_arrived_in():
+    gt = World.build("apartment:2").ground_truth()
+    rng = np.random.default_rng(5)
+    frames = [(seq, _noisy_detections(gt, rng)) for seq in range(25)]
+    in_order, shuffled = ObjectMap("a"), ObjectMap("b")
+    for seq, det in frames:
+        in_order.integrate(seq, *det)
+    for k in np.random.default_rng(6).permutation(len(frames)):
+        shuffled.integrate(frames[k][0], *frames[k][1])
+    in_order.finish()
+    shuffled.finish()
+    assert in_order.object_map() == shuffled.object_map() and len(in_order.objects) > 5
