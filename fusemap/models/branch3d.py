@@ -86,12 +86,16 @@ class Branch3D:
     the same class with a lower score is suppressed; ``min_points``: smallest segment
     classified; ``amodal``: use the classifier's whole-object box (True), the visible points'
     bounding box (False), or the whole-object box for proposals of a large class only
-    (``"large"``).
+    (``"large"``); ``work_width``: frames wider than this are subsampled by an integer stride
+    to at most this width before segmentation (the models were trained at 320x240, and the
+    depth segmentation's pixel parameters were chosen there; None: full resolution).
+    ``support`` is counted in full-resolution pixels (subsampled points x stride^2).
     """
 
     def __init__(self, method: str = "segments", threads: int = 1, model_path=None,
                  seg_params: DepthSegParams | None = None, min_score: float = 0.05, nms_iou: float = 0.15,
-                 min_points: int = 30, amodal: bool | str = "large", default_floor_z: float = 0.0):
+                 min_points: int = 30, amodal: bool | str = "large", default_floor_z: float = 0.0,
+                 work_width: int | None = 320):
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         self.method = method
@@ -107,6 +111,7 @@ class Branch3D:
 
             self.model = VoteNet(self.model_path, threads)
         self.default_floor_z = float(default_floor_z)
+        self.work_width = work_width
         self._floor_z: float | None = None
 
     def _floor(self, seg) -> float:
@@ -125,12 +130,19 @@ class Branch3D:
                 raise GeometryError(f"rgb must be (H, W, 3) uint8 matching depth {d.shape}, got {rgb.shape} {rgb.dtype}")
         if not (d > 0).any():
             return Proposals3D.empty(method=self.method)
+        step = 1
+        if self.work_width and d.shape[1] > self.work_width:
+            step = int(np.ceil(d.shape[1] / self.work_width))
+            d = np.ascontiguousarray(d[::step, ::step])
+            K = K.copy()
+            K[:2] /= step                       # pixel (step*j, step*i) becomes (j, i)
         seg = segment_depth(d, K, T, self.seg_params)
         floor_z = self._floor(seg)
         if self.method == "segments":
             out = self._segments(seg, floor_z, T)
         else:
             out = self._votenet(seg, floor_z, T)
+        out.support = out.support * step * step
         out.seconds = time.perf_counter() - t0
         return out
 
