@@ -3,12 +3,15 @@
 A depth image is cut into segments along two kinds of edges, computed per pixel from its
 neighbours:
 
-* **depth-discontinuity edges**: a neighbour's back-projected point lies off this pixel's
-  tangent plane by more than ``depth_jump * z`` (distance along the normal, relative to the
-  depth, so planes seen at grazing angles are not cut), or its depth differs by more than
-  ``depth_jump_max * z`` whatever the normals say;
-* **concavity edges**: a neighbour's normal and this pixel's normal meet at an angle of more
-  than ``concave_deg`` *and* the pair forms a concave crease, ``(n_i - n) . (p_i - p) < 0``
+* **depth-discontinuity edges** (against the 8 neighbours): a neighbour's back-projected
+  point lies off this pixel's (or its own) tangent plane by more than
+  ``depth_jump * z + noise_k * sigma(z)`` (distance along the normal, relative to the depth, so
+  planes seen at grazing angles are not cut; ``sigma(z) = noise_a + noise_b (z - noise_z0)^2``
+  the sensor's axial noise), or its depth differs by more than
+  ``depth_jump_max * z + noise_k * sigma(z)`` whatever the normals say;
+* **concavity edges**: the normal ``concave_step`` pixels away (4 directions) and this pixel's
+  normal meet at an angle of more than ``concave_deg`` *and* the pair forms a concave crease,
+  ``(n_i - n) . (p_i - p) < -concave_eps * z``
   (two faces of one convex object, e.g. the top and front of a box, are never cut; the crease
   where a box stands on the floor or a cup on a table is).
 
@@ -26,7 +29,7 @@ is taken as up, i.e. a level camera, and heights are relative to the camera):
 
 * a segment is a plane candidate when it has ``min_plane_pixels`` pixels (a fraction of the
   image when below 1) and the RMS distance of its points to their best-fit plane is below
-  ``plane_rms + plane_rms_rel * median depth``;
+  ``plane_rms + plane_rms_rel * mean depth``;
 * ``floor``: plane normal within ``horizontal_deg`` of vertical, at least ``floor_below_camera``
   metres below the camera, and within ``floor_tol`` of the lowest such plane;
 * ``ceiling``: the same, at least ``ceiling_above_camera`` above the camera;
@@ -61,8 +64,9 @@ NONE, OBJECT, FLOOR, WALL, CEILING = range(5)
 class DepthSegParams:
     """Parameters of :func:`segment_depth` (see the module docstring for their roles).
 
-    Defaults were chosen on the synthetic world's train/val splits at 320x240 (70 degree
-    horizontal field of view, structured-light noise model); lengths are metres.
+    Defaults were chosen by hand on a few frames of the synthetic world's val split at
+    320x240 (70 degree horizontal field of view, structured-light noise model; best-segment
+    coverage 0.68 and purity 0.85 of the visible objects); lengths are metres.
     """
 
     normal_step: int = 2            # pixels between the neighbours whose cross product is the normal
