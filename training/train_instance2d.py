@@ -33,6 +33,7 @@ from fusemap.classes import CLASS_LIST, LARGE_CLASSES, SMALL_CLASSES
 from training import data2d
 
 THRESHOLDS = (0.1, 0.2, 0.3, 0.4)
+FG_THRESHOLDS = (0.0, 1.0, 2.0)
 
 
 def parse_args(argv=None):
@@ -56,12 +57,14 @@ def parse_args(argv=None):
 
 
 def class_weights(semantic: np.ndarray) -> np.ndarray:
-    """Inverse square-root frequency weights, normalised to mean 1 over pixels, clipped."""
+    """Inverse square-root frequency weights relative to background (background 1), clipped to
+    [1, 5]: rare classes count more, but background is not discounted (a first run with
+    background at 0.2 bled object classes over the furniture around small objects)."""
     freq = np.bincount(semantic.ravel(), minlength=len(CLASS_LIST)).astype(np.float64)
     freq = freq / freq.sum()
-    w = np.where(freq > 0, 1.0 / np.sqrt(np.maximum(freq, 1e-8)), 0.0)
-    w = w / (w * freq).sum()
-    return np.clip(w, 0.2, 10.0).astype(np.float32)
+    bg = CLASS_LIST.index("background")
+    w = np.sqrt(freq[bg] / np.maximum(freq, 1e-12))
+    return np.clip(w, 1.0, 5.0).astype(np.float32)
 
 
 def batch(rng, data, idx, crop):
@@ -151,7 +154,7 @@ def train(args, log):
     return ckpt
 
 
-def export(ckpt: Path, out: Path, center_threshold: float, min_pixels: int, log):
+def export(ckpt: Path, out: Path, center_threshold: float, min_pixels: int, log, foreground_threshold: float = 0.0):
     import onnx
     import torch
     from training.net2d import Exported, FuseNet2D
@@ -171,6 +174,7 @@ def export(ckpt: Path, out: Path, center_threshold: float, min_pixels: int, log)
     m = onnx.load(str(out))
     meta = {"name": "fusemap-instance2d", "class_list": "|".join(CLASS_LIST),
             "center_threshold": str(center_threshold), "min_pixels": str(min_pixels),
+            "foreground_threshold": str(foreground_threshold),
             "input": "image (1,4,H,W) float32: R,G,B / 255 and depth metres / 4 (0 = no return); H, W multiples of 16",
             "steps": str(state["steps"])}
     del m.metadata_props[:]
@@ -211,13 +215,14 @@ def main(argv=None):
     val = render_eval_frames("val", args.val_frames)
     state = export(ckpt, args.out, THRESHOLDS[1], data2d.MIN_INSTANCE_PIXELS, log)
     val_results = {}
-    for thr in THRESHOLDS:
-        r = evaluate_frames(args.out, val, center_threshold=thr, threads=args.threads)
-        val_results[thr] = r
-        log(f"val thr {thr}: AP50 day {r['day']['AP50']:.3f} night {r['night']['AP50']:.3f}  "
-            f"AP50:95 day {r['day']['AP50:95']:.3f} night {r['night']['AP50:95']:.3f}")
-    best = max(THRESHOLDS, key=lambda t: (val_results[t]["day"]["AP50"] + val_results[t]["night"]["AP50"]) / 2)
-    export(ckpt, args.out, best, data2d.MIN_INSTANCE_PIXELS, log)
+    for fgt in FG_THRESHOLDS:
+        for thr in THRESHOLDS:
+            r = evaluate_frames(args.out, val, center_threshold=thr, threads=args.threads, foreground_threshold=fgt)
+            val_results[(thr, fgt)] = r
+            log(f"val centre {thr} foreground {fgt}: AP50 day {r['day']['AP50']:.3f} night {r['night']['AP50']:.3f}  "
+                f"AP50:95 day {r['day']['AP50:95']:.3f} night {r['night']['AP50:95']:.3f}")
+    best = max(val_results, key=lambda t: (val_results[t]["day"]["AP50"] + val_results[t]["night"]["AP50"]) / 2)
+    export(ckpt, args.out, best[0], data2d.MIN_INSTANCE_PIXELS, log, foreground_threshold=best[1])
     test = None
     if not args.no_test:
         frames = render_eval_frames("test", args.test_frames)
@@ -227,8 +232,8 @@ def main(argv=None):
     card = args.out.with_suffix(".md")
     write_card(card, args, state, best, val_results, test)
     log(f"model card {card}; total {(time.time() - t_all) / 60:.1f} min")
-    summary = {"onnx": str(args.out), "sha256": sha256(args.out), "center_threshold": best,
-               "val": val_results[best], "test": test}
+    summary = {"onnx": str(args.out), "sha256": sha256(args.out), "center_threshold": best[0],
+               "foreground_threshold": best[1], "val": val_results[best], "test": test}
     print(json.dumps(summary, indent=1, default=float))
 
 
@@ -257,10 +262,11 @@ def write_card(card: Path, args, state, best, val_results, test):
         "LR": str(state["args"]["lr"]),
         "SEEDS": state["args"]["train_seeds"],
         "TRAIN_FRAMES": str(state["args"]["train_frames"]),
-        "THRESHOLD": str(best),
-        "VAL_TABLE": "\n".join(f"| {t} | {val_results[t]['day']['AP50']:.3f} | {val_results[t]['night']['AP50']:.3f} | "
+        "THRESHOLD": str(best[0]),
+        "FG_THRESHOLD": str(best[1]),
+        "VAL_TABLE": "\n".join(f"| {t[0]} | {t[1]} | {val_results[t]['day']['AP50']:.3f} | {val_results[t]['night']['AP50']:.3f} | "
                                f"{val_results[t]['day']['AP50:95']:.3f} | {val_results[t]['night']['AP50:95']:.3f} |"
-                               for t in THRESHOLDS),
+                               for t in val_results),
         "TEST": format_results(test) if test else "(not evaluated: --no-test)",
         "TEST_JSON": json.dumps(test, indent=1, default=float) if test else "{}",
         "TORCH": torch.__version__,

@@ -33,14 +33,19 @@ def render_eval_frames(split: str, frames_per_scene: int, size=(320, 240), times
     return out
 
 
-def evaluate_frames(model, frames: list[dict], center_threshold=None, threads: int = 1) -> dict:
+def evaluate_frames(model, frames: list[dict], center_threshold=None, threads: int = 1,
+                    foreground_threshold=None) -> dict:
     """Mask AP and timing of ``model`` (an ``Instance2DModel`` or a path to one) on ``frames``."""
     from fusemap.models.instance2d import Instance2DModel
 
     if not isinstance(model, Instance2DModel):
-        model = Instance2DModel(model, threads=threads, center_threshold=center_threshold)
-    elif center_threshold is not None:
-        model.center_threshold = float(center_threshold)
+        model = Instance2DModel(model, threads=threads, center_threshold=center_threshold,
+                                foreground_threshold=foreground_threshold)
+    else:
+        if center_threshold is not None:
+            model.center_threshold = float(center_threshold)
+        if foreground_threshold is not None:
+            model.foreground_threshold = float(foreground_threshold)
     bg = CLASS_LIST.index("background")
     acc = {t: MaskAP(len(CLASS_LIST)) for t in ("day", "night")}
     times, n_det = [], 0
@@ -54,6 +59,7 @@ def evaluate_frames(model, frames: list[dict], center_threshold=None, threads: i
         gm, gl = gt_from_frame(fr["instance"], fr["semantic"], bg, MIN_GT_PIXELS)
         acc[fr["time"]].add(gm, gl, det.masks, det.labels, det.scores)
     res = {"frames": len(frames), "detections": n_det, "center_threshold": model.center_threshold,
+           "foreground_threshold": model.foreground_threshold,
            "ms_per_frame": 1000.0 * float(np.mean(times)) if times else None,
            "threads": model.threads}
     for t, a in acc.items():

@@ -10,12 +10,18 @@ instances, vectorised in numpy (no per-pixel Python loop):
 2. every pixel more likely an object (any class) than background is assigned to the nearest
    peak, measured from the pixel moved by its predicted offset (its vote for its centre); a
    pixel whose vote lands more than ``max_vote_distance`` (64 px) from every peak is left out
-   (it belongs to an object whose centre was not found, and would only swell a neighbour);
+   (it belongs to an object whose centre was not found, and would only swell a neighbour); a
+   peak of another object class than the pixel's (most probable object class at the peak's and
+   at the pixel's cell) counts as ``class_penalty`` (32 px) farther, so a cup's peak does not
+   take the table pixels around it;
 3. an instance's probability vector is the mean class distribution over its pixels (the
    network's stride-4 distribution at each pixel), renormalised
    (background included, rows sum to 1); its score is sqrt(centre peak x the instance's highest
    non-background probability);
-4. instances under ``min_pixels`` pixels are dropped; boxes are the bounds of the masks.
+4. instances under ``min_pixels`` pixels are dropped, and so are instances most of whose pixels
+   have no depth return (``min_depth_fraction`` 0.5: every object the sensor sees at 0.25-8 m
+   returns depth except at its edges; no-return regions are windows, out-of-range surfaces or a
+   blank frame); boxes are the bounds of the masks.
 
 Input: ``rgb`` (H, W, 3) uint8 in **RGB order** (a BGR image cannot be told apart and gives
 worse results: convert first), ``depth`` (H, W) float32 metres (0, negative or NaN = no return)
@@ -71,7 +77,9 @@ def find_centers(heat: np.ndarray, threshold: float, max_instances: int = 100):
 
 def postprocess(prob: np.ndarray, foreground: np.ndarray, heat: np.ndarray, offset: np.ndarray,
                 center_threshold: float = 0.2, min_pixels: int = 20, max_instances: int = 100,
-                class_list=CLASS_LIST, model: str = "", max_vote_distance: float = 64.0) -> Instances2D:
+                class_list=CLASS_LIST, model: str = "", max_vote_distance: float = 64.0,
+                class_penalty: float = 32.0, foreground_threshold: float = 0.0,
+                valid_depth: np.ndarray | None = None, min_depth_fraction: float = 0.5) -> Instances2D:
     """Instances from the network's outputs: ``prob`` (C, h, w) class probabilities at stride 4,
     ``foreground`` (H, W) log-odds of an object class against background, ``heat`` (h, w) centre
     heatmap in [0, 1], ``offset`` (2, H, W) pixels (dy, dx) to the centre (h, w = H/4, W/4 rounded up)."""
@@ -79,21 +87,33 @@ def postprocess(prob: np.ndarray, foreground: np.ndarray, heat: np.ndarray, offs
     H, W = foreground.shape
     bg = list(class_list).index("background")
     centers, peak = find_centers(heat, center_threshold, max_instances)
-    fg = foreground > 0
+    fg = foreground > foreground_threshold
     if len(centers) == 0 or not fg.any():
         return Instances2D.empty(H, W, class_list, model)
     ys, xs = np.nonzero(fg)
-    vy = ys + offset[0, ys, xs]
-    vx = xs + offset[1, ys, xs]
+    vy = ys.astype(np.float32) + offset[0, ys, xs]
+    vx = xs.astype(np.float32) + offset[1, ys, xs]
     d2 = (vy[:, None] - centers[None, :, 0]) ** 2 + (vx[:, None] - centers[None, :, 1]) ** 2
+    gy4 = np.minimum(ys // STRIDE, prob.shape[1] - 1)
+    gx4 = np.minimum(xs // STRIDE, prob.shape[2] - 1)
+    if class_penalty > 0:
+        nb = prob.copy()
+        nb[bg] = -1
+        cls4 = nb.argmax(axis=0)                            # most probable object class per cell
+        cy4 = np.minimum((centers[:, 0] // STRIDE).astype(int), prob.shape[1] - 1)
+        cx4 = np.minimum((centers[:, 1] // STRIDE).astype(int), prob.shape[2] - 1)
+        d2 = d2 + np.float32(class_penalty ** 2) * (cls4[gy4, gx4][:, None] != cls4[cy4, cx4][None, :])
     assign = d2.argmin(axis=1)
     near = d2[np.arange(len(assign)), assign] <= max_vote_distance ** 2
-    ys, xs, assign = ys[near], xs[near], assign[near]
+    ys, xs, assign, gy4, gx4 = ys[near], xs[near], assign[near], gy4[near], gx4[near]
     K = len(centers)
     area = np.bincount(assign, minlength=K)
-    pf = prob[:, np.minimum(ys // STRIDE, prob.shape[1] - 1), np.minimum(xs // STRIDE, prob.shape[2] - 1)]
+    pf = prob[:, gy4, gx4]
     sums = np.stack([np.bincount(assign, weights=pf[c], minlength=K) for c in range(C)], axis=1)
     keep = area >= min_pixels
+    if valid_depth is not None:
+        with_depth = np.bincount(assign, weights=valid_depth[ys, xs].astype(np.float64), minlength=K)
+        keep &= with_depth >= min_depth_fraction * np.maximum(area, 1)
     if not keep.any():
         return Instances2D.empty(H, W, class_list, model)
     idx = np.flatnonzero(keep)
@@ -157,12 +177,14 @@ class Instance2DModel:
 
     ``path``: the ONNX file (default the committed ``weights/instance2d.onnx``); a missing or
     unloadable file, or an ONNX model without a rank-4 ``image`` input, raises ``ModelError``.
-    ``threads``: onnxruntime intra-op threads. ``center_threshold`` / ``min_pixels``: default to
-    the values stored in the model's metadata (chosen on the validation split).
+    ``threads``: onnxruntime intra-op threads. ``center_threshold`` / ``foreground_threshold``
+    (log-odds) / ``min_pixels``: default to the values stored in the model's metadata (chosen on
+    the validation split).
     """
 
     def __init__(self, path=DEFAULT_MODEL, threads: int = 1, center_threshold: float | None = None,
-                 min_pixels: int | None = None, max_instances: int = 100):
+                 min_pixels: int | None = None, max_instances: int = 100,
+                 foreground_threshold: float | None = None):
         self.path = Path(path)
         self.session = load_session(self.path, threads=threads, inputs={INPUT_NAME: 4})
         outs = [o.name for o in self.session.get_outputs()]
@@ -176,14 +198,17 @@ class Instance2DModel:
             raise ModelError(self.path, f"wrong kind of model: {n_cls} classes, class list has {len(self.class_list)}")
         self.center_threshold = float(meta.get("center_threshold", 0.2)) if center_threshold is None else float(center_threshold)
         self.min_pixels = int(meta.get("min_pixels", 20)) if min_pixels is None else int(min_pixels)
+        self.foreground_threshold = (float(meta.get("foreground_threshold", 0.0)) if foreground_threshold is None
+                                     else float(foreground_threshold))
         self.max_instances = int(max_instances)
         self.threads = int(threads)
         self.name = meta.get("name", self.path.stem)
 
-    def raw(self, rgb, depth=None):
+    def raw(self, rgb, depth=None, x=None):
         """The network's outputs cropped to the image: prob (C, h, w) at stride 4, foreground (H, W),
         heat (h, w), offset (2, H, W)."""
-        x = prepare_input(rgb, depth)
+        if x is None:
+            x = prepare_input(rgb, depth)
         H, W = rgb.shape[:2]
         h, w = -(-H // STRIDE), -(-W // STRIDE)
         prob, fg, heat, off = self.session.run(None, {INPUT_NAME: x})
@@ -191,8 +216,11 @@ class Instance2DModel:
 
     def predict(self, rgb, depth=None) -> Instances2D:
         t0 = time.perf_counter()
-        prob, fg, heat, off = self.raw(rgb, depth)
+        x = prepare_input(rgb, depth)
+        prob, fg, heat, off = self.raw(rgb, depth, x)
+        H, W = rgb.shape[:2]
         out = postprocess(prob, fg, heat, off, self.center_threshold, self.min_pixels, self.max_instances,
-                          self.class_list, self.name)
+                          self.class_list, self.name, foreground_threshold=self.foreground_threshold,
+                          valid_depth=x[0, 3, :H, :W] > 0)
         out.seconds = time.perf_counter() - t0
         return out
