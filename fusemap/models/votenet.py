@@ -54,15 +54,21 @@ def farthest_point_sampling(P: np.ndarray, m: int, start: int = 0) -> np.ndarray
     return idx
 
 
-def ball_group(P: np.ndarray, seeds: np.ndarray, k: int, r: float, rng) -> np.ndarray:
-    """(M, k, 3) offsets / r of up to k random points of P within r of each seed."""
+def ball_group(P: np.ndarray, seeds: np.ndarray, k: int, r: float, rng, d2=None, rand=None) -> np.ndarray:
+    """(M, k, 3) offsets / r of up to k random points of P within r of each seed.
+
+    ``d2`` (M, N) squared distances (and ``rand``, (M, N) uniform keys) may be passed in to share
+    them between the two scales."""
     M = len(seeds)
     out = np.zeros((M, k, 3), np.float32)
     if M == 0 or len(P) == 0:
         return out
     P32, S32 = P.astype(np.float32), seeds.astype(np.float32)
-    d2 = (S32 ** 2).sum(1)[:, None] + (P32 ** 2).sum(1)[None] - 2 * S32 @ P32.T
-    key = np.where(d2 < r * r, rng.random(d2.shape, dtype=np.float32), np.float32(2.0))
+    if d2 is None:
+        d2 = (S32 ** 2).sum(1)[:, None] + (P32 ** 2).sum(1)[None] - 2 * S32 @ P32.T
+    if rand is None:
+        rand = rng.random(d2.shape, dtype=np.float32)
+    key = np.where(d2 < r * r, rand, np.float32(2.0))
     kk = min(k, len(P))
     pick = np.argpartition(key, kk - 1, axis=1)[:, :kk]
     inside = np.take_along_axis(key, pick, 1) < 1.5
@@ -87,8 +93,10 @@ def prepare_inputs(points_map: np.ndarray, floor_z: float, cam_xyz, rng=None):
     g1 = np.zeros((1, N_SEEDS, K1, 3), np.float32)
     g2 = np.zeros((1, N_SEEDS, K2, 3), np.float32)
     sf = np.zeros((1, N_SEEDS, 3), np.float32)
-    g1[0, :M] = ball_group(P, S, K1, R1, rng)
-    g2[0, :M] = ball_group(P, S, K2, R2, rng)
+    P32, S32 = P.astype(np.float32), S.astype(np.float32)
+    d2 = (S32 ** 2).sum(1)[:, None] + (P32 ** 2).sum(1)[None] - 2 * S32 @ P32.T
+    g1[0, :M] = ball_group(P, S, K1, R1, rng, d2)      # independent random keys per scale,
+    g2[0, :M] = ball_group(P, S, K2, R2, rng, d2)      # as in the training data
     cam = np.asarray(cam_xyz, np.float64)
     sf[0, :M] = S - np.array([cam[0], cam[1], floor_z])
     return {"group1": g1, "group2": g2, "seeds": sf}, S, src[seeds_idx]
