@@ -109,7 +109,7 @@ class ObjectMap:
         s = self.settings
         c = np.asarray(centroids, np.float64).reshape(-1, 3)
         e = np.asarray(extents, np.float64).reshape(-1, 3)
-        p = np.asarray(probs, np.float64).reshape(len(c), -1)
+        p = np.asarray(probs, np.float64).reshape(len(c), len(self.class_list))
         sc = np.asarray(scores, np.float64).reshape(-1)
         self.log[int(seq)] = [c.tolist(), e.tolist(), p.tolist(), sc.tolist()]
         return self._associate(seq, c, e, p, sc)
@@ -162,7 +162,7 @@ class ObjectMap:
         self.objects, self.next_id = {}, 1
         for seq in sorted(self.log):
             c, e, p, sc = (np.asarray(x, np.float64) for x in self.log[seq])
-            self._associate(seq, c.reshape(-1, 3), e.reshape(-1, 3), p.reshape(len(c), -1), sc.reshape(-1))
+            self._associate(seq, c.reshape(-1, 3), e.reshape(-1, 3), p.reshape(len(c), len(self.class_list)), sc.reshape(-1))
         self._merge_and_prune()
         self.complete = True
         return sorted(before - set(self.objects))

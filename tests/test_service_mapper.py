@@ -43,11 +43,14 @@ def test_mapper_builds_serves_persists_and_survives_bad_messages(router, bus, tm
             client.put(keys.fused("job1"), _fused("job1", seq))
         client.put(keys.fused("job1"), _fused("job1", 1))                       # a duplicate frame
         client.put(keys.fused("job1"), _fused("job1", 3, "toilet", at=(3.0, 0.0, 0.4)))   # seen once
-        assert wait_for(lambda: mapper.metrics.get("frames_integrated_total") == 5, 10)
+        empty = FusedDetections("job1", 4, 4.0, "3d", np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, C), np.float32),
+                                np.zeros(0, np.float32), [])
+        client.put(keys.fused("job1"), empty.encode())                          # a frame with nothing in it
+        assert wait_for(lambda: mapper.metrics.get("frames_integrated_total") == 6, 10)
         assert mapper.metrics.get("bad_messages_total", key="fused") == 1
         snap = _snapshot(client, "job1")
-        assert snap.frames == 4 and not snap.complete and len(snap.objects) == 2
-        client.put(keys.control("job1"), Control("job1", "end-of-stream", frames=4).encode())
+        assert snap.frames == 5 and not snap.complete and len(snap.objects) == 2
+        client.put(keys.control("job1"), Control("job1", "end-of-stream", frames=5).encode())
         assert wait_for(lambda: _snapshot(client, "job1").complete, 10)
         snap = _snapshot(client, "job1")
         (chair,) = snap.objects                                                 # the one-off toilet is pruned

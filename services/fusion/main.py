@@ -28,7 +28,7 @@ import numpy as np
 from fusemap.bus import DispatchError, Dispatcher
 from fusemap.fusion import BRANCHES, FusionSettings, fuse_frame
 from fusemap.service import Service, env_float, env_int, log_event, setup_logging
-from proto import Control, Detections2D, Detections3D, Frame, FusedDetections, ProtoError, keys
+from proto import CLASS_LISTS, Control, Detections2D, Detections3D, Frame, FusedDetections, ProtoError, keys
 
 
 class _Instances:
@@ -36,7 +36,8 @@ class _Instances:
 
     def __init__(self, det: Detections2D):
         self.masks = det.full_masks()
-        self.probs = np.array([d.probs for d in det.instances], np.float32).reshape(len(det.instances), -1)
+        n_classes = len(CLASS_LISTS[det.class_list])
+        self.probs = np.array([d.probs for d in det.instances], np.float32).reshape(len(det.instances), n_classes)
         self.scores = np.array([d.score for d in det.instances], np.float32)
 
 

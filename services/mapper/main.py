@@ -80,7 +80,11 @@ class MapperService(Service):
             if m.complete:
                 return
             t0 = time.perf_counter()
-            changed, new = m.integrate(msg.seq, msg.centroids, msg.extents, msg.probs, msg.scores)
+            try:
+                changed, new = m.integrate(msg.seq, msg.centroids, msg.extents, msg.probs, msg.scores)
+            except ValueError as e:      # e.g. probabilities over another class list
+                self.bad_message(key, e)
+                return
             self.metrics.inc("frames_integrated_total", help="fused frames integrated into maps")
             self.metrics.inc("seconds_integrating_total", time.perf_counter() - t0)
             self._save(m)
