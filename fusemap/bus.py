@@ -77,6 +77,15 @@ def open_router(listen: list[str]):
     return open_session(BusConfig(mode="router", connect=[], listen=list(listen)))
 
 
+def publish(session, key: str, payload: bytes) -> None:
+    """Put with congestion control BLOCK: a frame, a result or a control must never be dropped
+    because a queue was momentarily full (zenoh's default for puts is DROP). Back-pressure is
+    bounded upstream (the job runner's window), so blocking is short."""
+    import zenoh
+
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def payload_bytes(sample_or_reply) -> bytes:
     p = sample_or_reply.payload
     return p.to_bytes() if p is not None else b""

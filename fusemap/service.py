@@ -139,8 +139,8 @@ class Service:
         self._declared = []
         self.started_at = time.time()
         self._declared.append(self.session.liveliness().declare_token(keys.alive(self.name, self.instance)))
-        self._declared.append(self.session.declare_queryable(f"{METRICS_PREFIX}/{self.name}/{self.instance}",
-                                                             self._serve_metrics))
+        self.metrics_key = f"{METRICS_PREFIX}/{self.name}/{self.instance}"
+        self._declared.append(self.session.declare_queryable(self.metrics_key, self._serve_metrics))
 
     def declare(self, entity):
         """Keep a declared subscriber / queryable / token alive until :meth:`close`."""
@@ -149,7 +149,8 @@ class Service:
 
     def _serve_metrics(self, query) -> None:
         self.metrics.set("uptime_seconds", time.time() - self.started_at, help="seconds since the service started")
-        query.reply(query.key_expr, self.metrics.render().encode())
+        # reply on our own key: a wildcard query gathers one reply per service instance
+        query.reply(self.metrics_key, self.metrics.render().encode())
 
     def bad_message(self, key: str, error: Exception) -> None:
         """Log and count a message that broke the contract; the service goes on."""

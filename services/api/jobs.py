@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fusemap.bus import publish
 from fusemap.service import log_event
 from proto import Control, Frame, MapSnapshot, keys
 
@@ -180,7 +181,7 @@ class JobManager:
 
     # -- running -----------------------------------------------------------------------------
     def _publish(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload)
+        publish(self.session, key, payload)
 
     def _start_control(self, job: Job) -> None:
         self._publish(keys.control(job.id), Control(job.id, "start", {"mode": job.mode, **job.options.get("fusion", {})}).encode())

@@ -25,7 +25,7 @@ from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
 
-from fusemap.bus import DispatchError, Dispatcher
+from fusemap.bus import DispatchError, Dispatcher, publish
 from fusemap.fusion import BRANCHES, FusionSettings, fuse_frame
 from fusemap.service import Service, env_float, env_int, log_event, setup_logging
 from proto import CLASS_LISTS, Control, Detections2D, Detections3D, Frame, FusedDetections, ProtoError, keys
@@ -129,7 +129,7 @@ class FusionService(Service):
             timings.update(steps)
             msg = FusedDetections(frame.job, frame.seq, frame.stamp, settings.mode, fused.centroids, fused.extents,
                                   fused.probs, fused.scores, fused.provenance, late, timings)
-            self.session.put(keys.fused(frame.job), msg.encode())
+            publish(self.session, keys.fused(frame.job), msg.encode())
             self.metrics.inc("frames_fused_total", help="frames fused and published")
             self.metrics.inc("seconds_fusing_total", time.perf_counter() - t0)
         except Exception as e:  # one bad frame never stops the service

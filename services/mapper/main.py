@@ -18,6 +18,7 @@ import threading
 import time
 from pathlib import Path
 
+from fusemap.bus import publish
 from fusemap.mapping import MapperSettings, ObjectMap
 from fusemap.service import Service, env_float, env_int, log_event, setup_logging
 from proto import Control, ErrorReply, FusedDetections, MapSnapshot, MapUpdate, ProtoError, keys
@@ -132,7 +133,7 @@ class MapperService(Service):
     def _publish(self, m: ObjectMap, seq: int, ids, removed) -> None:
         objs = {o["id"]: o for o in m.snapshot()}
         changed = [_map_object(objs[i]) for i in sorted(set(ids)) if i in objs]
-        self.session.put(keys.map_updates(m.job), MapUpdate(m.job, seq, changed, sorted(removed)).encode())
+        publish(self.session, keys.map_updates(m.job), MapUpdate(m.job, seq, changed, sorted(removed)).encode())
 
     def _on_map_query(self, query) -> None:
         key = str(query.key_expr)
