@@ -4,12 +4,13 @@ This is the reference the services are measured against (the bus must add little
 these stage times) and a quick way to compare modes offline::
 
     from fusemap.pipeline import Pipeline
-    result = Pipeline(mode="fused+propsel").run(open_sequence("data/office_5"))
-    result.map.object_map(), result.stage_seconds
+    result = Pipeline(modes=("3d", "fused+propsel")).run(open_sequence("data/office_5"))
+    result["fused+propsel"].map.object_map(), result["3d"].stage_seconds
 
-It uses the same functions as the services: the models behind the detector workers,
-:func:`fusemap.fusion.fuse_frame` as the fusion service calls it, :class:`fusemap.mapping.ObjectMap`
-as the mapper keeps it.
+Each frame goes through each branch once; its detections are then fused and mapped once per
+mode, so comparing modes costs one pass of the detectors. It uses the same functions as the
+services: the models behind the detector workers, :func:`fusemap.fusion.fuse_frame` as the
+fusion service calls it, :class:`fusemap.mapping.ObjectMap` as the mapper keeps it.
 """
 
 from __future__ import annotations
@@ -24,10 +25,9 @@ from fusemap.mapping import MapperSettings, ObjectMap
 @dataclass
 class PipelineResult:
     map: ObjectMap
-    frames: int
+    frames: int = 0
     stage_seconds: dict = field(default_factory=dict)     # total seconds per stage
-    detections_2d: int = 0
-    detections_3d: int = 0
+    detections: dict = field(default_factory=dict)        # branch -> detections over all frames
     fused: int = 0
 
     def per_frame(self) -> dict:
@@ -35,45 +35,58 @@ class PipelineResult:
 
 
 class Pipeline:
-    def __init__(self, mode: str = "fused+propsel", detector2d=None, detector3d=None,
-                 fusion: dict | None = None, mapper: MapperSettings | None = None, threads: int = 1):
-        self.settings = FusionSettings.from_options({"mode": mode, **(fusion or {})})
-        kinds = BRANCHES[self.settings.mode]
+    def __init__(self, modes=("fused+propsel",), detector2d=None, detector3d=None, fusion: dict | None = None,
+                 mapper: MapperSettings | None = None, threads: int = 1):
+        if isinstance(modes, str):
+            modes = (modes,)
+        self.settings = {m: FusionSettings.from_options({**(fusion or {}), "mode": m}) for m in modes}
+        kinds = {k for m in modes for k in BRANCHES[m]}
         if "detector2d" in kinds and detector2d is None:
             from fusemap.models.instance2d import Instance2DModel
             detector2d = Instance2DModel(threads=threads)
         if "detector3d" in kinds and detector3d is None:
             from fusemap.models.branch3d import Branch3D
             detector3d = Branch3D(threads=threads)
-        self.detector2d = detector2d if "detector2d" in kinds else None
-        self.detector3d = detector3d if "detector3d" in kinds else None
+        self.detectors = {"detector2d": detector2d if "detector2d" in kinds else None,
+                          "detector3d": detector3d if "detector3d" in kinds else None}
         self.mapper_settings = mapper
 
-    def run(self, frames, job: str = "local", progress=None) -> PipelineResult:
-        m = ObjectMap(job, settings=self.mapper_settings)
-        res = PipelineResult(m, 0)
-        t = res.stage_seconds
+    def _detect(self, kind: str, frame):
+        model = self.detectors[kind]
+        t0 = time.perf_counter()
+        if kind == "detector2d":
+            out = model.predict(frame.rgb, frame.depth)
+        else:
+            out = model.predict(frame.depth, frame.K, frame.T_map_cam, rgb=frame.rgb)
+        return out, time.perf_counter() - t0
+
+    def run(self, frames, job: str = "local", progress=None) -> dict[str, PipelineResult]:
+        results = {m: PipelineResult(ObjectMap(job, settings=self.mapper_settings)) for m in self.settings}
         for frame in frames:
-            inst = props = None
-            if self.detector2d is not None:
+            outputs = {}
+            for kind, model in self.detectors.items():
+                if model is not None:
+                    outputs[kind] = self._detect(kind, frame)
+            for mode, settings in self.settings.items():
+                res = results[mode]
+                t = res.stage_seconds
+                for kind in BRANCHES[mode]:
+                    t[kind] = t.get(kind, 0.0) + outputs[kind][1]
+                    res.detections[kind] = res.detections.get(kind, 0) + len(outputs[kind][0])
+                inst = outputs["detector2d"][0] if "detector2d" in BRANCHES[mode] else None
+                props = outputs["detector3d"][0] if "detector3d" in BRANCHES[mode] else None
                 t0 = time.perf_counter()
-                inst = self.detector2d.predict(frame.rgb, frame.depth)
-                t["detector2d"] = t.get("detector2d", 0.0) + time.perf_counter() - t0
-                res.detections_2d += len(inst)
-            if self.detector3d is not None:
+                fused, _ = fuse_frame(frame.depth, frame.K, frame.T_map_cam, settings, inst, props)
+                t["fusion"] = t.get("fusion", 0.0) + time.perf_counter() - t0
+                res.fused += len(fused)
                 t0 = time.perf_counter()
-                props = self.detector3d.predict(frame.depth, frame.K, frame.T_map_cam, rgb=frame.rgb)
-                t["detector3d"] = t.get("detector3d", 0.0) + time.perf_counter() - t0
-                res.detections_3d += len(props)
-            t0 = time.perf_counter()
-            fused, _ = fuse_frame(frame.depth, frame.K, frame.T_map_cam, self.settings, inst, props)
-            t["fusion"] = t.get("fusion", 0.0) + time.perf_counter() - t0
-            res.fused += len(fused)
-            t0 = time.perf_counter()
-            m.integrate(frame.seq, fused.centroids, fused.extents, fused.probs, fused.scores)
-            t["mapper"] = t.get("mapper", 0.0) + time.perf_counter() - t0
-            res.frames += 1
+                res.map.integrate(frame.seq, fused.centroids, fused.extents, fused.probs, fused.scores)
+                t["mapper"] = t.get("mapper", 0.0) + time.perf_counter() - t0
+                res.frames += 1
             if progress is not None:
                 progress.update()
-        m.finish()
-        return res
+        for res in results.values():
+            t0 = time.perf_counter()
+            res.map.finish()
+            res.stage_seconds["mapper"] = res.stage_seconds.get("mapper", 0.0) + time.perf_counter() - t0
+        return results
