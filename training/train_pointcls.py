@@ -143,11 +143,11 @@ def main(argv=None):
     val = evaluate(model, va)
     out = Path(args.out)
     data3d.export_onnx(model, (X[:2], Fe[:2]), out, ["points", "feats"], ["logits", "box"])
-    write_card(out, args, val, n, t_data, t_train, tr)
+    write_card(out, args, val, n, t_data, t_train, tr, va)
     print(f"wrote {out} ({out.stat().st_size} bytes); val {val}")
 
 
-def write_card(out: Path, args, val, n, t_data, t_train, tr):
+def write_card(out: Path, args, val, n, t_data, t_train, tr, va):
     card = out.with_suffix(".md")
     text = f"""# pointcls.onnx — the segment classifier of the 3D branch
 
