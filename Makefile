@@ -3,9 +3,10 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 OUT    ?= out
-DEMO_SCENE ?= office:1
+DEMO_SCENE ?= office:5
 DEMO_SIZE  ?= 320x240
-DEMO_FRAMES ?= 60
+DEMO_FRAMES ?= 40
+DEMO_PORT  ?= 8000
 
 .PHONY: install install-train system-deps demo test test-fast bench train train-2d train-3d clean
 
@@ -32,12 +33,14 @@ $(VENV)/.installed-train: requirements-train.txt $(VENV)/.installed
 	$(BIN)/python -m pip install -q -r requirements-train.txt
 	touch $@
 
+# The whole pipeline on the embedded synthetic scene: the stack up, one job, its map and OMQ, down.
 demo: install
-	$(BIN)/fusemap sim generate --scene $(DEMO_SCENE) --size $(DEMO_SIZE) --frames $(DEMO_FRAMES) \
-	    --out $(OUT)/demo/sequence --overwrite
-	$(BIN)/fusemap sim preview --scene $(DEMO_SCENE) --out $(OUT)/demo/preview.png
-	$(BIN)/fusemap sequence info $(OUT)/demo/sequence --objects
-	@echo "ground truth: $(OUT)/demo/sequence/ground_truth.json   preview: $(OUT)/demo/preview.png"
+	mkdir -p $(OUT)/demo
+	$(BIN)/fusemap sim preview --scene $(DEMO_SCENE) --time day --out $(OUT)/demo/preview.png
+	$(BIN)/fusemap up --dir $(OUT)/stack --api-port $(DEMO_PORT)
+	$(BIN)/fusemap job --api http://127.0.0.1:$(DEMO_PORT) --source $(DEMO_SCENE) --option frames=$(DEMO_FRAMES) \
+	    --option size=$(DEMO_SIZE) --option time=day --out $(OUT)/demo; rc=$$?; \
+	    $(BIN)/fusemap down --dir $(OUT)/stack; exit $$rc
 
 test: install install-train
 	$(BIN)/python -m pytest

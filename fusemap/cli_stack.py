@@ -143,10 +143,11 @@ def run_job(args) -> int:
     while time.monotonic() < end:
         _, job = _http("GET", f"{api}/jobs/{job_id}")
         fr = job["frames"]
-        line = f"job {job_id} {job['state']}: {fr['fused']}/{fr['total'] or '?'} frames fused ({time.monotonic() - t0:.0f} s)"
-        if line != last:
+        progress = f"job {job_id} {job['state']}: {fr['fused']}/{fr['total'] or '?'} frames fused"
+        if progress != last:
+            line = f"{progress} ({time.monotonic() - t0:.0f} s)"
             print(("\r" + line) if tty else line, file=sys.stderr, end="" if tty else "\n", flush=True)
-            last = line
+            last = progress
         if job["state"] in ("completed", "failed", "cancelled"):
             break
         time.sleep(0.5)
