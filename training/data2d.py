@@ -8,8 +8,7 @@ choosing thresholds) and are cached as one ``.npz`` per configuration under ``da
 
 Targets (Panoptic-DeepLab style) are made on the fly after augmentation, in numpy:
 semantic class per pixel, a Gaussian centre heatmap at output stride 4 (one peak per instance at
-the mean of its visible pixels, sigma 0.25 sqrt(area) clipped to 3-8 px, so small neighbours
-keep separate peaks) and per-pixel offsets to the instance centre (weighted on
+the mean of its visible pixels, sigma 8 px) and per-pixel offsets to the instance centre (weighted on
 instance pixels only). Instances under ``MIN_INSTANCE_PIXELS`` get no centre and no offset
 target (they keep their semantic label); the evaluation uses the same rule for ground truth.
 """
@@ -29,7 +28,7 @@ NUM_CLASSES = len(CLASS_LIST)
 MIN_INSTANCE_PIXELS = 20          # at 320x240; ground truth and training targets alike
 DATA_DIR = Path("data") / "instance2d"
 STRIDE = 4                        # output stride of the centre heatmap
-SIGMA_PX = (3.0, 8.0)             # heatmap Gaussian sigma in pixels: 0.25 sqrt(area), clipped to this
+SIGMA = 2.0                       # heatmap Gaussian sigma, in output cells (8 px at full size)
 
 
 def render_split(split: str, frames_per_scene: int, seeds=(0,), size=(320, 240), cache_dir=DATA_DIR,
@@ -96,8 +95,7 @@ def make_targets(instance: np.ndarray, semantic: np.ndarray):
     gy = (np.arange(hs) + 0.5) * STRIDE - 0.5
     gx = (np.arange(ws) + 0.5) * STRIDE - 0.5
     for k in np.flatnonzero(valid):
-        sig = float(np.clip(0.25 * np.sqrt(count[k]), *SIGMA_PX))
-        g = np.exp(-((gy[:, None] - cy[k]) ** 2 + (gx[None, :] - cx[k]) ** 2) / (2 * sig ** 2))
+        g = np.exp(-((gy[:, None] - cy[k]) ** 2 + (gx[None, :] - cx[k]) ** 2) / (2 * (SIGMA * STRIDE) ** 2))
         np.maximum(heat, g.astype(np.float32), out=heat)
         # the cell holding the centre is exactly 1 (the focal loss's positive)
         iy, ix = min(int(cy[k] // STRIDE), hs - 1), min(int(cx[k] // STRIDE), ws - 1)

@@ -33,7 +33,7 @@ from fusemap.classes import CLASS_LIST, LARGE_CLASSES, SMALL_CLASSES
 from training import data2d
 
 THRESHOLDS = (0.1, 0.2, 0.3, 0.4)
-FG_THRESHOLDS = (0.0, 1.0, 2.0)
+FG_THRESHOLDS = (0.0, 1.0, 2.0, 3.0)
 
 
 def parse_args(argv=None):
@@ -57,14 +57,14 @@ def parse_args(argv=None):
 
 
 def class_weights(semantic: np.ndarray) -> np.ndarray:
-    """Inverse square-root frequency weights relative to background (background 1), clipped to
-    [1, 5]: rare classes count more, but background is not discounted (a first run with
-    background at 0.2 bled object classes over the furniture around small objects)."""
+    """Inverse square-root frequency weights, normalised to mean 1 over pixels, clipped to
+    [0.2, 10] (background gets 0.2). This biases the net towards object classes around small
+    objects; the foreground threshold chosen on val compensates at inference."""
     freq = np.bincount(semantic.ravel(), minlength=len(CLASS_LIST)).astype(np.float64)
     freq = freq / freq.sum()
-    bg = CLASS_LIST.index("background")
-    w = np.sqrt(freq[bg] / np.maximum(freq, 1e-12))
-    return np.clip(w, 1.0, 5.0).astype(np.float32)
+    w = np.where(freq > 0, 1.0 / np.sqrt(np.maximum(freq, 1e-8)), 0.0)
+    w = w / (w * freq).sum()
+    return np.clip(w, 0.2, 10.0).astype(np.float32)
 
 
 def batch(rng, data, idx, crop):
@@ -242,6 +242,15 @@ def _fmt(r, key):
     return "n/a" if v is None else f"{v:.3f}"
 
 
+def status_line(test) -> str:
+    if not test:
+        return "Not evaluated on test."
+    day, ms = test["day"]["AP50"], test["ms_per_frame"]
+    ok_ap, ok_ms = day is not None and day >= 0.70, ms is not None and ms <= 80
+    return (f"AP50 by day {day:.3f}: goal {'met' if ok_ap else 'NOT met'}; "
+            f"{ms:.1f} ms per frame: goal {'met' if ok_ms else 'NOT met'}.")
+
+
 def write_card(card: Path, args, state, best, val_results, test):
     from fusemap.models.eval2d import format_results
     import torch
@@ -270,6 +279,7 @@ def write_card(card: Path, args, state, best, val_results, test):
         "TEST": format_results(test) if test else "(not evaluated: --no-test)",
         "TEST_JSON": json.dumps(test, indent=1, default=float) if test else "{}",
         "TORCH": torch.__version__,
+        "STATUS": status_line(test),
     }
     for k, v in fill.items():
         tmpl = tmpl.replace("{{" + k + "}}", v)
