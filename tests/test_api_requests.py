@@ -46,6 +46,9 @@ def api(router, tmp_path):
     ({"source": "office:2", "options": {"frames": 0}}, 400, "options.frames", "from 1 to 2000"),
     ({"source": "office:2", "options": {"size": "huge"}}, 400, "options.size", "WIDTHxHEIGHT"),
     ({"source": "office:2", "options": {"colour": 1}}, 400, "options", "unknown option"),
+    ({"source": "office:2", "options": {"window": 0}}, 400, "options.window", "from 1 to 64"),
+    ({"source": "office:2", "options": {"fusion": {"nms": 1}}}, 400, "options.fusion", "unknown fusion option 'nms'"),
+    ({"source": "office:2", "options": {"fusion": {"unconfirmed": "keep"}}}, 400, "options.fusion", "'drop' or 'downweight'"),
     ({"mode": "3d"}, 422, "source", "Field required"),
     ({"source": 5}, 422, "source", "valid string"),
 ])

@@ -28,6 +28,7 @@ log = logging.getLogger("fusemap.api.jobs")
 
 MODES = ("3d", "2d", "depthseg+2d", "fused", "fused+propsel")
 STATES = ("queued", "running", "completed", "failed", "cancelled")
+COMMON_OPTIONS = {"window", "fusion"}           # options any source takes
 
 
 class JobError(ValueError):
@@ -88,6 +89,7 @@ class JobManager:
             raise JobError("mode", f"{mode!r} is not one of {', '.join(MODES)}")
         if not isinstance(source, str) or not source:
             raise JobError("source", "must be a scene name (office:2), a sequence path under the data root, or 'live'")
+        self._check_common_options(options)
         job = Job(id=uuid.uuid4().hex[:12], source=source, kind="", mode=mode, options=options)
         if source == "live":
             job.kind = "live"
@@ -101,6 +103,9 @@ class JobManager:
             self._check_synthetic_options(options)
         else:
             job.kind = "sequence"
+            unknown = set(options) - COMMON_OPTIONS
+            if unknown:
+                raise JobError("options", f"unknown option(s) {sorted(unknown)}; sequence sources take {sorted(COMMON_OPTIONS)}")
             job.sequence_path = str(self._resolve(source))
         with self.lock:
             self.jobs[job.id] = job
@@ -110,9 +115,22 @@ class JobManager:
             threading.Thread(target=self._run, args=(job,), name=f"job-{job.id}", daemon=True).start()
         return job
 
+    def _check_common_options(self, options: dict) -> None:
+        if "window" in options and (not isinstance(options["window"], int) or isinstance(options["window"], bool)
+                                    or not 1 <= options["window"] <= 64):
+            raise JobError("options.window", "must be an integer from 1 to 64 (frames in flight)")
+        if "fusion" in options:
+            from fusemap.fusion import FusionSettings
+            if not isinstance(options["fusion"], dict):
+                raise JobError("options.fusion", "must be an object of fusion settings")
+            try:
+                FusionSettings.from_options({k: v for k, v in options["fusion"].items() if k != "mode"})
+            except ValueError as e:
+                raise JobError("options.fusion", str(e)) from None
+
     def _check_synthetic_options(self, options: dict) -> None:
         allowed = {"seed", "frames", "size", "time"}
-        unknown = set(options) - allowed - {"fusion"}
+        unknown = set(options) - allowed - COMMON_OPTIONS
         if unknown:
             raise JobError("options", f"unknown option(s) {sorted(unknown)}; synthetic sources take {sorted(allowed)}")
         if "seed" in options and (not isinstance(options["seed"], int) or isinstance(options["seed"], bool)):
@@ -233,7 +251,7 @@ class JobManager:
             self._start_control(job)
             last_progress, last_fused = time.monotonic(), 0
             for frame in seq:
-                while job.frames_sent - job.frames_fused >= self.window:      # back-pressure
+                while job.frames_sent - job.frames_fused >= job.options.get("window", self.window):  # back-pressure
                     if job.cancel.is_set():
                         break
                     if job.frames_fused != last_fused:
