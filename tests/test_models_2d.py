@@ -11,7 +11,7 @@ from fusemap.models.onnx_runtime import ModelError
 BG = CLASS_IDS["background"]
 
 # Measured on office:5 by day (seed 0, trajectory frames 0, 40, 80, 120, 160 at 320x240) with the
-# committed model: 13 of the 31 ground-truth instances matched (class right, mask IoU >= 0.5).
+# committed model: 14 of the 31 ground-truth instances matched (class right, mask IoU >= 0.5).
 MIN_MATCHED = 8
 
 

@@ -51,6 +51,9 @@ def parse_args(argv=None):
     p.add_argument("--test-frames", type=int, default=10)
     p.add_argument("--max-minutes", type=float, default=38.0,
                    help="training time budget: the schedule ends at --steps or at this, whichever first")
+    p.add_argument("--foreground-threshold", type=float, default=1.0,
+                   help="fix the foreground log-odds threshold (default 1.0, see the model card); "
+                        "a negative value chooses it by val mask AP50 like the centre threshold")
     p.add_argument("--from-checkpoint", action="store_true")
     p.add_argument("--no-test", action="store_true", help="skip the test-split evaluation")
     return p.parse_args(argv)
@@ -221,7 +224,10 @@ def main(argv=None):
             val_results[(thr, fgt)] = r
             log(f"val centre {thr} foreground {fgt}: AP50 day {r['day']['AP50']:.3f} night {r['night']['AP50']:.3f}  "
                 f"AP50:95 day {r['day']['AP50:95']:.3f} night {r['night']['AP50:95']:.3f}")
-    best = max(val_results, key=lambda t: (val_results[t]["day"]["AP50"] + val_results[t]["night"]["AP50"]) / 2)
+    cands = [t for t in val_results if args.foreground_threshold < 0 or t[1] == args.foreground_threshold]
+    if not cands:
+        raise SystemExit(f"--foreground-threshold must be one of {FG_THRESHOLDS} or negative")
+    best = max(cands, key=lambda t: (val_results[t]["day"]["AP50"] + val_results[t]["night"]["AP50"]) / 2)
     export(ckpt, args.out, best[0], data2d.MIN_INSTANCE_PIXELS, log, foreground_threshold=best[1])
     test = None
     if not args.no_test:

@@ -1,13 +1,13 @@
 """FuseMap's own 2D instance segmentation (RGB-D), served through onnxruntime; numpy alone here.
 
 The network (``training/net2d.py``, trained by ``training/train_instance2d.py``) is a compact
-fully convolutional Panoptic-DeepLab-style net: per-pixel class probabilities, a centre heatmap
-at output stride 4 and per-pixel offsets to the instance centre. ``postprocess`` turns those into
+fully convolutional Panoptic-DeepLab-style net: class probabilities at output stride 4, the
+log-odds of "object" against background per pixel, a centre heatmap at stride 4 and per-pixel offsets to the instance centre. ``postprocess`` turns those into
 instances, vectorised in numpy (no per-pixel Python loop):
 
 1. centre peaks: 3x3 max-filter NMS on the heatmap, keep peaks above ``center_threshold``
    (at most ``max_instances``, highest first);
-2. every pixel more likely an object (any class) than background is assigned to the nearest
+2. every pixel whose object log-odds exceed ``foreground_threshold`` is assigned to the nearest
    peak, measured from the pixel moved by its predicted offset (its vote for its centre); a
    pixel whose vote lands more than ``max_vote_distance`` (64 px) from every peak is left out
    (it belongs to an object whose centre was not found, and would only swell a neighbour); a
