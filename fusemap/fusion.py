@@ -6,8 +6,8 @@
   frame (through ``T_map_cam``) is the instance's cuboid.
 - **depthseg+2d** (RVSU's second baseline): depth-segmentation segments, each labelled by the 2D
   mask it overlaps most.
-- **Size rule** (``fused``): large classes take the 3D branch's geometry, small classes the 2D
-  branch's.
+- **Size rule** (``fused``): a 3D proposal and a rectified 2D proposal of one object take the 3D
+  geometry for large classes and the 2D geometry for small ones (:func:`fuse_branches`).
 - **Proposal selection** (``fused+propsel``): a 3D proposal is confirmed by a rectified 2D
   proposal of the same class with 3D IoU above ``propsel_iou`` (0.5); unconfirmed proposals are
   dropped or down-weighted (``unconfirmed``); a confirmed pair's label distributions are
@@ -38,7 +38,7 @@ _LARGE = np.array([c in LARGE_CLASSES for c in CLASS_LIST[:-1]])
 class FusionSettings:
     mode: str = "fused+propsel"
     propsel_iou: float = 0.5
-    unconfirmed: str = "drop"          # or "downweight"
+    unconfirmed: str = "downweight"    # or "drop" (the paper's); chosen on the validation split, see README
     downweight: float = 0.5
     nms_iou: float = 0.4
     min_points: int = 20               # Algorithm 1 needs at least this many object points
@@ -160,40 +160,69 @@ def depthseg_labelled(seg: DepthSegmentation, masks, probs, scores, settings: Fu
                    ["2d"] * len(cs), np.array(sup, np.int64))
 
 
-def proposal_selection(props: Cuboids, rect: Cuboids, settings: FusionSettings) -> Cuboids:
-    """Confirm each 3D proposal by a same-class rectified 2D proposal with IoU > propsel_iou."""
-    if not len(props):
-        return props
-    keep, out_probs, out_scores, prov = [], [], [], []
-    iou = iou_matrix(props.centroids, props.extents, rect.centroids, rect.extents) if len(rect) else None
+def match_branches(props: Cuboids, rect: Cuboids, iou_threshold: float) -> list[tuple[int, int]]:
+    """One-to-one (3D, 2D) pairs of the same class with 3D IoU above the threshold, greedily by IoU."""
+    if not len(props) or not len(rect):
+        return []
+    iou = iou_matrix(props.centroids, props.extents, rect.centroids, rect.extents)
+    iou = np.where(props.labels[:, None] == rect.labels[None, :], iou, 0.0)
+    pairs, used3, used2 = [], set(), set()
+    for flat in np.argsort(-iou, axis=None, kind="stable"):
+        i, j = np.unravel_index(flat, iou.shape)
+        if iou[i, j] <= iou_threshold:
+            break
+        if i in used3 or j in used2:
+            continue
+        pairs.append((int(i), int(j)))
+        used3.add(i)
+        used2.add(j)
+    return pairs
+
+
+def fuse_branches(props: Cuboids, rect: Cuboids, settings: FusionSettings, select: bool) -> Cuboids:
+    """Both branches into one set of objects (modes ``fused`` and, with ``select``, ``fused+propsel``).
+
+    A 3D proposal and a rectified 2D proposal of the same class with 3D IoU above
+    ``propsel_iou`` are one object: its geometry comes from the 3D branch for large classes and
+    from the 2D branch for small ones (the size rule), its label distribution is the two
+    distributions' score-weighted mean (provenance ``both``). A 3D proposal no 2D proposal
+    confirms is kept as it is (``fused``) or, under proposal selection, dropped or down-weighted
+    (``unconfirmed``). A 2D proposal with no 3D partner is kept when its class is small (small
+    objects come from the 2D branch) and left out when it is large.
+    """
+    pairs = match_branches(props, rect, settings.propsel_iou)
+    cs, es, ps, ss, prov, sup = [], [], [], [], [], []
+
+    def add(c, e, p, s, where, n):
+        cs.append(c), es.append(e), ps.append(p), ss.append(s), prov.append(where), sup.append(n)
+
+    for i, j in pairs:
+        large = bool(_LARGE[props.labels[i]])
+        src, k = (props, i) if large else (rect, j)
+        w3, w2 = float(props.scores[i]), float(rect.scores[j])
+        p = (w3 * props.probs[i] + w2 * rect.probs[j]) / max(w3 + w2, 1e-9)
+        n = src.support[k] if src.support is not None else 0
+        add(src.centroids[k], src.extents[k], p / p.sum(), max(w3, w2), "both", n)
+    matched3 = {i for i, _ in pairs}
+    matched2 = {j for _, j in pairs}
     for i in range(len(props)):
-        confirmed = None
-        if iou is not None:
-            same = rect.labels == props.labels[i]
-            cand = np.where(same & (iou[i] > settings.propsel_iou), iou[i], -1.0)
-            if cand.max() > 0:
-                confirmed = int(cand.argmax())
-        if confirmed is not None:
-            w3, w2 = float(props.scores[i]), float(rect.scores[confirmed])
-            p = (w3 * props.probs[i] + w2 * rect.probs[confirmed]) / max(w3 + w2, 1e-9)
-            keep.append(i), out_probs.append(p / p.sum()), out_scores.append(max(w3, w2)), prov.append("both")
-        elif settings.unconfirmed == "downweight":
-            keep.append(i), out_probs.append(props.probs[i]), prov.append("3d")
-            out_scores.append(float(props.scores[i]) * settings.downweight)
-    if not keep:
-        return Cuboids.empty(props.probs.shape[1])
-    sel = props.take(keep)
-    sel.probs = np.array(out_probs, np.float32)
-    sel.scores = np.array(out_scores, np.float32)
-    sel.provenance = prov
-    return sel
-
-
-def size_rule(props3d: Cuboids, rect2d: Cuboids) -> Cuboids:
-    """Large classes from the 3D branch, small classes from the 2D branch."""
-    big3 = np.flatnonzero(_LARGE[props3d.labels]) if len(props3d) else np.zeros(0, np.int64)
-    small2 = np.flatnonzero(~_LARGE[rect2d.labels]) if len(rect2d) else np.zeros(0, np.int64)
-    return Cuboids.concat([props3d.take(big3), rect2d.take(small2)])
+        if i in matched3:
+            continue
+        score = float(props.scores[i])
+        if select and settings.unconfirmed == "drop":
+            continue
+        if select:
+            score *= settings.downweight
+        add(props.centroids[i], props.extents[i], props.probs[i], score, "3d",
+            props.support[i] if props.support is not None else 0)
+    for j in range(len(rect)):
+        if j not in matched2 and not _LARGE[rect.labels[j]]:
+            add(rect.centroids[j], rect.extents[j], rect.probs[j], float(rect.scores[j]), "2d",
+                rect.support[j] if rect.support is not None else 0)
+    if not cs:
+        return Cuboids.empty(props.probs.shape[1] if len(props) else rect.probs.shape[1] if len(rect) else len(CLASS_LIST))
+    return Cuboids(np.array(cs), np.array(es), np.array(ps, np.float32), np.array(ss, np.float32), prov,
+                   np.array(sup, np.int64))
 
 
 def nms(c: Cuboids, iou: float) -> Cuboids:
@@ -235,10 +264,8 @@ def fuse_frame(depth, K, T_map_cam, settings: FusionSettings, instances=None, pr
         out = props
     elif mode in ("2d", "depthseg+2d"):
         out = rect
-    elif mode == "fused":
-        out = size_rule(props, rect)
     else:
-        out = size_rule(proposal_selection(props, rect, settings), rect)
+        out = fuse_branches(props, rect, settings, select=(mode == "fused+propsel"))
     out = out.take(np.flatnonzero(out.scores >= settings.min_score)) if len(out) else out
     out = nms(out, settings.nms_iou)
     timings["fuse"] = time.perf_counter() - t0

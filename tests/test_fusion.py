@@ -8,7 +8,7 @@ import pytest
 
 from fusemap.classes import CLASS_IDS, CLASS_LIST, LARGE_CLASSES
 from fusemap.depthseg import segment_depth
-from fusemap.fusion import Cuboids, FusionSettings, fuse_frame, proposal_selection
+from fusemap.fusion import Cuboids, FusionSettings, fuse_branches, fuse_frame
 from fusemap.geometry import backproject, cuboid_from_points, cuboid_volume, intersection_volume, iou_matrix, transform_points
 from fusemap.models.types import Instances2D, Proposals3D
 from fusemap.sim.world import World
@@ -85,19 +85,28 @@ def test_depthseg_plus_2d_labels_segments_with_the_masks_over_them(scene):
     assert len(agree) >= 2 and np.mean(agree) > 0.8
 
 
-def test_proposal_selection_keeps_confirmed_proposals_and_combines_labels():
-    props = Cuboids(np.array([[0, 0, 0.5], [3, 0, 0.5], [6, 0, 0.5]]), np.ones((3, 3)),
-                    np.stack([_onehot("chair", 0.6), _onehot("chair"), _onehot("couch")]),
-                    np.array([0.8, 0.8, 0.8], np.float32), ["3d"] * 3)
-    rect = Cuboids(np.array([[0.05, 0, 0.5], [3.6, 0, 0.5], [6, 0, 0.5]]), np.ones((3, 3)),
-                   np.stack([_onehot("chair", 0.95), _onehot("chair"), _onehot("toilet")]),
-                   np.array([0.6, 0.9, 0.9], np.float32), ["2d"] * 3)
-    sel = proposal_selection(props, rect, FusionSettings())
-    # 0: confirmed (same class, IoU 0.9); 1: IoU 0.25 too low; 2: other class
-    assert len(sel) == 1 and sel.provenance == ["both"]
-    assert np.allclose(sel.centroids[0], [0, 0, 0.5]) and sel.probs[0, CLASS_IDS["chair"]] > 0.6
-    soft = proposal_selection(props, rect, FusionSettings(unconfirmed="downweight"))
-    assert len(soft) == 3 and soft.scores[1] == pytest.approx(0.4)
+def _cuboids(centroids, classes, scores, where, extent=1.0):
+    return Cuboids(np.array(centroids, float), np.full((len(classes), 3), extent), np.stack([_onehot(c) for c in classes]),
+                   np.array(scores, np.float32), [where] * len(classes), np.arange(len(classes)) + 10)
+
+
+def test_proposal_selection_confirms_same_class_overlaps_and_takes_geometry_by_size():
+    props = _cuboids([[0, 0, 0.5], [3, 0, 0.5], [6, 0, 0.5], [9, 0, 0.5]], ["chair", "chair", "couch", "cup"],
+                     [0.8, 0.8, 0.8, 0.7], "3d")
+    rect = _cuboids([[0.05, 0, 0.5], [3.6, 0, 0.5], [6, 0, 0.5], [9.1, 0, 0.5], [12, 0, 0.5], [15, 0, 0.5]],
+                    ["chair", "chair", "toilet", "cup", "bottle", "table"], [0.6, 0.9, 0.9, 0.9, 0.5, 0.5], "2d")
+    drop = fuse_branches(props, rect, FusionSettings(unconfirmed="drop"), select=True)
+    # chair 0 and cup 3 are confirmed (same class, IoU > 0.5); chair 1 (IoU 0.25) and the couch
+    # (no couch in 2D) are not; the unmatched small bottle stays, the unmatched large table does not
+    assert drop.provenance == ["both", "both", "2d"]
+    assert np.allclose(drop.centroids[0], [0, 0, 0.5])          # chair: large, 3D geometry
+    assert np.allclose(drop.centroids[1], [9.1, 0, 0.5])        # cup: small, 2D geometry
+    assert drop.probs[0, CLASS_IDS["chair"]] == pytest.approx(0.9, abs=1e-3)
+    soft = fuse_branches(props, rect, FusionSettings(unconfirmed="downweight"), select=True)
+    assert sorted(soft.provenance) == ["2d", "3d", "3d", "both", "both"]
+    assert sorted(soft.scores[[p == "3d" for p in soft.provenance]]) == pytest.approx([0.4, 0.4])
+    fused = fuse_branches(props, rect, FusionSettings(), select=False)
+    assert len(fused) == 5 and sorted(fused.scores[[p == "3d" for p in fused.provenance]]) == pytest.approx([0.8, 0.8])
 
 
 def test_fused_modes_take_large_objects_from_3d_and_small_ones_from_2d(scene):
@@ -111,13 +120,14 @@ def test_fused_modes_take_large_objects_from_3d_and_small_ones_from_2d(scene):
     props = Proposals3D(gc, ge, np.stack([_onehot(c) for c in classes]), np.full(len(ids), 0.8, np.float32),
                         np.full(len(ids), 100))
     K = world.intrinsics(320, 240)
-    fused, _ = fuse_frame(out.depth, K, T, FusionSettings(mode="fused"), instances=inst, proposals=props)
-    three_d = [p == "3d" for p in fused.provenance]
-    assert sum(three_d) == large.sum()                   # every large object, with 3D geometry
-    assert all(LARGE_CLASSES.__contains__(CLASS_LIST[fused.labels[k]]) == three_d[k] for k in range(len(fused)))
-    full, _ = fuse_frame(out.depth, K, T, FusionSettings(mode="fused+propsel"), instances=inst, proposals=props)
-    assert 0 < sum(p == "both" for p in full.provenance) <= large.sum()
-    assert all(p in ("both", "2d") for p in full.provenance)
+    full, _ = fuse_frame(out.depth, K, T, FusionSettings(mode="fused+propsel", unconfirmed="drop", nms_iou=1.0),
+                         instances=inst, proposals=props)
+    both = [k for k, p in enumerate(full.provenance) if p == "both"]
+    assert both and all(p in ("both", "2d") for p in full.provenance)
+    giou = iou_matrix(full.centroids, full.extents, gc, ge)
+    for k in both:                         # large: the 3D box itself; small: Algorithm 1's box
+        is_large = CLASS_LIST[full.labels[k]] in LARGE_CLASSES
+        assert (giou[k].max() > 0.999) == is_large
     only3d, _ = fuse_frame(out.depth, K, T, FusionSettings(mode="3d"), instances=inst, proposals=props)
     assert len(only3d) == len(ids)
 
