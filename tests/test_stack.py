@@ -78,7 +78,7 @@ def test_a_job_completes_and_its_map_scores_well_above_zero(api, fused_job):
     assert state["workers"] == {"detector2d": 2, "detector3d": 1}
     ev = api.get(f"/jobs/{job}/evaluation").json()
     print("fused+propsel evaluation", ev)
-    assert ev["complete"] and ev["OMQ"] > 0.02 and ev["TP"] >= 5, ev
+    assert ev["complete"] and ev["OMQ"] > 0.1 and ev["TP"] >= 15, ev
 
 
 def test_rest_endpoints_answer_as_documented(api, fused_job):
