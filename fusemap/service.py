@@ -9,6 +9,7 @@ docs/design-notes.md).
 
 from __future__ import annotations
 
+import abc
 import json
 import logging
 import os
@@ -178,3 +179,58 @@ class Service:
             self.stopped.wait()
         finally:
             self.close()
+
+
+class Worker(Service, abc.ABC):
+    """A detector worker: a liveliness token ``fusemap/workers/{kind}/{instance}`` and the
+    ``.../infer`` queryable, answered one frame at a time on a worker thread (a long inference
+    never blocks the bus's callbacks). Subclasses set ``name`` (the worker kind) and implement
+    :meth:`infer`, which turns a decoded Frame into the reply message's bytes. A malformed frame
+    or one the model refuses (ValueError) gets an error reply naming the problem; any other
+    failure gets an ``internal`` error reply; the worker goes on either way."""
+
+    def __init__(self, **kw):
+        from concurrent.futures import ThreadPoolExecutor
+
+        from proto import keys
+
+        super().__init__(**kw)
+        self.runner = ThreadPoolExecutor(1, thread_name_prefix=f"infer-{self.name}")
+        self.declare(self.session.declare_queryable(keys.worker_infer(self.name, self.instance), self._on_query))
+        self.declare(self.session.liveliness().declare_token(keys.worker(self.name, self.instance)))
+
+    @abc.abstractmethod
+    def infer(self, frame) -> tuple[bytes, float]:
+        """The reply payload for one frame and the seconds the model took."""
+
+    def _on_query(self, query) -> None:
+        self.runner.submit(self._answer, query)
+
+    def _answer(self, query) -> None:
+        from proto import ErrorReply, Frame, ProtoError
+
+        try:
+            frame = Frame.decode(query.payload.to_bytes() if query.payload is not None else b"")
+        except ProtoError as e:
+            self.bad_message(str(query.key_expr), e)
+            query.reply_err(ErrorReply(str(e), e.field).encode())
+            query.drop()
+            return
+        try:
+            payload, seconds = self.infer(frame)
+            query.reply(query.key_expr, payload)
+            self.metrics.inc("frames_inferred_total", help="frames answered")
+            self.metrics.inc("seconds_inferring_total", seconds)
+        except ValueError as e:          # the model's input checks: bad sizes, dtypes, poses
+            self.metrics.inc("bad_frames_total", help="frames the model refused")
+            query.reply_err(ErrorReply(str(e), "frame").encode())
+        except Exception as e:           # never let one frame stop the worker
+            log_event(self.log, logging.ERROR, "inference failed", error=str(e))
+            self.metrics.inc("inference_errors_total", help="frames that failed in the model")
+            query.reply_err(ErrorReply(f"inference failed: {e}", "", "internal").encode())
+        finally:
+            query.drop()
+
+    def close(self) -> None:
+        super().close()
+        self.runner.shutdown(wait=False, cancel_futures=True)

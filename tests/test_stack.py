@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import free_port
-from fusemap.bus import BusConfig, open_session, wait_for
+from fusemap.bus import BusConfig, open_session, payload_bytes, wait_for
 from fusemap.stack import Stack, plan
-from proto import keys
+from proto import ErrorReply, Frame, keys
 
 pytestmark = pytest.mark.slow
 SOURCE = {"source": "office:5", "options": {"frames": 16, "size": "320x240", "time": "day"}}
@@ -142,12 +142,26 @@ def test_a_restarted_mapper_comes_back_with_every_map(stack, api, fused_job):
     assert api.get(f"/jobs/{job}/map").json() == before
 
 
+def _worker_reply(session, kind, payload):
+    (reply,) = list(session.get(keys.worker_infer(kind, f"{kind}-1"), payload=payload, timeout=20))
+    return ErrorReply.decode(payload_bytes(reply.err)) if reply.ok is None else payload_bytes(reply.ok)
+
+
 def test_malformed_messages_are_counted_and_skipped(stack, api):
     session = open_session(BusConfig(mode="client", connect=[stack.router]))
     try:
         for key in (keys.frames("junk"), keys.fused("junk"), keys.control("junk")):
             session.put(key, b"\x00\x01 not msgpack")
-        job, state = run_job(api, {**SOURCE, "options": {**SOURCE["options"], "frames": 4}, "mode": "2d"})
+        for kind in ("detector2d", "detector3d"):
+            err = _worker_reply(session, kind, b"garbage")
+            assert isinstance(err, ErrorReply) and "not a msgpack message" in err.message
+            tiny = Frame("junk", 0, 0.0, np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8), np.uint16),
+                         np.array([[5.0, 0, 4], [0, 5.0, 4], [0, 0, 1]]), np.eye(4))
+            answer = _worker_reply(session, kind, tiny.encode())      # a valid frame the model may refuse
+            assert isinstance(answer, (bytes, ErrorReply))
+            if isinstance(answer, ErrorReply):
+                assert answer.field == "frame" and answer.message
+        job, state = run_job(api, {**SOURCE, "options": {**SOURCE["options"], "frames": 4}, "mode": "fused+propsel"})
     finally:
         session.close()
     assert state["state"] == "completed" and state["frames"]["fused"] == 4

@@ -9,6 +9,16 @@ import numpy as np
 from fusemap.classes import CLASS_LIST
 
 
+def top_labels(probs: np.ndarray, class_list) -> np.ndarray:
+    """Index of each row's most probable class other than ``background``."""
+    if not len(probs):
+        return np.zeros(0, np.int64)
+    p = np.array(probs, copy=True)
+    if "background" in class_list:
+        p[:, list(class_list).index("background")] = -1
+    return p.argmax(axis=1)
+
+
 @dataclass
 class Instances2D:
     """Instances found in one image, in image pixels.
@@ -31,14 +41,8 @@ class Instances2D:
 
     @property
     def labels(self) -> np.ndarray:
-        """Index of each instance's most probable non-background class."""
-        if not len(self):
-            return np.zeros(0, np.int64)
-        bg = self.class_list.index("background") if "background" in self.class_list else None
-        p = self.probs.copy()
-        if bg is not None:
-            p[:, bg] = -1
-        return p.argmax(axis=1)
+        """Index of each row's most probable non-background class."""
+        return top_labels(self.probs, self.class_list)
 
     @staticmethod
     def empty(height: int, width: int, class_list=CLASS_LIST, model: str = "") -> "Instances2D":
@@ -69,13 +73,8 @@ class Proposals3D:
 
     @property
     def labels(self) -> np.ndarray:
-        if not len(self):
-            return np.zeros(0, np.int64)
-        bg = self.class_list.index("background") if "background" in self.class_list else None
-        p = self.probs.copy()
-        if bg is not None:
-            p[:, bg] = -1
-        return p.argmax(axis=1)
+        """Index of each row's most probable non-background class."""
+        return top_labels(self.probs, self.class_list)
 
     @staticmethod
     def empty(class_list=CLASS_LIST, method: str = "") -> "Proposals3D":
