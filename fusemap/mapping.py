@@ -55,14 +55,19 @@ class TrackedObject:
     first_seq: int
     last_seq: int
 
+    _cache: tuple | None = field(default=None, repr=False, compare=False)
+
     def bounds(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
         lo = np.percentile(np.asarray(self.lows), s.lo_percentile, axis=0)
         hi = np.percentile(np.asarray(self.highs), s.hi_percentile, axis=0)
         return lo, np.maximum(hi, lo)
 
     def cuboid(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self.bounds(s)
-        return (lo + hi) / 2.0, hi - lo
+        """Centroid and extent, recomputed only after a new observation."""
+        if self._cache is None or self._cache[0] != len(self.lows) or self._cache[1] != self.observations:
+            lo, hi = self.bounds(s)
+            self._cache = (len(self.lows), self.observations, (lo + hi) / 2.0, hi - lo)
+        return self._cache[2], self._cache[3]
 
     @property
     def probs(self) -> np.ndarray:
@@ -145,6 +150,7 @@ class ObjectMap:
         return changed, new
 
     def _observe(self, obj: TrackedObject, seq, c, e, p, score) -> None:
+        obj._cache = None
         obj.lows.append((c - e / 2).tolist())
         obj.highs.append((c + e / 2).tolist())
         del obj.lows[: -self.settings.history], obj.highs[: -self.settings.history]
@@ -189,6 +195,7 @@ class ObjectMap:
                     a.weight += b.weight
                     a.observations += b.observations
                     a.first_seq, a.last_seq = min(a.first_seq, b.first_seq), max(a.last_seq, b.last_seq)
+                    a._cache = None
                     del self.objects[j]
                     ca, ea = a.cuboid(s)
         for i in list(self.objects):

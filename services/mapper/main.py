@@ -6,7 +6,8 @@ Subscribes ``fusemap/jobs/*/fused`` and ``fusemap/jobs/*/control``; answers
 ``fusemap/jobs/{job}/map`` with the current MapSnapshot; publishes MapUpdate on
 ``fusemap/jobs/{job}/map/updates``. Every job's map is saved under ``FUSEMAP_STATE_DIR``
 (default ``./state/mapper``) after each change, and loaded back at start, so a restarted mapper
-has every map it had. A job completes when end-of-stream has come and every frame it announced
+has every map it had (saved at most every ``FUSEMAP_MAPPER_SAVE_INTERVAL`` seconds, default 1,
+while frames stream in, and at once at start and completion). A job completes when end-of-stream has come and every frame it announced
 has been integrated, or ``FUSEMAP_MAPPER_GRACE`` seconds (default 30) after end-of-stream.
 """
 
@@ -34,6 +35,8 @@ class MapperService(Service):
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.grace = env_float("FUSEMAP_MAPPER_GRACE", 30.0) if grace is None else grace
         self.settings = MapperSettings(min_observations=env_int("FUSEMAP_MAPPER_MIN_OBSERVATIONS", 2))
+        self.save_interval = env_float("FUSEMAP_MAPPER_SAVE_INTERVAL", 1.0)
+        self._dirty: dict[str, float] = {}                    # job -> when it first changed unsaved
         self.lock = threading.RLock()
         self.maps: dict[str, ObjectMap] = {}
         self.expected: dict[str, tuple[int, float]] = {}      # job -> (frames announced, when)
@@ -57,8 +60,12 @@ class MapperService(Service):
                 log_event(self.log, logging.ERROR, "could not load map", file=str(p), error=str(e))
         self.metrics.set("maps", len(self.maps), help="maps held")
 
-    def _save(self, m: ObjectMap) -> None:
-        m.save(self._path(m.job))
+    def _save(self, m: ObjectMap, now: bool = True) -> None:
+        """Persist a map: at once (``now``: start, completion), or at most every
+        ``FUSEMAP_MAPPER_SAVE_INTERVAL`` seconds while frames stream in."""
+        if now or time.monotonic() - self._dirty.setdefault(m.job, time.monotonic()) >= self.save_interval:
+            m.save(self._path(m.job))
+            self._dirty.pop(m.job, None)
 
     # -- handlers ----------------------------------------------------------------------------
     def _map(self, job: str) -> ObjectMap:
@@ -88,7 +95,7 @@ class MapperService(Service):
                 return
             self.metrics.inc("frames_integrated_total", help="fused frames integrated into maps")
             self.metrics.inc("seconds_integrating_total", time.perf_counter() - t0)
-            self._save(m)
+            self._save(m, now=False)
             self._publish(m, msg.seq, changed + new, [])
             self._maybe_finish(msg.job)
 
@@ -126,6 +133,9 @@ class MapperService(Service):
     def _watch_grace(self) -> None:
         while not self.stopped.wait(0.5):
             with self.lock:
+                for job in list(self._dirty):                 # flush maps that changed since their last save
+                    if job in self.maps and time.monotonic() - self._dirty[job] >= self.save_interval:
+                        self._save(self.maps[job])
                 for job, (_, since) in list(self.expected.items()):
                     if time.monotonic() - since > self.grace:
                         self._maybe_finish(job, force=True)
