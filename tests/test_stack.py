@@ -15,7 +15,7 @@ import pytest
 from tests.conftest import free_port
 from fusemap.bus import BusConfig, open_session, payload_bytes, wait_for
 from fusemap.stack import Stack, plan
-from proto import ErrorReply, Frame, keys
+from proto import Control, ErrorReply, Frame, keys
 
 pytestmark = pytest.mark.slow
 SOURCE = {"source": "office:5", "options": {"frames": 16, "size": "320x240", "time": "day"}}
@@ -168,3 +168,41 @@ def test_malformed_messages_are_counted_and_skipped(stack, api):
     metrics = api.get("/metrics").text
     bad = [line for line in metrics.splitlines() if line.startswith("fusemap_bad_messages_total")]
     assert any('service="fusion"' in line for line in bad) and any('service="mapper"' in line for line in bad)
+
+
+def test_a_live_job_maps_the_frames_a_robot_bridge_publishes(stack, api):
+    from fusemap.sim.world import World
+
+    r = api.post("/jobs", json={"source": "live", "mode": "fused+propsel"})
+    assert r.status_code == 202
+    job = r.json()["id"]
+    assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "running", 10)
+    world = World.build("apartment:5", 0, "day")
+    bridge = open_session(BusConfig(mode="client", connect=[stack.router]))
+    try:
+        n = 0
+        for f in world.frames(10, 320, 240):
+            depth_mm = np.round(f.depth * 1000).astype(np.uint16)
+            bridge.put(keys.frames(job), Frame(job, f.seq, f.stamp, f.rgb, depth_mm, f.K, f.T_map_cam).encode())
+            n += 1
+            time.sleep(0.15)
+        assert wait_for(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 60)
+        bridge.put(keys.control(job), Control(job, "end-of-stream", frames=n).encode())
+        assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "completed", 60)
+    finally:
+        bridge.close()
+    m = api.get(f"/jobs/{job}/map").json()
+    assert m["complete"] and m["frames"] == n and len(m["objects"]) >= 3
+    assert api.get(f"/jobs/{job}/evaluation").status_code == 409        # a live source has no ground truth
+
+
+def test_jobs_running_at_once_do_not_mix(api):
+    a = api.post("/jobs", json={"source": "miniroom:5", "mode": "3d", "options": {"frames": 8, "time": "day"}}).json()["id"]
+    b = api.post("/jobs", json={"source": "house:5", "mode": "2d", "options": {"frames": 6, "time": "day"}}).json()["id"]
+    for job, frames in ((a, 8), (b, 6)):
+        assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "completed", 300)
+        state = api.get(f"/jobs/{job}").json()
+        assert state["frames"] == {"total": frames, "sent": frames, "fused": frames}
+        assert api.get(f"/jobs/{job}/map").json()["frames"] == frames
+    assert "detector2d" not in api.get(f"/jobs/{a}").json()["stage_seconds_per_frame"]
+    assert "detector3d" not in api.get(f"/jobs/{b}").json()["stage_seconds_per_frame"]
