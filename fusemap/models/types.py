@@ -19,8 +19,20 @@ def top_labels(probs: np.ndarray, class_list) -> np.ndarray:
     return p.argmax(axis=1)
 
 
+class _Scored:
+    """Rows with ``scores`` and ``probs`` over ``class_list``: their count and top labels."""
+
+    def __len__(self) -> int:
+        return int(len(self.scores))
+
+    @property
+    def labels(self) -> np.ndarray:
+        """Index of each row's most probable non-background class."""
+        return top_labels(self.probs, self.class_list)
+
+
 @dataclass
-class Instances2D:
+class Instances2D(_Scored):
     """Instances found in one image, in image pixels.
 
     ``boxes`` (N, 4) float32 ``x0, y0, x1, y1`` (inclusive-exclusive pixel bounds); ``masks``
@@ -36,14 +48,6 @@ class Instances2D:
     model: str = ""
     seconds: float = 0.0
 
-    def __len__(self) -> int:
-        return int(len(self.scores))
-
-    @property
-    def labels(self) -> np.ndarray:
-        """Index of each row's most probable non-background class."""
-        return top_labels(self.probs, self.class_list)
-
     @staticmethod
     def empty(height: int, width: int, class_list=CLASS_LIST, model: str = "") -> "Instances2D":
         return Instances2D(np.zeros((0, 4), np.float32), np.zeros((0, height, width), bool),
@@ -52,7 +56,7 @@ class Instances2D:
 
 
 @dataclass
-class Proposals3D:
+class Proposals3D(_Scored):
     """Cuboid proposals of the 3D branch, axis-aligned in the map frame.
 
     ``centroids`` / ``extents`` (N, 3) float64 metres; ``probs`` (N, C) float32 over
@@ -67,14 +71,6 @@ class Proposals3D:
     class_list: tuple[str, ...] = CLASS_LIST
     method: str = ""
     seconds: float = 0.0
-
-    def __len__(self) -> int:
-        return int(len(self.scores))
-
-    @property
-    def labels(self) -> np.ndarray:
-        """Index of each row's most probable non-background class."""
-        return top_labels(self.probs, self.class_list)
 
     @staticmethod
     def empty(class_list=CLASS_LIST, method: str = "") -> "Proposals3D":
