@@ -44,14 +44,34 @@ def _cuboids(rows: list[tuple], class_list) -> Cuboids:
                    np.full(len(rows), "2d"), np.array(support, np.int64), class_list, list(points))
 
 
+SMALL_DEPTH_BAND = 0.06     # relative: an unsegmented object's pixels lie this close to their median depth
+
+
+def unsegmented_object_pixels(seg: DepthSegmentation, mask) -> np.ndarray:
+    """The object pixels of a mask over an object too small to be a segment of its own (a cup,
+    a phone: depth segmentation drops segments under ``min_pixels``): the mask's pixels with a
+    return that lie on no segment, within ``SMALL_DEPTH_BAND`` of their median depth (the
+    surfaces around it are segments of their own and stay out). Flat indices."""
+    m = np.asarray(mask, bool).ravel() & seg.valid.ravel() & (seg.labels.ravel() == 0)
+    pixels = np.flatnonzero(m)
+    if not len(pixels):
+        return pixels
+    z = seg.points_cam.reshape(-1, 3)[pixels, 2]
+    return pixels[np.abs(z - np.median(z)) <= SMALL_DEPTH_BAND * np.median(z)]
+
+
 def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points: int,
                       trim_percentile: float) -> Cuboids:
-    """Algorithm 1 for every instance: crop, depth segmentation, fit box (map frame).
-    Instances with fewer than ``min_points`` object points are left out."""
+    """Algorithm 1 for every instance: crop, depth segmentation, fit box (map frame). A mask
+    with no object segment of its own under it takes its unsegmented pixels
+    (:func:`unsegmented_object_pixels`). Instances with fewer than ``min_points`` object points
+    are left out."""
     rows = []
     points_cam = seg.points_cam.reshape(-1, 3)
     for mask, probs, score in zip(instances.masks, instances.probs, instances.scores):
         pixels = np.flatnonzero(mask_object_pixels(seg, mask))
+        if len(pixels) < min_points:
+            pixels = unsegmented_object_pixels(seg, mask)
         if len(pixels) < min_points:
             continue
         points = points_cam[pixels].astype(np.float64)
