@@ -267,7 +267,9 @@ class ObjectMap:
 
     # -- merging and pruning -----------------------------------------------------------------
     def _mergeable(self, a: TrackedObject, b: TrackedObject, iou: float) -> bool:
-        """Same top label, agreeing distributions, and IoU or most of one's voxels shared with the other."""
+        """Same top label, agreeing distributions, and ``iou`` (:func:`overlap`: IoU or the
+        smaller box's share inside the larger, so the side of a table seen alone joins the table
+        seen from above) or most of one's voxels shared with the other."""
         s = self.settings
         pa, pb = a.probs[None], b.probs[None]
         if top_labels(pa, self.class_list)[0] != top_labels(pb, self.class_list)[0]:
@@ -304,7 +306,7 @@ class ObjectMap:
             ids = order_ids[rows]
             a = self.objects[i]
             ca, ea = a.cuboid(self.settings)
-            geo = iou_matrix(ca[None], ea[None], oc[rows], oe[rows])[0]
+            geo = overlap(ca[None], ea[None], oc[rows], oe[rows])[0]     # IoU or containment
             touching = intersection_volume(ca[None], ea[None], oc[rows], oe[rows])[0] > 0
             for k in np.flatnonzero(touching):
                 b = self.objects.get(int(ids[k]))
