@@ -160,19 +160,22 @@ class TrackedObject:
         return P[keep] if keep.sum() >= 4 else P
 
     def bounds(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
-        """Its box: from its supported points (:meth:`supported`) trimmed per axis, which the
+        """Its box: from its supported voxels' centres (:meth:`supported`) trimmed per axis, which the
         median detection box may extend (``boxes_extend``); for an object only ever given
         boxes, the 15th percentile of their min corners to the 85th of their max corners."""
         if not self.measured:
             lo = np.percentile(np.asarray(self.lows), 15.0, axis=0)
             return lo, np.maximum(np.percentile(np.asarray(self.highs), 85.0, axis=0), lo)
-        half = self.voxel / 2.0
         P = self.supported(s)
         if len(P) >= 20 and s.trim_percentile > 0:
             lo, hi = np.percentile(P, [s.trim_percentile, 100.0 - s.trim_percentile], axis=0)
         else:
             lo, hi = P.min(axis=0), P.max(axis=0)
-        lo, hi = lo - half, hi + half
+        # voxel centres, not voxel faces: the extreme surface point lies anywhere in its voxel,
+        # so its centre is the unbiased guess (faces add a voxel to every extent); at least one
+        # voxel thick
+        thin = np.maximum(self.voxel - (hi - lo), 0.0) / 2.0
+        lo, hi = lo - thin, hi + thin
         if s.boxes_extend and self.lows:
             lo = np.minimum(lo, np.median(np.asarray(self.lows), axis=0))
             hi = np.maximum(hi, np.median(np.asarray(self.highs), axis=0))
