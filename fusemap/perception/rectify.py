@@ -44,16 +44,16 @@ def _cuboids(rows: list[tuple], class_list) -> Cuboids:
                    np.full(len(rows), "2d"), np.array(support, np.int64), class_list, list(points))
 
 
-SMALL_DEPTH_BAND = 0.06     # relative: an unsegmented object's pixels lie this close to their median depth
+SMALL_DEPTH_BAND = 0.06     # relative: the object's pixels lie this close to the mask's median depth
 
 
-def unsegmented_object_pixels(seg: DepthSegmentation, mask) -> np.ndarray:
-    """The object pixels of a mask over an object too small to be a segment of its own (a cup,
-    a phone: depth segmentation drops segments under ``min_pixels``): the mask's pixels with a
-    return that lie on no segment, within ``SMALL_DEPTH_BAND`` of their median depth (the
-    surfaces around it are segments of their own and stay out). Flat indices."""
-    m = np.asarray(mask, bool).ravel() & seg.valid.ravel() & (seg.labels.ravel() == 0)
-    pixels = np.flatnonzero(m)
+def mask_depth_pixels(seg: DepthSegmentation, mask) -> np.ndarray:
+    """The object pixels of a mask that holds no depth segment of its own (an object too small
+    to be a segment, a cup or a phone, since depth segmentation drops segments under
+    ``min_pixels``; or the flat face of one taken for a wall): the mask's pixels with a return
+    within ``SMALL_DEPTH_BAND`` of their median depth, so what the mask's rim catches of the
+    table below or the wall behind stays out. Flat indices."""
+    pixels = np.flatnonzero(np.asarray(mask, bool).ravel() & seg.valid.ravel())
     if not len(pixels):
         return pixels
     z = seg.points_cam.reshape(-1, 3)[pixels, 2]
@@ -63,15 +63,15 @@ def unsegmented_object_pixels(seg: DepthSegmentation, mask) -> np.ndarray:
 def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points: int,
                       trim_percentile: float) -> Cuboids:
     """Algorithm 1 for every instance: crop, depth segmentation, fit box (map frame). A mask
-    with no object segment of its own under it takes its unsegmented pixels
-    (:func:`unsegmented_object_pixels`). Instances with fewer than ``min_points`` object points
-    are left out."""
+    whose segments give fewer than ``min_points`` object points takes its pixels near its median
+    depth (:func:`mask_depth_pixels`); instances with fewer than ``min_points`` even so are left
+    out."""
     rows = []
     points_cam = seg.points_cam.reshape(-1, 3)
     for mask, probs, score in zip(instances.masks, instances.probs, instances.scores):
         pixels = np.flatnonzero(mask_object_pixels(seg, mask))
         if len(pixels) < min_points:
-            pixels = unsegmented_object_pixels(seg, mask)
+            pixels = mask_depth_pixels(seg, mask)
         if len(pixels) < min_points:
             continue
         points = points_cam[pixels].astype(np.float64)

@@ -71,6 +71,35 @@ def test_two_partial_views_of_one_table_become_one_object():
     assert abs(objs.extents[0, 0] - 2.0) < 0.1
 
 
+def test_the_side_of_a_table_seen_alone_joins_the_table_seen_whole():
+    # first the far legs' side alone (no voxel in common with what the later views see), then
+    # the top and the front from above: the side lies within the whole table's box, one object
+    side = face([1.2, 0.05, 0.0], [1.2, 0.75, 0.7])
+    whole = np.vstack([face([0, 0, 0.75], [1.2, 0.8, 0.75]), face([0, 0, 0], [0, 0.8, 0.72])])
+    m = ObjectMap("j")
+    for seq in range(3):
+        m.integrate(seq, detection(side, "table"))
+    for seq in range(3, 6):
+        m.integrate(seq, detection(whole, "table"))
+    m.finish()
+    objs = m.snapshot()
+    assert len(objs) == 1 and objs.label_names == ["table"]
+    assert np.allclose(objs.extents[0], [1.2, 0.8, 0.75], atol=0.05)
+    cup = face([0.5, 0.3, 0.76], [0.6, 0.4, 0.76], 4)       # on the table, within its box, another label
+    m.integrate(6, Cuboids.cat([detection(whole, "table"), detection(cup, "cup")]))
+    assert sorted(m.snapshot().label_names) == ["cup", "table"]
+
+
+def test_a_box_spans_its_points_not_the_faces_of_their_voxels():
+    # a 10 cm cube's faces: the box is 10 cm wide, not 12 (the 2 cm voxels' faces around it)
+    cube = np.vstack([face([0, 0, 0.5], [0.1, 0.1, 0.5], 11), face([0, 0, 0.6], [0.1, 0.1, 0.6], 11),
+                      face([0, 0, 0.5], [0, 0.1, 0.6], 11), face([0.1, 0, 0.5], [0.1, 0.1, 0.6], 11)])
+    m = ObjectMap("j")
+    for seq in range(3):
+        m.integrate(seq, detection(cube + 0.003 * seq, "cup"))
+    assert np.allclose(m.snapshot().extents[0], 0.1, atol=0.012)
+
+
 def test_an_object_detected_once_among_many_frames_that_saw_it_is_pruned():
     cup = face([-1.5, -0.05, 0.45], [-1.5, 0.05, 0.55], 4)      # 1.5 m from the camera
     chair = face([0, 0.5, 0.0], [0, 1.0, 0.9])

@@ -73,6 +73,38 @@ def test_algorithm1_keeps_the_objects_own_points_where_a_box_crop_takes_the_back
     assert np.median(ours) > 0.7 and np.median(naive) < 0.2
 
 
+def test_algorithm1_rectifies_objects_too_small_to_be_a_depth_segment():
+    # cups, phones, books of 20-40 pixels: depth segmentation drops segments that small, the
+    # mask's own pixels near its median depth still give the object's box
+    from fusemap.perception.depthseg import mask_object_pixels
+    from fusemap.perception.rectify import rectify_instances
+    from fusemap.types.classes import SMALL_CLASSES
+    world = World.build("office:5")
+    poses, _ = world.trajectory()
+    K = world.intrinsics(320, 240)
+    boxes = {o["id"]: o for o in world.ground_truth()["objects"]}
+    tried, inside = 0, []
+    for i in range(0, len(poses), 10):
+        out = world.render(poses[i], 320, 240, i)
+        seg = segment_depth(out.depth, K, poses[i])
+        ids, inst = _oracle_instances(world, out, min_px=20)
+        small = [k for k, j in enumerate(ids) if world.instance_classes[int(j)] in SMALL_CLASSES
+                 and mask_object_pixels(seg, inst.masks[k]).sum() < 20]
+        if not small:
+            continue
+        tried += len(small)
+        for k in small:
+            one = Instances2D(inst.boxes[k:k + 1], inst.masks[k:k + 1], inst.probs[k:k + 1], inst.scores[k:k + 1])
+            rect = rectify_instances(seg, one, 20, 2.0)
+            if len(rect):
+                g = boxes[int(ids[k])]
+                inside.append(float(intersection_volume(rect.centroids, rect.extents, np.array([g["centroid"]]),
+                                                        np.array([g["extent"]]))[0, 0] / cuboid_volume(rect.extents)[0]))
+    assert tried >= 15
+    assert len(inside) >= 0.5 * tried                      # without the fallback: none
+    assert np.median(inside) > 0.5                         # and the boxes are on the objects
+
+
 def test_depthseg_plus_2d_labels_segments_with_the_masks_over_them(scene):
     world, T, out = scene
     ids, inst = _oracle_instances(world, out)
