@@ -46,15 +46,15 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, default=Path("fusemap/models/weights/instance2d.onnx"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--steps", type=int, default=2600)
+    p.add_argument("--steps", type=int, default=5000)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--crop", default="224x176", help="training crop WxH")
     p.add_argument("--lr", type=float, default=4e-3)
     p.add_argument("--train-frames", type=int, default=16, help="frames per scene, seed and time")
-    p.add_argument("--train-seeds", default="0,1,2,3")
+    p.add_argument("--train-seeds", default="0,1,2,3,8,9")
     p.add_argument("--val-frames", type=int, default=8)
     p.add_argument("--test-frames", type=int, default=10)
-    p.add_argument("--max-minutes", type=float, default=57.0,
+    p.add_argument("--max-minutes", type=float, default=85.0,
                    help="training time budget: the schedule ends at --steps or at this, whichever first")
     p.add_argument("--foreground-threshold", type=float, default=-1.0,
                    help="fix the foreground log-odds threshold; negative (default): choose it by val "
