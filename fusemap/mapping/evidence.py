@@ -33,7 +33,7 @@ class MapperSettings:
     merge_agreement: float = 0.5
     voxel: float = 0.02                # metres: an object's point grid (the detectors thin to the same)
     max_voxels: int = 4000             # per object; past it the object's grid coarsens
-    trim_percentile: float = 2.0       # per axis, of an object's voxels
+    trim_percentile: float = 3.0       # per axis, of an object's voxels (chosen on val over 1, 2, 4, 5)
     min_support: float = 0.3           # a voxel is the object's when detections held it this share of the times they could
     boxes_extend: bool = True          # the median detection box may extend the point box
     box_history: int = 30              # recent detection boxes an object keeps
