@@ -152,7 +152,8 @@ def test_links_that_stay_inside_the_root_are_accepted(setup):
     status = setup.bus.ask(seq_request("jalias", "seqs/alias"))
     assert isinstance(status, SourceStatus) and status.frames_total == 6, status
     assert wait_for(lambda: setup.source.streams["jalias"].state == "ended", 20)
-    assert setup.bus.seqs("jalias") == list(range(6))
+    # the last frames may still be on their way to this test's subscriber when the stream ends
+    assert wait_for(lambda: setup.bus.seqs("jalias") == list(range(6)), 10), setup.bus.seqs("jalias")
 
 
 def test_the_api_answers_403_for_a_linked_file_and_names_no_server_path(setup, monkeypatch):
