@@ -64,12 +64,12 @@ def agreement(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def overlap(ca, ea, cb, eb) -> np.ndarray:
-    """(A, B) max of IoU and intersection over the smaller volume."""
+    """(A, B) intersection over the smaller volume (0 where that is empty): the share of the
+    smaller box inside the larger, never below their IoU; above 0 exactly where they intersect."""
     inter = intersection_volume(ca, ea, cb, eb)
     small = np.minimum(cuboid_volume(ea)[:, None], cuboid_volume(eb)[None, :])
     with np.errstate(divide="ignore", invalid="ignore"):
-        contained = np.where(small > 0, inter / small, 0.0)
-    return np.maximum(iou_matrix(ca, ea, cb, eb), contained)
+        return np.where(small > 0, inter / small, 0.0)
 
 
 def share_inside(points: np.ndarray, centroid: np.ndarray, extent: np.ndarray, margin: float = 0.0) -> float:
@@ -267,9 +267,9 @@ class ObjectMap:
 
     # -- merging and pruning -----------------------------------------------------------------
     def _mergeable(self, a: TrackedObject, b: TrackedObject, iou: float) -> bool:
-        """Same top label, agreeing distributions, and ``iou`` (:func:`overlap`: IoU or the
-        smaller box's share inside the larger, so the side of a table seen alone joins the table
-        seen from above) or most of one's voxels shared with the other."""
+        """Same top label, agreeing distributions, and ``iou`` (:func:`overlap`: the smaller
+        box's share inside the larger, so the side of a table seen alone joins the table seen
+        from above) or most of one's voxels shared with the other."""
         s = self.settings
         pa, pb = a.probs[None], b.probs[None]
         if top_labels(pa, self.class_list)[0] != top_labels(pb, self.class_list)[0]:
@@ -306,9 +306,8 @@ class ObjectMap:
             ids = order_ids[rows]
             a = self.objects[i]
             ca, ea = a.cuboid(self.settings)
-            geo = overlap(ca[None], ea[None], oc[rows], oe[rows])[0]     # IoU or containment
-            touching = intersection_volume(ca[None], ea[None], oc[rows], oe[rows])[0] > 0
-            for k in np.flatnonzero(touching):
+            geo = overlap(ca[None], ea[None], oc[rows], oe[rows])[0]
+            for k in np.flatnonzero(geo > 0):                # the objects it touches
                 b = self.objects.get(int(ids[k]))
                 if b is None or i not in self.objects or not self._mergeable(self.objects[i], b, geo[k]):
                     continue

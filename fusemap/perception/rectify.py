@@ -57,7 +57,8 @@ def mask_depth_pixels(seg: DepthSegmentation, mask) -> np.ndarray:
     if not len(pixels):
         return pixels
     z = seg.points_cam.reshape(-1, 3)[pixels, 2]
-    return pixels[np.abs(z - np.median(z)) <= SMALL_DEPTH_BAND * np.median(z)]
+    median = np.median(z)
+    return pixels[np.abs(z - median) <= SMALL_DEPTH_BAND * median]
 
 
 def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points: int,

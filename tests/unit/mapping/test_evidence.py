@@ -58,15 +58,18 @@ def test_an_object_seen_from_two_sides_gets_its_full_extent():
     assert single.snapshot().extents[0, 0] < 0.65
 
 
+def seen_in_turn(first: np.ndarray, then: np.ndarray, cls: str) -> ObjectMap:
+    """A finished map of three frames detecting ``first``, then three detecting ``then``."""
+    m = ObjectMap("j")
+    for seq in range(6):
+        m.integrate(seq, detection(first if seq < 3 else then, cls))
+    m.finish()
+    return m
+
+
 def test_two_partial_views_of_one_table_become_one_object():
     left, right = face([0, 0, 0.75], [1.2, 0.8, 0.75]), face([0.8, 0, 0.75], [2.0, 0.8, 0.75])
-    m = ObjectMap("j")
-    for seq in range(3):
-        m.integrate(seq, detection(left, "table"))
-    for seq in range(3, 6):
-        m.integrate(seq, detection(right, "table"))
-    m.finish()
-    objs = m.snapshot()
+    objs = seen_in_turn(left, right, "table").snapshot()
     assert len(objs) == 1 and objs.label_names == ["table"]
     assert abs(objs.extents[0, 0] - 2.0) < 0.1
 
@@ -76,12 +79,7 @@ def test_the_side_of_a_table_seen_alone_joins_the_table_seen_whole():
     # the top and the front from above: the side lies within the whole table's box, one object
     side = face([1.2, 0.05, 0.0], [1.2, 0.75, 0.7])
     whole = np.vstack([face([0, 0, 0.75], [1.2, 0.8, 0.75]), face([0, 0, 0], [0, 0.8, 0.72])])
-    m = ObjectMap("j")
-    for seq in range(3):
-        m.integrate(seq, detection(side, "table"))
-    for seq in range(3, 6):
-        m.integrate(seq, detection(whole, "table"))
-    m.finish()
+    m = seen_in_turn(side, whole, "table")
     objs = m.snapshot()
     assert len(objs) == 1 and objs.label_names == ["table"]
     assert np.allclose(objs.extents[0], [1.2, 0.8, 0.75], atol=0.05)
