@@ -259,7 +259,7 @@ def test_the_api_process_never_imports_open3d(router, bus_config, tmp_path):
     data = tmp_path / "data"
     (data / "seqs").mkdir(parents=True)
     if TUM:
-        shutil.copytree(TUM[0], data / "seqs" / "tum")
+        shutil.copytree(TUM[0], data / "seqs" / TUM[0].name)      # its name tells the reader the freiburg camera
     source = SourceService(bus=bus_config, data_root=data, instance="src1")
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("FUSEMAP_")}
@@ -278,7 +278,7 @@ def test_the_api_process_never_imports_open3d(router, bus_config, tmp_path):
             assert wait_for(up, 30), api.stdout.read1().decode() if api.poll() is not None else "API did not start"
             jobs = [client.post("/jobs", json={**TINY, "options": {**TINY["options"], "frames": 6}}).json()["id"]]
             if TUM:
-                jobs.append(client.post("/jobs", json={"source": "seqs/tum"}).json()["id"])
+                jobs.append(client.post("/jobs", json={"source": f"seqs/{TUM[0].name}"}).json()["id"])
             assert client.post("/jobs", json={"source": "seqs/missing"}).status_code == 404
             assert client.post("/jobs", json={"source": "seqs"}).status_code == 422
             for job in jobs:                            # no fusion service: each fails waiting, after 4 frames
