@@ -2,7 +2,7 @@
 
     .venv/bin/python -m training.train_instance2d --out fusemap/models/weights/instance2d.onnx
 
-(``make train-2d``). Fixed seeds, torch on the CPU with 1 thread (the machine is shared). Steps:
+(``make train-2d``). Fixed seeds, torch on the CPU with 2 threads (the machine's 2 cores). Steps:
 
 1. render (or load from ``data/instance2d/``) the train split (variations 1-3, layout seeds 0-3,
    day and night), render-time domain-randomised train frames (``data2d.render_randomised``:
@@ -45,8 +45,8 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=Path("fusemap/models/weights/instance2d.onnx"))
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--steps", type=int, default=5000)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--crop", default="224x176", help="training crop WxH")
     p.add_argument("--lr", type=float, default=4e-3)
@@ -54,7 +54,7 @@ def parse_args(argv=None):
     p.add_argument("--train-seeds", default="0,1,2,3,8,9")
     p.add_argument("--val-frames", type=int, default=8)
     p.add_argument("--test-frames", type=int, default=10)
-    p.add_argument("--max-minutes", type=float, default=85.0,
+    p.add_argument("--max-minutes", type=float, default=80.0,
                    help="training time budget: the schedule ends at --steps or at this, whichever first")
     p.add_argument("--foreground-threshold", type=float, default=-1.0,
                    help="fix the foreground log-odds threshold; negative (default): choose it by val "
