@@ -4,10 +4,10 @@
 
 (``make train-2d``). Fixed seeds, torch on the CPU with 2 threads (the machine's 2 cores). Steps:
 
-1. render (or load from ``data/instance2d/``) the train split (variations 1-3, layout seeds 0-3,
-   day and night), render-time domain-randomised train frames (``data2d.render_randomised``:
-   lights, materials, sensor noise, camera height, pitch, roll and field of view; layout seeds
-   4-6) and the val split (variation 4, seed 0, day and night) at 320x240;
+1. render (or load from ``data/instance2d/``) the train split (variations 1-3, the
+   ``--train-seeds`` layouts, day and night), render-time domain-randomised train frames
+   (``data2d.render_randomised``: lights, materials, sensor noise, camera height, pitch, roll and
+   field of view; layout seeds 4-6) and the val split (variation 4, seed 0, day and night) at 320x240;
 2. train ``training.net2d.FuseNet2D`` on random crops at a random zoom with flips, colour /
    brightness / gamma jitter and noise, and (``--strong-prob`` of the crops) image-level domain
    randomisation (``data2d.augment``): class-balanced cross-entropy (3x on pixels of small
