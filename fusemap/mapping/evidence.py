@@ -42,6 +42,7 @@ class MapperSettings:
     p_false: float = 0.1               # P(detected | no object there, place in view)
     prior: float = 0.25                # P(object) before its first detection: one detection alone does not make an object
     min_existence: float = 0.5         # pruned at end of stream below this
+    label_sharpness: float = 2.0       # the reported class shares are p ** this, renormalised (chosen on val over 1-3)
     drop_existence: float = 0.02       # removed during the job below this
     visible_share: float = 0.5         # share of an object's points a frame must see unoccluded
     occlusion_margin: float = 0.15     # metres a point may lie behind the measured depth

@@ -19,7 +19,8 @@ Per frame (:meth:`ObjectMap.integrate`):
 At end of stream (:meth:`ObjectMap.finish`) every pair is checked for merging once more and
 objects whose existence is below ``min_existence`` are pruned; the map keeps (and saves) the
 announced frames it completed without, :attr:`ObjectMap.missing`. The reported distribution of an
-object puts its non-existence share on ``background``: ``e * p + (1 - e) * background``.
+object puts its non-existence share on ``background``: ``e * p' + (1 - e) * background``, where
+``p'`` is its class distribution sharpened by ``label_sharpness`` (:func:`sharpen`).
 
 State is bounded per object (voxels, recent boxes, sightings), so the map, its saved file and
 the work per frame grow with the number of objects, not with the number of frames. A frame
@@ -61,6 +62,23 @@ class MapChange(NamedTuple):
 def agreement(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """(A, B) Bhattacharyya coefficients between rows of p (A, C) and q (B, C)."""
     return np.sqrt(np.clip(p, 0, None)) @ np.sqrt(np.clip(q, 0, None)).T
+
+
+def sharpen(p: np.ndarray, power: float, background: int | None = None) -> np.ndarray:
+    """The class shares of a distribution raised to ``power`` and renormalised to the mass they
+    had; the ``background`` share (when given) stays as it is. An object's distribution is the
+    score-weighted average of its detections' distributions, and averaging flattens: frames that
+    agree on a chair still report it at the single detections' confidence."""
+    out = np.array(p, np.float64)
+    cls = np.ones(len(out), bool)
+    if background is not None:
+        cls[background] = False
+    mass = out[cls].sum()
+    if power == 1.0 or mass <= 0:
+        return out
+    q = out[cls] ** power
+    out[cls] = q / max(q.sum(), 1e-300) * mass
+    return out
 
 
 def overlap(ca, ea, cb, eb) -> np.ndarray:
@@ -345,7 +363,7 @@ class ObjectMap:
 
     # -- views -------------------------------------------------------------------------------
     def _reported_probs(self, obj: TrackedObject) -> np.ndarray:
-        p = obj.probs
+        p = sharpen(obj.probs, self.settings.label_sharpness, self._background)
         if self._background is None:
             return p
         e = obj.existence(self.settings)

@@ -139,8 +139,29 @@ def test_the_non_existence_share_is_reported_as_background():
     probs = m.snapshot().probs[0]
     assert 0.05 < e < 0.99
     assert np.isclose(probs.sum(), 1.0, atol=1e-5)
-    assert np.isclose(probs[CLASS_IDS["chair"]], 0.8 * e, atol=1e-4)
-    assert np.isclose(probs[CLASS_IDS[BACKGROUND]], (0.2 / (C - 1)) * e + (1 - e), atol=1e-4)
+    # the class shares, sharpened (label_sharpness 2): 0.8 ** 2 against (C - 2) others of (0.2 / (C - 1)) ** 2
+    other = 0.2 / (C - 1)
+    chair = 0.8 ** 2 / (0.8 ** 2 + (C - 2) * other ** 2) * (1 - other)
+    assert np.isclose(probs[CLASS_IDS["chair"]], chair * e, atol=1e-4)
+    assert np.isclose(probs[CLASS_IDS[BACKGROUND]], other * e + (1 - e), atol=1e-4)
+
+
+def test_frames_that_agree_report_their_class_above_a_single_detection():
+    """An object's distribution is the average of its detections'; the map reports it sharpened,
+    the background share untouched, and unsharpened with label_sharpness 1."""
+    chair = face([0, 0.5, 0.0], [0, 1.0, 0.9])
+    reported = {}
+    for power in (1.0, 2.0, 3.0):
+        m = ObjectMap("j", settings=MapperSettings(label_sharpness=power))
+        for seq in range(4):
+            m.integrate(seq, detection(chair, "chair"))
+        reported[power] = m.snapshot().probs[0]
+        assert np.isclose(reported[power].sum(), 1.0, atol=1e-5)
+    e = m.existence()[1]
+    assert np.isclose(reported[1.0][CLASS_IDS["chair"]], 0.8 * e, atol=1e-4)
+    assert 0.8 * e < reported[2.0][CLASS_IDS["chair"]] < reported[3.0][CLASS_IDS["chair"]]
+    background = [r[CLASS_IDS[BACKGROUND]] for r in reported.values()]
+    assert np.allclose(background, background[0], atol=1e-6)
 
 
 def test_state_is_bounded_by_the_objects_not_the_frames(tmp_path):
