@@ -7,6 +7,11 @@ the object's voxels coarsen by 2); the object's cuboid is the per-axis trimmed e
 voxels, so views from several sides grow it to the object's full extent while a few stray
 points do not. When ``boxes_extend`` is set, the median of the recent detection boxes may extend
 it too (the 3D branch's amodal boxes reach the hidden back and bottom of an object).
+The paper's size rule holds for the map's boxes as for fusion's: each voxel knows which branch's
+geometry put it there, and a large-class object's box comes from the voxels of the 3D branch's
+geometry, a small one's from the 2D branch's, when that branch measured it (a chair's 2D mask
+that ran onto the table beside it, a book's 3D segment that took the shelf, stay out of the box;
+val 40 frames, fused+propsel day / night 0.426 / 0.428 -> 0.435 / 0.443).
 
 Existence: a hit when a frame detected the object, a miss when a frame saw where it is and did
 not detect it (:mod:`fusemap.mapping.visibility` decides). The log-odds of existence add
@@ -36,6 +41,7 @@ class MapperSettings:
     trim_percentile: float = 3.0       # per axis, of an object's voxels (chosen on val over 1, 2, 4, 5)
     min_support: float = 0.3           # a voxel is the object's when detections held it this share of the times they could
     boxes_extend: bool = True          # the median detection box may extend the point box
+    size_rule: bool = True             # a large-class object's box from its 3D-branch points, a small one's from its 2D ones
     box_history: int = 30              # recent detection boxes an object keeps
     min_score: float = 0.05            # detections below this are ignored
     p_detect: float = 0.6              # P(detected | object there and in view)
@@ -57,6 +63,9 @@ class MapperSettings:
     @property
     def miss_log_odds(self) -> float:
         return math.log((1.0 - self.p_detect) / (1.0 - self.p_false))
+
+
+GEOMETRY_BRANCHES = ("3d", "2d")     # the columns of TrackedObject.held
 
 
 def _tally(keys: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -92,6 +101,8 @@ class TrackedObject:
     counts: np.ndarray = None          # per voxel: detections that put a point there
     seen: np.ndarray = None            # per voxel: detections of the object in frames that saw the voxel
     measured: bool = False             # whether any detection came with its points (not only a box)
+    held: np.ndarray = None            # (K, 2) per voxel: detections with 3D-branch / 2D-branch geometry that put a point there
+    geometry: np.ndarray = None        # per class index: "3d", "2d" or "" - whose geometry the size rule takes (set by the map)
     sightings: list = field(default_factory=list)      # [seq, branch or None], by seq, the latest kept
     branch_counts: dict = field(default_factory=dict)  # branch -> observations of that provenance
     _cache: tuple | None = field(default=None, repr=False, compare=False)
@@ -101,21 +112,30 @@ class TrackedObject:
             self.counts = np.ones(len(self.keys), np.int64)
         if self.seen is None:
             self.seen = self.counts.copy()
+        if self.held is None:
+            self.held = np.zeros((len(self.keys), 2), np.int64)
 
     # -- evidence ----------------------------------------------------------------------------
-    def add_points(self, points: np.ndarray, s: MapperSettings, counts=None, seen=None) -> None:
-        """Add points: each voxel they fall in counts once (or ``counts`` / ``seen`` times, for
-        the voxels of another object merged into this one)."""
+    def add_points(self, points: np.ndarray, s: MapperSettings, counts=None, seen=None, held=None,
+                   branch: str | None = None) -> None:
+        """Add points: each voxel they fall in counts once (or ``counts`` / ``seen`` / ``held``
+        times, for the voxels of another object merged into this one), and once for ``branch``
+        (``3d`` or ``2d``: whose geometry the detection carries) when given."""
         new = voxel_keys(points, self.voxel)
         if counts is None:
             new = np.unique(new)
             counts = seen = np.ones(len(new), np.int64)
-        self.keys, self.counts, self.seen = _tally(np.concatenate([self.keys, new]), np.concatenate([self.counts, counts]),
-                                                   np.concatenate([self.seen, seen]))
+            held = np.zeros((len(new), 2), np.int64)
+            if branch in GEOMETRY_BRANCHES:
+                held[:, GEOMETRY_BRANCHES.index(branch)] = 1
+        self.keys, self.counts, self.seen, h3, h2 = _tally(
+            np.concatenate([self.keys, new]), np.concatenate([self.counts, counts]), np.concatenate([self.seen, seen]),
+            np.concatenate([self.held[:, 0], held[:, 0]]), np.concatenate([self.held[:, 1], held[:, 1]]))
         while len(self.keys) > s.max_voxels:        # coarsen: the object's grid doubles
             self.voxel *= 2.0
-            self.keys, self.counts, self.seen = _tally(
-                voxel_keys(voxel_centres(self.keys, self.voxel / 2.0), self.voxel), self.counts, self.seen)
+            self.keys, self.counts, self.seen, h3, h2 = _tally(
+                voxel_keys(voxel_centres(self.keys, self.voxel / 2.0), self.voxel), self.counts, self.seen, h3, h2)
+        self.held = np.stack([h3, h2], axis=1)
         self._cache = None
 
     def saw(self, visible: np.ndarray, added: np.ndarray) -> None:
@@ -132,7 +152,7 @@ class TrackedObject:
 
     def absorb(self, other: "TrackedObject", s: MapperSettings) -> None:
         """Merge ``other`` (another piece of the same object) into this one."""
-        self.add_points(other.points(), s, other.counts, other.seen)
+        self.add_points(other.points(), s, other.counts, other.seen, other.held)
         self.lows, self.highs = (self.lows + other.lows)[-s.box_history:], (self.highs + other.highs)[-s.box_history:]
         self.label_sum = self.label_sum + other.label_sum
         self.weight += other.weight
@@ -155,10 +175,23 @@ class TrackedObject:
     def supported(self, s: MapperSettings) -> np.ndarray:
         """(K', 3) the centres of its voxels the detections held at least ``min_support`` of the
         times they could (a mask that bled onto the wall behind once does not make the wall the
-        object's); all its voxels if too few pass."""
+        object's), and with ``size_rule`` of those the ones the size rule's branch put there
+        (:meth:`geometry_branch`) when it put at least 4; all its voxels if too few pass."""
         P = self.points()
         keep = self.counts >= s.min_support * np.maximum(self.seen, 1)
+        branch = self.geometry_branch() if s.size_rule else ""
+        if branch:
+            mine = keep & (self.held[:, GEOMETRY_BRANCHES.index(branch)] > 0)
+            if mine.sum() >= 4:
+                keep = mine
         return P[keep] if keep.sum() >= 4 else P
+
+    def geometry_branch(self) -> str:
+        """Whose points make its box by the size rule on its label: ``3d`` for a large class,
+        ``2d`` for a small one, "" when the map did not say."""
+        if self.geometry is None or self.weight <= 0:
+            return ""
+        return str(self.geometry[int(np.argmax(self.label_sum))])
 
     def bounds(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
         """Its box: from its supported voxels' centres (:meth:`supported`) trimmed per axis, which the
@@ -177,7 +210,7 @@ class TrackedObject:
         # voxel thick
         thin = np.maximum(self.voxel - (hi - lo), 0.0) / 2.0
         lo, hi = lo - thin, hi + thin
-        if s.boxes_extend and self.lows:
+        if s.boxes_extend and self.lows:         # every branch's boxes (only the size rule's: val 0.435 -> 0.430)
             lo = np.minimum(lo, np.median(np.asarray(self.lows), axis=0))
             hi = np.maximum(hi, np.median(np.asarray(self.highs), axis=0))
         return lo, hi

@@ -47,7 +47,7 @@ from fusemap.mapping.evidence import MapperSettings, TrackedObject, box_grid
 from fusemap.mapping.visibility import seen_objects, visible_points
 from fusemap.ops.assignment import linear_sum_assignment
 from fusemap.ops.geometry import cuboid_volume, intersection_volume, iou_matrix, voxel_keys
-from fusemap.types import CLASS_LIST, Cuboids, DepthView, MapObjects, top_labels
+from fusemap.types import CLASS_LIST, LARGE_CLASSES, Cuboids, DepthView, MapObjects, top_labels
 
 BRANCHES = ("2d", "3d", "both")        # fusion's provenance of a detection
 
@@ -144,6 +144,8 @@ class ObjectMap:
         self.missing: list[int] | None = None   # the announced seqs it completed without (None: not known)
         self.poses: dict[int, list] = {}   # seq -> the camera pose T_map_cam's top 3 rows (12 floats)
         self._background = self.class_list.index("background") if "background" in self.class_list else None
+        self.geometry = np.array(["3d" if c in LARGE_CLASSES else "" if i == self._background else "2d"
+                                   for i, c in enumerate(self.class_list)])   # per class: whose points make its box (the size rule)
         self._changes: set[int] = set()    # ids of objects added, changed or removed since mark_saved()
 
     # -- updates -----------------------------------------------------------------------------
@@ -246,14 +248,14 @@ class ObjectMap:
 
     def _new_object(self, seq: int) -> TrackedObject:
         obj = TrackedObject(self.next_id, np.zeros(0, np.int64), self.settings.voxel, [], [],
-                            np.zeros(len(self.class_list)), 0.0, 0, seq, seq)
+                            np.zeros(len(self.class_list)), 0.0, 0, seq, seq, geometry=self.geometry)
         self.objects[obj.id] = obj
         self.next_id += 1
         return obj
 
     def _observe(self, obj: TrackedObject, seq: int, d: _Detection) -> None:
         s = self.settings
-        obj.add_points(d.points, s)
+        obj.add_points(d.points, s, branch=self._geometry_of(d) if d.has_points else None)
         obj.measured = obj.measured or d.has_points
         obj.add_box(d.centroid - d.extent / 2, d.centroid + d.extent / 2, s)
         obj.label_sum = obj.label_sum + d.score * d.probs
@@ -268,6 +270,13 @@ class ObjectMap:
         self._sighted(obj, [[seq, d.branch]])
         if d.branch is not None:
             obj.branch_counts[d.branch] = obj.branch_counts.get(d.branch, 0) + 1
+
+    def _geometry_of(self, d: _Detection) -> str | None:
+        """Whose geometry a detection carries: its branch's, or for one both branches found, the
+        size rule's on its label (as fusion chose); None when its provenance is not known."""
+        if d.branch == "both":
+            return self.geometry[int(np.argmax(d.probs))] or None
+        return d.branch if d.branch in ("3d", "2d") else None
 
     def _count_misses(self, seq: int, view: DepthView, detected: set) -> list[int]:
         others = [o for i, o in self.objects.items() if i not in detected and o.last_hit != seq]
@@ -446,7 +455,7 @@ class ObjectMap:
         missing = d.get("missing")                          # maps saved before it was kept: not known
         m.missing = None if missing is None else [int(q) for q in missing]
         for o in d["objects"]:
-            obj = _object_from_dict(o, m.settings)
+            obj = _object_from_dict(o, m.settings, m.geometry)
             m.objects[obj.id] = obj
         return m
 
@@ -472,14 +481,16 @@ def _from_b64(text: str) -> np.ndarray:
 
 
 def _object_dict(o: TrackedObject) -> dict:
-    return {"id": o.id, "keys": _b64(o.keys), "counts": _b64(o.counts), "seen": _b64(o.seen), "voxel": o.voxel,
+    return {"id": o.id, "keys": _b64(o.keys), "counts": _b64(o.counts), "seen": _b64(o.seen), "held": _b64(o.held), "voxel": o.voxel,
             "lows": o.lows, "highs": o.highs, "label_sum": o.label_sum.tolist(), "weight": o.weight,
             "observations": o.observations, "first_seq": o.first_seq, "last_seq": o.last_seq, "hits": o.hits,
             "misses": o.misses, "last_hit": o.last_hit, "hit_weight": o.hit_weight, "last_score": o.last_score, "measured": o.measured, "sightings": o.sightings, "branch_counts": o.branch_counts}
 
 
-def _object_from_dict(o: dict, s: MapperSettings) -> TrackedObject:
-    """One saved object; a map saved before objects kept points gets a grid over its boxes."""
+def _object_from_dict(o: dict, s: MapperSettings, geometry: np.ndarray | None = None) -> TrackedObject:
+    """One saved object (``geometry``: its map's :attr:`ObjectMap.geometry`); a map saved before
+    objects kept points gets a grid over its boxes, one saved before they kept whose points
+    they were, none of their points preferred by the size rule."""
     obj = TrackedObject(int(o["id"]), np.zeros(0, np.int64), float(o.get("voxel", s.voxel)),
                         [list(map(float, x)) for x in o["lows"]], [list(map(float, x)) for x in o["highs"]],
                         np.array(o["label_sum"], np.float64), float(o["weight"]), int(o["observations"]),
@@ -488,10 +499,12 @@ def _object_from_dict(o: dict, s: MapperSettings) -> TrackedObject:
                         sightings=[[int(q), b] for q, b in o.get("sightings", [])],
                         branch_counts={str(b): int(n) for b, n in o.get("branch_counts", {}).items()})
     obj.measured = bool(o.get("measured", False))
+    obj.geometry = geometry
     obj.hit_weight = float(o.get("hit_weight", obj.hits))        # older maps: every hit counted whole
     obj.last_score = float(o.get("last_score", 1.0))
     if "keys" in o:
         obj.keys, obj.counts, obj.seen = _from_b64(o["keys"]), _from_b64(o["counts"]), _from_b64(o["seen"])
+        obj.held = _from_b64(o["held"]).reshape(-1, 2) if "held" in o else np.zeros((len(obj.keys), 2), np.int64)
     else:
         for lo, hi in zip(obj.lows, obj.highs):
             lo, hi = np.array(lo), np.array(hi)

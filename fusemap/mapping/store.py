@@ -183,7 +183,7 @@ class MapStore:
         m = ObjectMap.from_dict({**d, "seqs": [q for q, _ in frames], "poses": poses, "objects": []}, settings)
         for i, blob in self.db.execute("SELECT id, record FROM objects WHERE job = ? ORDER BY id", (job,)):
             try:
-                obj = _object_from_dict(_decode(blob), m.settings)
+                obj = _object_from_dict(_decode(blob), m.settings, m.geometry)
                 if obj.id != i:
                     raise ValueError(f"the record is of object {obj.id}")
             except Exception as e:                      # a damaged object row: that object is skipped

@@ -34,9 +34,9 @@ def face(lo, hi, n: int = 12) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
-def detection(points: np.ndarray, cls: str = "couch", score: float = 0.9) -> Cuboids:
+def detection(points: np.ndarray, cls: str = "couch", score: float = 0.9, branch: str = "2d") -> Cuboids:
     lo, hi = points.min(0), np.maximum(points.max(0), points.min(0) + 1e-3)
-    return Cuboids(((lo + hi) / 2)[None], (hi - lo)[None], onehot(cls)[None], [score], ["2d"], [len(points)],
+    return Cuboids(((lo + hi) / 2)[None], (hi - lo)[None], onehot(cls)[None], [score], [branch], [len(points)],
                    points=[points])
 
 
@@ -56,6 +56,42 @@ def test_an_object_seen_from_two_sides_gets_its_full_extent():
     single = ObjectMap("k")
     single.integrate(0, detection(front))
     assert single.snapshot().extents[0, 0] < 0.65
+
+
+def test_the_size_rule_picks_whose_points_make_the_box():
+    """A chair's box from the 3D branch's points though some 2D masks bled onto the table beside
+    it; a cup's from the 2D branch's though the 3D branch's segment took the saucer too. Without
+    the size rule both boxes span every branch's points."""
+    chair = face([0, 0, 0], [0.5, 0, 0.9])
+    chair_bled = face([0, 0, 0], [0.9, 0, 0.9])             # the mask ran 40 cm onto the table
+    cup = face([2.0, 0, 0.75], [2.08, 0, 0.85], 6)
+    cup_saucer = face([1.94, 0, 0.72], [2.14, 0, 0.85], 8)
+    extents = {}
+    for rule in (True, False):
+        m = ObjectMap("j", settings=MapperSettings(size_rule=rule))
+        for seq in range(8):
+            bled = seq in (1, 4, 6)                         # three frames of eight
+            m.integrate(seq, Cuboids.cat([
+                detection(chair_bled if bled else chair, "chair", branch="2d" if bled else "3d"),
+                detection(cup_saucer if bled else cup, "cup", branch="3d" if bled else "2d")]))
+        m.finish()
+        objs = m.snapshot()
+        assert sorted(objs.label_names) == ["chair", "cup"]
+        extents[rule] = {n: objs.extents[i] for i, n in enumerate(objs.label_names)}
+    assert abs(extents[True]["chair"][0] - 0.5) < 0.03 and abs(extents[True]["cup"][0] - 0.08) < 0.03
+    assert extents[False]["chair"][0] > 0.85 and extents[False]["cup"][0] > 0.18
+
+
+def test_an_object_only_one_branch_measured_keeps_that_branch_s_points():
+    """The size rule prefers a branch's points, it does not need them: a chair only the 2D branch
+    found, a cup only the 3D branch found, keep the boxes of their points."""
+    chair, cup = face([0, 0, 0], [0.5, 0, 0.9]), face([2.0, 0, 0.75], [2.08, 0, 0.85], 6)
+    m = ObjectMap("j")
+    for seq in range(3):
+        m.integrate(seq, Cuboids.cat([detection(chair, "chair", branch="2d"), detection(cup, "cup", branch="3d")]))
+    objs = m.snapshot()
+    got = {n: objs.extents[i] for i, n in enumerate(objs.label_names)}
+    assert abs(got["chair"][0] - 0.5) < 0.03 and abs(got["cup"][2] - 0.1) < 0.03
 
 
 def seen_in_turn(first: np.ndarray, then: np.ndarray, cls: str) -> ObjectMap:

@@ -1,5 +1,5 @@
 """The maps' SQLite store: a map saved a frame at a time loads back exactly as it was (merges,
-removals and poses let go included), a save writes the rows of the objects that changed and no
+removals, poses let go and whose points make a box included), a save writes the rows of the objects that changed and no
 others, a damaged row or database is reported and skipped, and delete drops a job's rows."""
 
 from __future__ import annotations
@@ -26,9 +26,11 @@ def stream(m: ObjectMap, frames: int, rng, store: MapStore | None = None) -> lis
     the next frames see no more (removed), with views and poses; saved each frame when ``store``."""
     table_l, table_r = face([0, -0.6, 0.75], [0.0, 0.2, 0.75]), face([0, 0.0, 0.75], [0.0, 0.8, 0.75])
     chair, cup = face([0.5, -1.0, 0.0], [0.5, -0.6, 0.9]), face([-1.5, -0.05, 0.45], [-1.5, 0.05, 0.55], 4)
+    chair_bled = face([0.5, -1.3, 0.0], [0.5, -0.6, 0.9])      # a 2D mask that ran on (the size rule keeps it out of the box)
     removed = []
     for seq in range(frames):
-        parts = [detection(chair + rng.normal(0, 0.01, chair.shape), "chair"),
+        seen = (chair_bled, "2d") if seq % 2 else (chair, "3d")
+        parts = [detection(seen[0] + rng.normal(0, 0.01, seen[0].shape), "chair", branch=seen[1]),
                  detection((table_l if seq % 2 else table_r) + rng.normal(0, 0.01, table_l.shape), "table")]
         if seq % 3 == 0:
             parts.append(detection(cup, "cup"))
