@@ -47,7 +47,7 @@ class MapperSettings:
     p_detect: float = 0.6              # P(detected | object there and in view)
     p_false: float = 0.1               # P(detected | no object there, place in view)
     prior: float = 0.25                # P(object) before its first detection: one detection alone does not make an object
-    min_existence: float = 0.5         # pruned at end of stream below this
+    min_existence: float = 0.7         # pruned at end of stream below this (chosen on val over 0.5-0.9)
     label_sharpness: float = 2.0       # the reported class shares are p ** this, renormalised (chosen on val over 1-3)
     drop_existence: float = 0.02       # removed during the job below this
     visible_share: float = 0.5         # share of an object's points a frame must see unoccluded

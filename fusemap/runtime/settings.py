@@ -19,6 +19,7 @@ from typing import Literal, TypeVar
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from fusemap.mapping.evidence import MapperSettings
 from fusemap.runtime.bus import DEFAULT_ROUTER, BusConfig
 
 PREFIX = "FUSEMAP_"
@@ -148,7 +149,7 @@ class FusionServiceSettings(ServiceSettings):
 class MapperServiceSettings(ServiceSettings):
     state_dir: Path = Field(Path("state/mapper"), description="folder where the mapper keeps every job's map")
     mapper_grace: float = Field(30.0, gt=0, description="seconds after end-of-stream before a map completes with the frames it has")
-    mapper_min_existence: float = Field(0.5, gt=0, lt=1, description="existence probability an object needs to stay in a completed map (from the frames that saw its place and detected it or not)")
+    mapper_min_existence: float = Field(MapperSettings.min_existence, gt=0, lt=1, description="existence probability an object needs to stay in a completed map (from the frames that saw its place and detected it or not)")
     mapper_save_interval: float = Field(1.0, ge=0, description="most seconds between saves of a changing map")
 
 
