@@ -25,12 +25,15 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _fused(job: str, seq: int) -> bytes:
-    """A fused frame with one chair, 0.5 m along x per seq (each frame adds its own object)."""
-    p = np.full((1, C), 0.2 / (C - 1), np.float32)
-    p[0, CLASS_IDS["chair"]] = 0.8
+    """A fused frame with a chair 0.5 m along x per seq (each frame adds its own object) and the
+    previous frame's chair again (one detection alone does not make an object in the map)."""
+    xs = [0.5 * q for q in (seq, seq - 1) if q >= 0]
+    p = np.full((len(xs), C), 0.2 / (C - 1), np.float32)
+    p[:, CLASS_IDS["chair"]] = 0.8
     p /= p.sum(axis=1, keepdims=True)
-    return FusedDetections(job, seq, float(seq), "fused+propsel", np.array([[0.5 * seq, 0.0, 0.45]]),
-                           np.array([[0.4, 0.4, 0.9]]), p, np.array([0.9], np.float32), ["both"]).encode()
+    return FusedDetections(job, seq, float(seq), "fused+propsel", np.array([[x, 0.0, 0.45] for x in xs]),
+                           np.tile([[0.4, 0.4, 0.9]], (len(xs), 1)), p, np.full(len(xs), 0.9, np.float32),
+                           ["both"] * len(xs)).encode()
 
 
 def _eos(session, job: str, frames: int, skip=None) -> None:
@@ -157,6 +160,7 @@ def test_a_mapper_closed_mid_job_loses_the_frames_waiting_in_order_and_gets_them
         assert snap.frames == 10 and _missing(snap) == []
         m = restarted.maps[job]
         assert sorted(m.seqs) == list(range(10)) and m.missing == []
+        assert len(snap.objects) == 9                                        # the last frame's chair was seen once
         assert [o.first_seq for o in snap.objects] == sorted(o.first_seq for o in snap.objects)
         publish(client, keys.fused(job), _fused(job, 3))                    # a duplicate after completion
         assert wait_for(lambda: restarted.metrics.get("duplicate_frames_total") == 1, 10)

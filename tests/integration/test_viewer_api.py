@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import re
 import time
 
@@ -15,8 +16,10 @@ import numpy as np
 import pytest
 from fastapi import FastAPI
 
+from fusemap.mapping import MapperSettings
+from fusemap.mapping.object_map import sharpen
 from fusemap.runtime.bus import BusConfig, wait_for
-from fusemap.types.classes import CLASS_IDS, CLASS_LIST
+from fusemap.types.classes import BACKGROUND, CLASS_IDS, CLASS_LIST
 from proto import Control, FusedDetections, keys
 from services.api.app import create_app
 from services.api.routes import viewer
@@ -145,7 +148,12 @@ def test_the_evaluation_object_by_object(served):
     status = {o["id"]: o for o in ev["objects"]}
     assert status[by_class["chair"]]["status"] == "matched" and status[by_class["chair"]]["gt_index"] == 0
     assert status[by_class["chair"]]["spatial"] > 0.9 and status[by_class["chair"]]["label"] == pytest.approx(reported["chair"], abs=1e-4)
-    assert 0.5 < reported["chair"] < 0.8           # the detections' 0.8, times the chair's existence
+    # the detections' 0.8, sharpened as the map reports classes, times the chair's existence (3 hits at 0.9)
+    s = MapperSettings()
+    e = 1.0 / (1.0 + math.exp(-(math.log(s.prior / (1 - s.prior)) + 3 * 0.9 * s.hit_log_odds)))
+    row = np.full(C, 0.2 / (C - 1))
+    row[CLASS_IDS["chair"]] = 0.8
+    assert reported["chair"] == pytest.approx(sharpen(row, s.label_sharpness, CLASS_IDS[BACKGROUND])[CLASS_IDS["chair"]] * e, abs=1e-4)
     assert {status[by_class[c]]["status"] for c in ("table", "cup")} == {"false_positive"}
     assert (ev["TP"], ev["FP"], ev["FN"]) == (1, 2, 1)
 
