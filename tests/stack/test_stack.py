@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fusemap.runtime.bus import open_session, payload_bytes, wait_for
+from fusemap.runtime.bus import open_session, payload_bytes, publish, wait_for
 from fusemap.runtime.stack import pid_alive, plan, read_state, stack_bus
 from fusemap.runtime.wire import frame_message
 from proto import Control, ErrorReply, FrameMessage, keys
@@ -232,11 +232,11 @@ def test_a_live_job_maps_the_frames_a_robot_bridge_publishes(stack, api):
     try:
         n = 0
         for f in world.frames(10, 320, 240):
-            bridge.put(keys.frames(job), frame_message(job, f).encode())
+            publish(bridge, keys.frames(job), frame_message(job, f).encode())   # BLOCK, as a bridge must
             n += 1
             time.sleep(0.15)
         assert wait_for(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 60)
-        bridge.put(keys.control(job), Control(job, "end-of-stream", frames=n).encode())
+        publish(bridge, keys.control(job), Control(job, "end-of-stream", frames=n).encode())
         assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "completed", 60)
     finally:
         bridge.close()
