@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusemap.ops.geometry import voxel_centres, voxel_keys
+from fusemap.types import LARGE_CLASSES, top_labels
 
 
 @dataclass
@@ -68,6 +69,20 @@ class MapperSettings:
 GEOMETRY_BRANCHES = ("3d", "2d")     # the columns of TrackedObject.held
 
 
+class SizeRule:
+    """The paper's size rule over a class list: whose geometry an object of a label takes, the
+    3D branch's for a large class, the 2D branch's for a small one (fusion's rule, by the same
+    top label)."""
+
+    def __init__(self, class_list):
+        self.class_list = tuple(class_list)
+        self._branch = np.array(["3d" if c in LARGE_CLASSES else "2d" for c in self.class_list])
+
+    def branch(self, probs: np.ndarray) -> str:
+        """``3d`` or ``2d`` for a distribution (or score-weighted sum of them) over the class list."""
+        return str(self._branch[top_labels(np.asarray(probs)[None], self.class_list)[0]])
+
+
 def _tally(keys: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
     """Sorted unique keys with each of ``values`` summed per key."""
     unique, inverse = np.unique(keys, return_inverse=True)
@@ -102,7 +117,7 @@ class TrackedObject:
     seen: np.ndarray = None            # per voxel: detections of the object in frames that saw the voxel
     measured: bool = False             # whether any detection came with its points (not only a box)
     held: np.ndarray = None            # (K, 2) per voxel: detections with 3D-branch / 2D-branch geometry that put a point there
-    geometry: np.ndarray = None        # per class index: "3d", "2d" or "" - whose geometry the size rule takes (set by the map)
+    geometry: SizeRule | None = None   # the map's size rule (None: no branch's points preferred)
     sightings: list = field(default_factory=list)      # [seq, branch or None], by seq, the latest kept
     branch_counts: dict = field(default_factory=dict)  # branch -> observations of that provenance
     _cache: tuple | None = field(default=None, repr=False, compare=False)
@@ -128,14 +143,14 @@ class TrackedObject:
             held = np.zeros((len(new), 2), np.int64)
             if branch in GEOMETRY_BRANCHES:
                 held[:, GEOMETRY_BRANCHES.index(branch)] = 1
-        self.keys, self.counts, self.seen, h3, h2 = _tally(
+        self.keys, self.counts, self.seen, *held = _tally(
             np.concatenate([self.keys, new]), np.concatenate([self.counts, counts]), np.concatenate([self.seen, seen]),
-            np.concatenate([self.held[:, 0], held[:, 0]]), np.concatenate([self.held[:, 1], held[:, 1]]))
+            *np.concatenate([self.held, held]).T)
         while len(self.keys) > s.max_voxels:        # coarsen: the object's grid doubles
             self.voxel *= 2.0
-            self.keys, self.counts, self.seen, h3, h2 = _tally(
-                voxel_keys(voxel_centres(self.keys, self.voxel / 2.0), self.voxel), self.counts, self.seen, h3, h2)
-        self.held = np.stack([h3, h2], axis=1)
+            self.keys, self.counts, self.seen, *held = _tally(
+                voxel_keys(voxel_centres(self.keys, self.voxel / 2.0), self.voxel), self.counts, self.seen, *held)
+        self.held = np.stack(held, axis=1)
         self._cache = None
 
     def saw(self, visible: np.ndarray, added: np.ndarray) -> None:
@@ -187,11 +202,12 @@ class TrackedObject:
         return P[keep] if keep.sum() >= 4 else P
 
     def geometry_branch(self) -> str:
-        """Whose points make its box by the size rule on its label: ``3d`` for a large class,
-        ``2d`` for a small one, "" when the map did not say."""
+        """Whose points make its box by the size rule on its top label (:func:`top_labels`, as
+        fusion decides): ``3d`` for a large class, ``2d`` for a small one, "" when the map did
+        not say."""
         if self.geometry is None or self.weight <= 0:
             return ""
-        return str(self.geometry[int(np.argmax(self.label_sum))])
+        return self.geometry.branch(self.label_sum)
 
     def bounds(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
         """Its box: from its supported voxels' centres (:meth:`supported`) trimmed per axis, which the

@@ -43,11 +43,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fusemap.mapping.evidence import MapperSettings, TrackedObject, box_grid
+from fusemap.mapping.evidence import MapperSettings, SizeRule, TrackedObject, box_grid
 from fusemap.mapping.visibility import seen_objects, visible_points
 from fusemap.ops.assignment import linear_sum_assignment
 from fusemap.ops.geometry import cuboid_volume, intersection_volume, iou_matrix, voxel_keys
-from fusemap.types import CLASS_LIST, LARGE_CLASSES, Cuboids, DepthView, MapObjects, top_labels
+from fusemap.types import CLASS_LIST, Cuboids, DepthView, MapObjects, top_labels
 
 BRANCHES = ("2d", "3d", "both")        # fusion's provenance of a detection
 
@@ -144,8 +144,7 @@ class ObjectMap:
         self.missing: list[int] | None = None   # the announced seqs it completed without (None: not known)
         self.poses: dict[int, list] = {}   # seq -> the camera pose T_map_cam's top 3 rows (12 floats)
         self._background = self.class_list.index("background") if "background" in self.class_list else None
-        self.geometry = np.array(["3d" if c in LARGE_CLASSES else "" if i == self._background else "2d"
-                                   for i, c in enumerate(self.class_list)])   # per class: whose points make its box (the size rule)
+        self.geometry = SizeRule(self.class_list)      # whose points make an object's box
         self._changes: set[int] = set()    # ids of objects added, changed or removed since mark_saved()
 
     # -- updates -----------------------------------------------------------------------------
@@ -275,7 +274,7 @@ class ObjectMap:
         """Whose geometry a detection carries: its branch's, or for one both branches found, the
         size rule's on its label (as fusion chose); None when its provenance is not known."""
         if d.branch == "both":
-            return self.geometry[int(np.argmax(d.probs))] or None
+            return self.geometry.branch(d.probs)
         return d.branch if d.branch in ("3d", "2d") else None
 
     def _count_misses(self, seq: int, view: DepthView, detected: set) -> list[int]:
@@ -487,7 +486,7 @@ def _object_dict(o: TrackedObject) -> dict:
             "misses": o.misses, "last_hit": o.last_hit, "hit_weight": o.hit_weight, "last_score": o.last_score, "measured": o.measured, "sightings": o.sightings, "branch_counts": o.branch_counts}
 
 
-def _object_from_dict(o: dict, s: MapperSettings, geometry: np.ndarray | None = None) -> TrackedObject:
+def _object_from_dict(o: dict, s: MapperSettings, geometry: SizeRule | None = None) -> TrackedObject:
     """One saved object (``geometry``: its map's :attr:`ObjectMap.geometry`); a map saved before
     objects kept points gets a grid over its boxes, one saved before they kept whose points
     they were, none of their points preferred by the size rule."""
