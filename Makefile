@@ -11,7 +11,7 @@ DEMO_KEEP  ?=
 # the newest job's id, from the API (the demo's viewer URL names it)
 DEMO_LAST_JOB = import json, sys, urllib.request; print(json.load(urllib.request.urlopen(f"http://127.0.0.1:{sys.argv[1]}/jobs", timeout=10))["jobs"][-1]["id"])
 
-.PHONY: install install-train system-deps browser-deps demo test test-fast bench train train-2d train-3d clean
+.PHONY: install install-train system-deps browser-deps demo test test-fast bench train train-2d train-3d class-sizes clean
 
 install: $(VENV)/.installed
 install-train: $(VENV)/.installed-train
@@ -68,7 +68,7 @@ test-fast: install install-train
 	$(BIN)/python -m pytest -m "not slow"
 
 # Reproducible training from fixed seeds on the CPU; each writes the ONNX file and its model card.
-train: train-2d train-3d
+train: train-2d train-3d class-sizes
 
 train-2d: install-train
 	$(BIN)/python -m training.train_instance2d --out fusemap/models/weights/instance2d.onnx
@@ -76,6 +76,10 @@ train-2d: install-train
 train-3d: install-train
 	$(BIN)/python -m training.train_pointcls --out fusemap/models/weights/pointcls.onnx
 	$(BIN)/python -m training.train_votenet --out fusemap/models/weights/votenet.onnx
+
+# the mapper's class-size prior, from the train split's ground truth (about a second)
+class-sizes: install
+	$(BIN)/python -m training.class_sizes --out fusemap/mapping/class_sizes.json
 
 bench: install
 	$(BIN)/python bench/bench_sim.py

@@ -22,8 +22,10 @@ saw its place is pruned while a small object the detector finds every third fram
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -37,6 +39,9 @@ class MapperSettings:
     min_agreement: float = 0.5         # Bhattacharyya coefficient of the label distributions
     merge_overlap: float = 0.5         # two objects merge: IoU, containment or point share inside
     merge_agreement: float = 0.5
+    piece_gap: float = 0.1             # metres: side-by-side pieces of a large object this close may merge
+    piece_fill: float = 0.8            # ... when their footprints fill this share of the merged footprint
+    piece_size: float = 1.5            # ... and it is at most this times the class's largest size (class_sizes.json)
     voxel: float = 0.02                # metres: an object's point grid (the detectors thin to the same)
     max_voxels: int = 4000             # per object; past it the object's grid coarsens
     trim_percentile: float = 3.0       # per axis, of an object's voxels (chosen on val over 1, 2, 4, 5)
@@ -67,16 +72,29 @@ class MapperSettings:
 
 
 GEOMETRY_BRANCHES = ("3d", "2d")     # the columns of TrackedObject.held
+CLASS_SIZES = Path(__file__).resolve().parent / "class_sizes.json"   # written by training/class_sizes.py
+
+
+def load_class_sizes(path=CLASS_SIZES) -> dict[str, float]:
+    """{class: its largest horizontal extent in the train split, metres} (training/class_sizes.py)."""
+    return {str(c): float(v) for c, v in json.loads(Path(path).read_text())["largest"].items()}
 
 
 class SizeRule:
     """The paper's size rule over a class list: whose geometry an object of a label takes, the
     3D branch's for a large class, the 2D branch's for a small one (fusion's rule, by the same
-    top label)."""
+    top label); and how large an object of each class gets (``largest``, metres, NaN for a
+    class the size table does not know: :func:`load_class_sizes`)."""
 
-    def __init__(self, class_list):
+    def __init__(self, class_list, sizes: dict[str, float] | None = None):
         self.class_list = tuple(class_list)
         self._branch = np.array(["3d" if c in LARGE_CLASSES else "2d" for c in self.class_list])
+        sizes = load_class_sizes() if sizes is None else sizes
+        self._largest = np.array([sizes.get(c, np.nan) for c in self.class_list], np.float64)
+
+    def largest(self, probs: np.ndarray) -> float:
+        """The largest known size of the top label of a distribution (NaN when not known)."""
+        return float(self._largest[top_labels(np.asarray(probs)[None], self.class_list)[0]])
 
     def branch(self, probs: np.ndarray) -> str:
         """``3d`` or ``2d`` for a distribution (or score-weighted sum of them) over the class list."""

@@ -14,7 +14,10 @@ Per frame (:meth:`ObjectMap.integrate`):
    from the frame's subsampled depth) and did not detect counts a miss.
 3. **Merging**: an object that changed and a neighbour whose points lie mostly inside it (or it
    in them), with agreeing labels, are one object seen in pieces (a long table seen one part at
-   a time): they merge. Objects whose existence fell near zero are removed.
+   a time): they merge. So do two objects of a large class lying side by side when the box
+   around both is no larger than their class gets (``class_sizes.json``, from the train split's
+   ground truth): the halves of a conference table, not two chairs. Objects whose existence
+   fell near zero are removed.
 
 At end of stream (:meth:`ObjectMap.finish`) every pair is checked for merging once more and
 objects whose existence is below ``min_existence`` are pruned; the map keeps (and saves) the
@@ -88,6 +91,24 @@ def overlap(ca, ea, cb, eb) -> np.ndarray:
     small = np.minimum(cuboid_volume(ea)[:, None], cuboid_volume(eb)[None, :])
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(small > 0, inter / small, 0.0)
+
+
+def side_by_side(ca, ea, cb, eb, gap: float, fill: float) -> float:
+    """Two boxes as two pieces of one: the size of the box around both (its longer horizontal
+    side, metres) when their footprints are at most ``gap`` apart, their heights overlap by most
+    of the lower one and their footprints fill at least ``fill`` of the footprint around both (two
+    halves of a table top, not a chair beside a table's corner); 0 when they are not."""
+    la, ha, lb, hb = ca - ea / 2, ca + ea / 2, cb - eb / 2, cb + eb / 2
+    if np.any(np.maximum(la - hb, lb - ha)[:2] > gap):
+        return 0.0
+    if min(ha[2], hb[2]) - max(la[2], lb[2]) < 0.5 * min(ea[2], eb[2]):
+        return 0.0
+    lo, hi = np.minimum(la, lb)[:2], np.maximum(ha, hb)[:2]
+    inter = np.prod(np.clip(np.minimum(ha, hb)[:2] - np.maximum(la, lb)[:2], 0.0, None))
+    around = float(np.prod(hi - lo))
+    if around <= 0 or (ea[0] * ea[1] + eb[0] * eb[1] - inter) / around < fill:
+        return 0.0
+    return float(np.max(hi - lo))
 
 
 def share_inside(points: np.ndarray, centroid: np.ndarray, extent: np.ndarray, margin: float = 0.0) -> float:
@@ -295,7 +316,8 @@ class ObjectMap:
     def _mergeable(self, a: TrackedObject, b: TrackedObject, iou: float) -> bool:
         """Same top label, agreeing distributions, and ``iou`` (:func:`overlap`: the smaller
         box's share inside the larger, so the side of a table seen alone joins the table seen
-        from above) or most of one's voxels shared with the other."""
+        from above) or most of one's voxels shared with the other, or, for a large class, the
+        two lie side by side (:meth:`_pieces`)."""
         s = self.settings
         pa, pb = a.probs[None], b.probs[None]
         if top_labels(pa, self.class_list)[0] != top_labels(pb, self.class_list)[0]:
@@ -304,7 +326,23 @@ class ObjectMap:
             return False
         if iou >= s.merge_overlap:
             return True
-        return shared_voxels(a, b) >= s.merge_overlap
+        return shared_voxels(a, b) >= s.merge_overlap or self._pieces(a, b)
+
+    def _pieces(self, a: TrackedObject, b: TrackedObject) -> bool:
+        """Two objects of a large class that lie side by side (:func:`side_by_side`) and together
+        are no larger than ``piece_size`` times their class's largest size: the 3D branch sees a
+        long table between the chairs and the things on it as pieces that neither contain nor
+        share voxels with each other; two chairs side by side would make a chair twice too wide
+        (val 40 frames, fused+propsel day / night 0.442 / 0.458 -> 0.455 / 0.471; without the size
+        bound the 2d map's adjacent chairs merge, 0.400 -> 0.384 by day)."""
+        s = self.settings
+        if self.geometry.branch(a.label_sum) != "3d":
+            return False
+        largest = self.geometry.largest(a.label_sum)
+        if not np.isfinite(largest):
+            return False
+        size = side_by_side(*a.cuboid(s), *b.cuboid(s), s.piece_gap, s.piece_fill)
+        return 0.0 < size <= s.piece_size * largest
 
     def _merge(self, candidates) -> list[int]:
         """Merge each of ``candidates`` with the objects it is a piece of; the ids merged away.
@@ -333,7 +371,8 @@ class ObjectMap:
             a = self.objects[i]
             ca, ea = a.cuboid(self.settings)
             geo = overlap(ca[None], ea[None], oc[rows], oe[rows])[0]
-            for k in np.flatnonzero(geo > 0):                # the objects it touches
+            near = overlap(ca[None], ea[None] + self.settings.piece_gap, oc[rows], oe[rows] + self.settings.piece_gap)[0]
+            for k in np.flatnonzero((geo > 0) | (near > 0)):  # the objects it touches or nearly does
                 b = self.objects.get(int(ids[k]))
                 if b is None or i not in self.objects or not self._mergeable(self.objects[i], b, geo[k]):
                     continue

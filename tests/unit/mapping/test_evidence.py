@@ -124,6 +124,43 @@ def test_the_side_of_a_table_seen_alone_joins_the_table_seen_whole():
     assert sorted(m.snapshot().label_names) == ["cup", "table"]
 
 
+def table_piece(x0: float, x1: float, y0: float = 0.0, y1: float = 1.4, z: float = 0.75) -> np.ndarray:
+    """A piece of a table top and the front edge below it, from x0 to x1."""
+    return np.vstack([face([x0, y0, z], [x1, y1, z], 16), face([x0, y0, z - 0.3], [x1, y0, z], 16)])
+
+
+def side_by_side_in_every_frame(pieces, cls: str, settings: MapperSettings | None = None) -> ObjectMap:
+    m = ObjectMap("j", settings=settings)
+    for seq in range(4):
+        m.integrate(seq, Cuboids.cat([detection(p, cls, branch="3d") for p in pieces]))
+    m.finish()
+    return m
+
+
+def test_the_pieces_of_a_long_table_seen_side_by_side_become_one_table():
+    # a 4 m conference table the 3D branch sees as two halves between the chairs: neither box
+    # holds the other, they share no voxel, and both are detected in every frame
+    pieces = [table_piece(0.0, 1.95), table_piece(2.03, 4.0)]
+    objs = side_by_side_in_every_frame(pieces, "table").snapshot()
+    assert len(objs) == 1 and objs.label_names == ["table"]
+    assert abs(objs.extents[0, 0] - 4.0) < 0.1 and abs(objs.extents[0, 1] - 1.4) < 0.1
+    # pieces a metre apart are two tables
+    apart = side_by_side_in_every_frame([table_piece(0.0, 1.5), table_piece(2.5, 4.0)], "table").snapshot()
+    assert len(apart) == 2
+
+
+def test_two_chairs_side_by_side_stay_two_chairs():
+    # two chairs 5 cm apart fill the box around both as two table halves do, but a box
+    # 1.05 m wide is no chair (the class's largest in the train split is about 0.6 m)
+    chairs = [table_piece(0.0, 0.5, 0.0, 0.5, 0.45), table_piece(0.55, 1.05, 0.0, 0.5, 0.45)]
+    objs = side_by_side_in_every_frame(chairs, "chair").snapshot()
+    assert objs.label_names == ["chair", "chair"]
+    assert np.allclose(sorted(objs.extents[:, 0]), [0.5, 0.5], atol=0.05)
+    # the bound is what keeps them apart
+    unbounded = side_by_side_in_every_frame(chairs, "chair", MapperSettings(piece_size=100.0)).snapshot()
+    assert unbounded.label_names == ["chair"]
+
+
 def test_a_box_spans_its_points_not_the_faces_of_their_voxels():
     # a 10 cm cube's faces: the box is 10 cm wide, not 12 (the 2 cm voxels' faces around it)
     cube = np.vstack([face([0, 0, 0.5], [0.1, 0.1, 0.5], 11), face([0, 0, 0.6], [0.1, 0.1, 0.6], 11),
