@@ -5,7 +5,9 @@
   a cup, the wall behind a monitor are dropped), and the points' axis-aligned box in the map
   frame (through ``T_map_cam``) is the instance's cuboid.
 - :func:`depthseg_labelled` (depthseg+2d): depth-segmentation segments, each labelled by the 2D
-  mask it overlaps most; the segments of one mask are one object.
+  mask it overlaps most; the segments of one mask are one object; a mask that labels no
+  segment (an object too small to be one) takes its pixels near its median depth, as in
+  Algorithm 1.
 """
 
 from __future__ import annotations
@@ -72,8 +74,9 @@ def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points
     for mask, probs, score in zip(instances.masks, instances.probs, instances.scores):
         pixels = np.flatnonzero(mask_object_pixels(seg, mask))
         if len(pixels) < min_points:
-            pixels = mask_depth_pixels(seg, mask)
-        if len(pixels) < min_points:
+            row = _mask_depth_row(seg, mask, probs, score, min_points, trim_percentile)
+            if row is not None:
+                rows.append(row)
             continue
         points = points_cam[pixels].astype(np.float64)
         if seg.T_map_cam is not None:
@@ -83,30 +86,52 @@ def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points
     return _cuboids(rows, instances.class_list)
 
 
+def _mask_depth_row(seg: DepthSegmentation, mask, probs, score, min_points: int, trim_percentile: float):
+    """The cuboid row of a mask from its pixels near its median depth (:func:`mask_depth_pixels`),
+    None when fewer than ``min_points`` have depth."""
+    pixels = mask_depth_pixels(seg, mask)
+    if len(pixels) < min_points:
+        return None
+    points = seg.points_cam.reshape(-1, 3)[pixels].astype(np.float64)
+    if seg.T_map_cam is not None:
+        points = transform_points(seg.T_map_cam, points)
+    centroid, extent = fit_box(points, trim_percentile)
+    return centroid, extent, probs, score, len(pixels), box_points(points, centroid, extent)
+
+
 def depthseg_labelled(seg: DepthSegmentation, instances: Instances2D, min_points: int, trim_percentile: float,
                       min_overlap: float = 0.5) -> Cuboids:
     """RVSU's depthseg+2d baseline: each object segment takes the label of the 2D mask covering
     most of it (at least ``min_overlap`` of its pixels); the segments one mask labels are one
-    object (the pieces depth segmentation cut it into), their points' box its cuboid; segments no
-    mask covers are dropped."""
+    object (the pieces depth segmentation cut it into), their points' box its cuboid, its score
+    the mask's times the share of those segments' pixels inside it; segments no mask covers are
+    dropped. A mask that labels no segment (an object smaller than depth segmentation's smallest
+    segment, a cup or a phone) takes its pixels near its median depth, as Algorithm 1 does
+    (:func:`mask_depth_pixels`)."""
     masks = np.asarray(instances.masks, bool)
-    segments = seg.object_labels
-    if not len(segments) or not len(masks):
+    if not len(masks):
         return Cuboids.empty(instances.class_list)
-    counts = seg.counts()
-    flat = seg.labels.ravel()
-    cover = np.stack([np.bincount(flat[m.ravel()], minlength=seg.n_segments + 1) for m in masks])  # (M, S+1)
-    share = cover[:, segments] / np.maximum(counts[segments], 1)
-    best = share.argmax(axis=0)
-    labelled = share[best, np.arange(len(segments))] >= min_overlap
-    rows = []
-    for mask_index in np.unique(best[labelled]):
-        mine = segments[labelled & (best == mask_index)]
-        points = np.concatenate([seg.points(int(s)) for s in mine])
-        if len(points) < min_points:
-            continue
-        covered = cover[mask_index, mine].sum() / max(counts[mine].sum(), 1)
-        centroid, extent = fit_box(points, trim_percentile)
-        rows.append((centroid, extent, instances.probs[mask_index], instances.scores[mask_index] * covered,
-                     len(points), box_points(points, centroid, extent)))
+    segments = seg.object_labels
+    rows, labelled_masks = [], set()
+    if len(segments):
+        counts = seg.counts()
+        flat = seg.labels.ravel()
+        cover = np.stack([np.bincount(flat[m.ravel()], minlength=seg.n_segments + 1) for m in masks])  # (M, S+1)
+        share = cover[:, segments] / np.maximum(counts[segments], 1)
+        best = share.argmax(axis=0)
+        labelled = share[best, np.arange(len(segments))] >= min_overlap
+        for mask_index in np.unique(best[labelled]):
+            labelled_masks.add(int(mask_index))
+            mine = segments[labelled & (best == mask_index)]
+            points = np.concatenate([seg.points(int(s)) for s in mine])
+            if len(points) < min_points:
+                continue
+            covered = cover[mask_index, mine].sum() / max(counts[mine].sum(), 1)
+            centroid, extent = fit_box(points, trim_percentile)
+            rows.append((centroid, extent, instances.probs[mask_index], instances.scores[mask_index] * covered,
+                         len(points), box_points(points, centroid, extent)))
+    for i in sorted(set(range(len(masks))) - labelled_masks):
+        row = _mask_depth_row(seg, masks[i], instances.probs[i], instances.scores[i], min_points, trim_percentile)
+        if row is not None:
+            rows.append(row)
     return _cuboids(rows, instances.class_list)

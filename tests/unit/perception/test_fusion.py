@@ -105,6 +105,38 @@ def test_algorithm1_rectifies_objects_too_small_to_be_a_depth_segment():
     assert np.median(inside) > 0.5                         # and the boxes are on the objects
 
 
+def test_depthseg_plus_2d_maps_objects_too_small_to_be_a_depth_segment():
+    # the baseline labels segments with masks; a cup's mask labels none (too small to be a
+    # segment) and takes its pixels near its median depth, as Algorithm 1 does
+    from fusemap.perception.rectify import depthseg_labelled
+    from fusemap.types.classes import SMALL_CLASSES
+    world = World.build("office:5")
+    poses, _ = world.trajectory()
+    K = world.intrinsics(320, 240)
+    boxes = {o["id"]: o for o in world.ground_truth()["objects"]}
+    tried, inside = 0, []
+    for i in range(0, len(poses), 10):
+        out = world.render(poses[i], 320, 240, i)
+        seg = segment_depth(out.depth, K, poses[i])
+        ids, inst = _oracle_instances(world, out, min_px=20)
+        for k, j in enumerate(ids):
+            mask = inst.masks[k]
+            under = seg.labels[mask]
+            own = [lab for lab in np.unique(under[under > 0]) if (under == lab).sum() >= 0.5 * (seg.labels == lab).sum()]
+            if world.instance_classes[int(j)] not in SMALL_CLASSES or own:
+                continue
+            tried += 1
+            one = Instances2D(inst.boxes[k:k + 1], inst.masks[k:k + 1], inst.probs[k:k + 1], inst.scores[k:k + 1])
+            got = depthseg_labelled(seg, one, 20, 2.0)
+            if len(got):
+                g = boxes[int(j)]
+                inside.append(float(intersection_volume(got.centroids, got.extents, np.array([g["centroid"]]),
+                                                        np.array([g["extent"]]))[0, 0] / cuboid_volume(got.extents)[0]))
+    assert tried >= 15
+    assert len(inside) >= 0.5 * tried                      # without the fallback: none
+    assert np.median(inside) > 0.5
+
+
 def test_depthseg_plus_2d_labels_segments_with_the_masks_over_them(scene):
     world, T, out = scene
     ids, inst = _oracle_instances(world, out)
