@@ -41,7 +41,7 @@ class MapperSettings:
     merge_agreement: float = 0.5
     piece_gap: float = 0.1             # metres: side-by-side pieces of a large object this close may merge
     piece_fill: float = 0.8            # ... when their footprints fill this share of the merged footprint
-    piece_size: float = 1.5            # ... and it is at most this times the class's largest size (class_sizes.json)
+    size_bound: float = 1.5            # an object's box, merged pieces' too, is at most this times its class's largest size (class_sizes.json)
     voxel: float = 0.02                # metres: an object's point grid (the detectors thin to the same)
     max_voxels: int = 4000             # per object; past it the object's grid coarsens
     trim_percentile: float = 3.0       # per axis, of an object's voxels (chosen on val over 1, 2, 4, 5)
@@ -105,6 +105,17 @@ def _tally(keys: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
     """Sorted unique keys with each of ``values`` summed per key."""
     unique, inverse = np.unique(keys, return_inverse=True)
     return (unique, *(np.bincount(inverse, v, len(unique)).astype(np.int64) for v in values))
+
+
+def densest_window(x: np.ndarray, weights: np.ndarray, width: float) -> tuple[float, float]:
+    """The first and last of the values ``x`` in the window ``width`` wide that holds the most
+    ``weights`` (the window starts at one of the values)."""
+    order = np.argsort(x, kind="stable")
+    xs, cumulative = x[order], np.cumsum(np.asarray(weights, np.float64)[order])
+    last = np.searchsorted(xs, xs + width, side="right") - 1
+    held = cumulative[last] - np.concatenate([[0.0], cumulative[:-1]])
+    k = int(np.argmax(held))
+    return float(xs[k]), float(xs[last[k]])
 
 
 def box_grid(centroid, extent, n: int = 3) -> np.ndarray:
@@ -210,14 +221,17 @@ class TrackedObject:
         times they could (a mask that bled onto the wall behind once does not make the wall the
         object's), and with ``size_rule`` of those the ones the size rule's branch put there
         (:meth:`geometry_branch`) when it put at least 4; all its voxels if too few pass."""
-        P = self.points()
+        return self.points()[self._supported_voxels(s)]
+
+    def _supported_voxels(self, s: MapperSettings) -> np.ndarray:
+        """The voxels of :meth:`supported`, as a mask."""
         keep = self.counts >= s.min_support * np.maximum(self.seen, 1)
         branch = self.geometry_branch() if s.size_rule else ""
         if branch:
             mine = keep & (self.held[:, GEOMETRY_BRANCHES.index(branch)] > 0)
             if mine.sum() >= 4:
                 keep = mine
-        return P[keep] if keep.sum() >= 4 else P
+        return keep if keep.sum() >= 4 else np.ones(len(self.keys), bool)
 
     def geometry_branch(self) -> str:
         """Whose points make its box by the size rule on its top label (:func:`top_labels`, as
@@ -234,7 +248,8 @@ class TrackedObject:
         if not self.measured:
             lo = np.percentile(np.asarray(self.lows), 15.0, axis=0)
             return lo, np.maximum(np.percentile(np.asarray(self.highs), 85.0, axis=0), lo)
-        P = self.supported(s)
+        voxels = self._supported_voxels(s)
+        P = self.points()[voxels]
         if len(P) >= 20 and s.trim_percentile > 0:
             lo, hi = np.percentile(P, [s.trim_percentile, 100.0 - s.trim_percentile], axis=0)
         else:
@@ -247,6 +262,26 @@ class TrackedObject:
         if s.boxes_extend and self.lows:         # every branch's boxes (only the size rule's: val 0.435 -> 0.430)
             lo = np.minimum(lo, np.median(np.asarray(self.lows), axis=0))
             hi = np.maximum(hi, np.median(np.asarray(self.highs), axis=0))
+        return self._within_class_size(lo, hi, P, self.counts[voxels], s)
+
+    def _within_class_size(self, lo, hi, P, weights, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
+        """The box kept, along x and y, within ``size_bound`` times the largest size of its class
+        (:meth:`SizeRule.largest`): where it is wider, the window of that width over its points
+        that holds the most detections (``weights``: per point, the detections that put it
+        there). A 2D mask that ran onto the books beside a book, the table around a bottle,
+        the table behind a chair makes a box twice too wide; the object is where most
+        detections put it (val 40 frames, fused+propsel day / night 0.455 / 0.471 -> 0.466 /
+        0.481, ``2d`` 0.402 -> 0.435 by day)."""
+        if self.geometry is None or self.weight <= 0:
+            return lo, hi
+        width = s.size_bound * self.geometry.largest(self.label_sum)
+        if not np.isfinite(width) or np.all(hi[:2] - lo[:2] <= width):
+            return lo, hi
+        lo, hi = lo.copy(), hi.copy()
+        for axis in (0, 1):
+            if hi[axis] - lo[axis] > width:
+                start, end = densest_window(P[:, axis], weights, width)
+                lo[axis], hi[axis] = max(lo[axis], start), min(hi[axis], end)
         return lo, hi
 
     def cuboid(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:

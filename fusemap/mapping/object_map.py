@@ -330,7 +330,7 @@ class ObjectMap:
 
     def _pieces(self, a: TrackedObject, b: TrackedObject) -> bool:
         """Two objects of a large class that lie side by side (:func:`side_by_side`) and together
-        are no larger than ``piece_size`` times their class's largest size: the 3D branch sees a
+        are no larger than ``size_bound`` times their class's largest size: the 3D branch sees a
         long table between the chairs and the things on it as pieces that neither contain nor
         share voxels with each other; two chairs side by side would make a chair twice too wide
         (val 40 frames, fused+propsel day / night 0.442 / 0.458 -> 0.455 / 0.471; without the size
@@ -342,7 +342,7 @@ class ObjectMap:
         if not np.isfinite(largest):
             return False
         size = side_by_side(*a.cuboid(s), *b.cuboid(s), s.piece_gap, s.piece_fill)
-        return 0.0 < size <= s.piece_size * largest
+        return 0.0 < size <= s.size_bound * largest
 
     def _merge(self, candidates) -> list[int]:
         """Merge each of ``candidates`` with the objects it is a piece of; the ids merged away.

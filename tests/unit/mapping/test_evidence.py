@@ -68,7 +68,8 @@ def test_the_size_rule_picks_whose_points_make_the_box():
     cup_saucer = face([1.94, 0, 0.72], [2.14, 0, 0.85], 8)
     extents = {}
     for rule in (True, False):
-        m = ObjectMap("j", settings=MapperSettings(size_rule=rule))
+        # no bound on class sizes here: without the size rule it would narrow the chair too
+        m = ObjectMap("j", settings=MapperSettings(size_rule=rule, size_bound=100.0))
         for seq in range(8):
             bled = seq in (1, 4, 6)                         # three frames of eight
             m.integrate(seq, Cuboids.cat([
@@ -157,8 +158,29 @@ def test_two_chairs_side_by_side_stay_two_chairs():
     assert objs.label_names == ["chair", "chair"]
     assert np.allclose(sorted(objs.extents[:, 0]), [0.5, 0.5], atol=0.05)
     # the bound is what keeps them apart
-    unbounded = side_by_side_in_every_frame(chairs, "chair", MapperSettings(piece_size=100.0)).snapshot()
+    unbounded = side_by_side_in_every_frame(chairs, "chair", MapperSettings(size_bound=100.0)).snapshot()
     assert unbounded.label_names == ["chair"]
+
+
+def test_a_box_stays_within_the_size_its_class_gets():
+    # a bottle (at most 9 cm across in the train split) whose masks run onto the table beside it
+    # in every frame, half of them to the left, half to the right: its box stays where every
+    # detection put points, no wider than 1.5 times the largest bottle
+    bottle = np.vstack([face([0.0, 0.0, 0.75], [0.07, 0.0, 1.0], 8), face([0.0, 0.0, 0.75], [0.0, 0.07, 1.0], 8)])
+    left, right = face([-0.25, 0.0, 0.75], [0.0, 0.07, 0.75], 8), face([0.07, 0.0, 0.75], [0.3, 0.07, 0.75], 8)
+    def mapped(settings=None):
+        m = ObjectMap("j", settings=settings)
+        for seq in range(6):
+            m.integrate(seq, detection(np.vstack([bottle, left if seq % 2 else right]), "bottle"))
+        m.finish()
+        return m.snapshot()
+    objs = mapped()
+    assert objs.label_names == ["bottle"]
+    lo, hi = objs.centroids[0, 0] - objs.extents[0, 0] / 2, objs.centroids[0, 0] + objs.extents[0, 0] / 2
+    assert objs.extents[0, 0] <= 1.5 * 0.09 + 0.01
+    assert min(hi, 0.07) - max(lo, 0.0) >= 0.05                       # and it holds the bottle
+    assert abs(objs.extents[0, 1] - 0.07) < 0.03                      # the narrow side is untouched
+    assert mapped(MapperSettings(size_bound=100.0)).extents[0, 0] > 0.4   # the bound is what does it
 
 
 def test_a_box_spans_its_points_not_the_faces_of_their_voxels():
