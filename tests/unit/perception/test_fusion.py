@@ -73,42 +73,10 @@ def test_algorithm1_keeps_the_objects_own_points_where_a_box_crop_takes_the_back
     assert np.median(ours) > 0.7 and np.median(naive) < 0.2
 
 
-def test_algorithm1_rectifies_objects_too_small_to_be_a_depth_segment():
-    # cups, phones, books of 20-40 pixels: depth segmentation drops segments that small, the
-    # mask's own pixels near its median depth still give the object's box
-    from fusemap.perception.depthseg import mask_object_pixels
-    from fusemap.perception.rectify import rectify_instances
-    from fusemap.types.classes import SMALL_CLASSES
-    world = World.build("office:5")
-    poses, _ = world.trajectory()
-    K = world.intrinsics(320, 240)
-    boxes = {o["id"]: o for o in world.ground_truth()["objects"]}
-    tried, inside = 0, []
-    for i in range(0, len(poses), 10):
-        out = world.render(poses[i], 320, 240, i)
-        seg = segment_depth(out.depth, K, poses[i])
-        ids, inst = _oracle_instances(world, out, min_px=20)
-        small = [k for k, j in enumerate(ids) if world.instance_classes[int(j)] in SMALL_CLASSES
-                 and mask_object_pixels(seg, inst.masks[k]).sum() < 20]
-        if not small:
-            continue
-        tried += len(small)
-        for k in small:
-            one = Instances2D(inst.boxes[k:k + 1], inst.masks[k:k + 1], inst.probs[k:k + 1], inst.scores[k:k + 1])
-            rect = rectify_instances(seg, one, 20, 2.0)
-            if len(rect):
-                g = boxes[int(ids[k])]
-                inside.append(float(intersection_volume(rect.centroids, rect.extents, np.array([g["centroid"]]),
-                                                        np.array([g["extent"]]))[0, 0] / cuboid_volume(rect.extents)[0]))
-    assert tried >= 15
-    assert len(inside) >= 0.5 * tried                      # without the fallback: none
-    assert np.median(inside) > 0.5                         # and the boxes are on the objects
-
-
-def test_depthseg_plus_2d_maps_objects_too_small_to_be_a_depth_segment():
-    # the baseline labels segments with masks; a cup's mask labels none (too small to be a
-    # segment) and takes its pixels near its median depth, as Algorithm 1 does
-    from fusemap.perception.rectify import depthseg_labelled
+def _small_objects_mapped(rectify, unsegmented) -> tuple[int, list[float]]:
+    """Over office:5's frames, the small objects whose ground-truth mask ``unsegmented(seg,
+    mask)`` calls too small for depth segmentation, one at a time through ``rectify``: how
+    many, and the share of each box made that lies inside the object's ground-truth box."""
     from fusemap.types.classes import SMALL_CLASSES
     world = World.build("office:5")
     poses, _ = world.trajectory()
@@ -120,18 +88,39 @@ def test_depthseg_plus_2d_maps_objects_too_small_to_be_a_depth_segment():
         seg = segment_depth(out.depth, K, poses[i])
         ids, inst = _oracle_instances(world, out, min_px=20)
         for k, j in enumerate(ids):
-            mask = inst.masks[k]
-            under = seg.labels[mask]
-            own = [lab for lab in np.unique(under[under > 0]) if (under == lab).sum() >= 0.5 * (seg.labels == lab).sum()]
-            if world.instance_classes[int(j)] not in SMALL_CLASSES or own:
+            if world.instance_classes[int(j)] not in SMALL_CLASSES or not unsegmented(seg, inst.masks[k]):
                 continue
             tried += 1
             one = Instances2D(inst.boxes[k:k + 1], inst.masks[k:k + 1], inst.probs[k:k + 1], inst.scores[k:k + 1])
-            got = depthseg_labelled(seg, one, 20, 2.0)
+            got = rectify(seg, one, 20, 2.0)
             if len(got):
                 g = boxes[int(j)]
                 inside.append(float(intersection_volume(got.centroids, got.extents, np.array([g["centroid"]]),
                                                         np.array([g["extent"]]))[0, 0] / cuboid_volume(got.extents)[0]))
+    return tried, inside
+
+
+def test_algorithm1_rectifies_objects_too_small_to_be_a_depth_segment():
+    # cups, phones, books of 20-40 pixels: depth segmentation drops segments that small, the
+    # mask's own pixels near its median depth still give the object's box
+    from fusemap.perception.depthseg import mask_object_pixels
+    from fusemap.perception.rectify import rectify_instances
+    tried, inside = _small_objects_mapped(rectify_instances, lambda seg, m: mask_object_pixels(seg, m).sum() < 20)
+    assert tried >= 15
+    assert len(inside) >= 0.5 * tried                      # without the fallback: none
+    assert np.median(inside) > 0.5                         # and the boxes are on the objects
+
+
+def test_depthseg_plus_2d_maps_objects_too_small_to_be_a_depth_segment():
+    # the baseline labels segments with masks; a cup's mask labels none (too small to be a
+    # segment) and takes its pixels near its median depth, as Algorithm 1 does
+    from fusemap.perception.rectify import depthseg_labelled
+
+    def labels_no_segment(seg, mask):
+        under = seg.labels[mask]
+        return not any((under == lab).sum() >= 0.5 * (seg.labels == lab).sum() for lab in np.unique(under[under > 0]))
+
+    tried, inside = _small_objects_mapped(depthseg_labelled, labels_no_segment)
     assert tried >= 15
     assert len(inside) >= 0.5 * tried                      # without the fallback: none
     assert np.median(inside) > 0.5
