@@ -11,7 +11,10 @@ The paper's size rule holds for the map's boxes as for fusion's: each voxel know
 geometry put it there, and a large-class object's box comes from the voxels of the 3D branch's
 geometry, a small one's from the 2D branch's, when that branch measured it (a chair's 2D mask
 that ran onto the table beside it, a book's 3D segment that took the shelf, stay out of the box;
-val 40 frames, fused+propsel day / night 0.426 / 0.428 -> 0.435 / 0.443).
+val 40 frames, fused+propsel day / night 0.426 / 0.428 -> 0.435 / 0.443). Along x and y no box
+grows past ``size_bound`` times the largest object of its class in the train split
+(``class_sizes.json``, :meth:`SizeRule.largest`): where an object's voxels spread wider, its box
+is the window of that width holding the most detections' points.
 
 Existence: a hit when a frame detected the object, a miss when a frame saw where it is and did
 not detect it (:mod:`fusemap.mapping.visibility` decides). The log-odds of existence add
