@@ -25,6 +25,7 @@ saw its place is pruned while a small object the detector finds every third fram
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -80,7 +81,13 @@ CLASS_SIZES = Path(__file__).resolve().parent / "class_sizes.json"   # written b
 
 def load_class_sizes(path=CLASS_SIZES) -> dict[str, float]:
     """{class: its largest horizontal extent in the train split, metres} (training/class_sizes.py)."""
-    return {str(c): float(v) for c, v in json.loads(Path(path).read_text())["largest"].items()}
+    return dict(_read_class_sizes(str(path)))
+
+
+@functools.lru_cache(maxsize=4)
+def _read_class_sizes(path: str) -> tuple[tuple[str, float], ...]:
+    """The file read once per path: every map makes a SizeRule."""
+    return tuple((str(c), float(v)) for c, v in json.loads(Path(path).read_text())["largest"].items())
 
 
 class SizeRule:

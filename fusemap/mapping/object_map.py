@@ -371,8 +371,9 @@ class ObjectMap:
             a = self.objects[i]
             ca, ea = a.cuboid(self.settings)
             geo = overlap(ca[None], ea[None], oc[rows], oe[rows])[0]
-            near = overlap(ca[None], ea[None] + self.settings.piece_gap, oc[rows], oe[rows] + self.settings.piece_gap)[0]
-            for k in np.flatnonzero((geo > 0) | (near > 0)):  # the objects it touches or nearly does
+            gap = self.settings.piece_gap                    # boxes grown by it meet every box that touches
+            near = intersection_volume(ca[None], ea[None] + gap, oc[rows], oe[rows] + gap)[0]
+            for k in np.flatnonzero(near > 0):                # the objects it touches or nearly does
                 b = self.objects.get(int(ids[k]))
                 if b is None or i not in self.objects or not self._mergeable(self.objects[i], b, geo[k]):
                     continue

@@ -70,28 +70,17 @@ def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points
     depth (:func:`mask_depth_pixels`); instances with fewer than ``min_points`` even so are left
     out."""
     rows = []
-    points_cam = seg.points_cam.reshape(-1, 3)
     for mask, probs, score in zip(instances.masks, instances.probs, instances.scores):
         pixels = np.flatnonzero(mask_object_pixels(seg, mask))
         if len(pixels) < min_points:
-            row = _mask_depth_row(seg, mask, probs, score, min_points, trim_percentile)
-            if row is not None:
-                rows.append(row)
-            continue
-        points = points_cam[pixels].astype(np.float64)
-        if seg.T_map_cam is not None:
-            points = transform_points(seg.T_map_cam, points)
-        centroid, extent = fit_box(points, trim_percentile)
-        rows.append((centroid, extent, probs, score, len(pixels), box_points(points, centroid, extent)))
+            pixels = mask_depth_pixels(seg, mask)
+        if len(pixels) >= min_points:
+            rows.append(_pixels_row(seg, pixels, probs, score, trim_percentile))
     return _cuboids(rows, instances.class_list)
 
 
-def _mask_depth_row(seg: DepthSegmentation, mask, probs, score, min_points: int, trim_percentile: float):
-    """The cuboid row of a mask from its pixels near its median depth (:func:`mask_depth_pixels`),
-    None when fewer than ``min_points`` have depth."""
-    pixels = mask_depth_pixels(seg, mask)
-    if len(pixels) < min_points:
-        return None
+def _pixels_row(seg: DepthSegmentation, pixels: np.ndarray, probs, score, trim_percentile: float) -> tuple:
+    """The cuboid row (map frame) of an object's pixels (flat indices into the segmentation)."""
     points = seg.points_cam.reshape(-1, 3)[pixels].astype(np.float64)
     if seg.T_map_cam is not None:
         points = transform_points(seg.T_map_cam, points)
@@ -131,7 +120,7 @@ def depthseg_labelled(seg: DepthSegmentation, instances: Instances2D, min_points
             rows.append((centroid, extent, instances.probs[mask_index], instances.scores[mask_index] * covered,
                          len(points), box_points(points, centroid, extent)))
     for i in sorted(set(range(len(masks))) - labelled_masks):
-        row = _mask_depth_row(seg, masks[i], instances.probs[i], instances.scores[i], min_points, trim_percentile)
-        if row is not None:
-            rows.append(row)
+        pixels = mask_depth_pixels(seg, masks[i])
+        if len(pixels) >= min_points:
+            rows.append(_pixels_row(seg, pixels, instances.probs[i], instances.scores[i], trim_percentile))
     return _cuboids(rows, instances.class_list)
