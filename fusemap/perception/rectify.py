@@ -3,7 +3,9 @@
 - :func:`rectify_instances` (Algorithm 1): for each 2D instance, the mask's pixels with depth
   become camera-frame points, depth segmentation keeps the object's own points (the table behind
   a cup, the wall behind a monitor are dropped), and the points' axis-aligned box in the map
-  frame (through ``T_map_cam``) is the instance's cuboid.
+  frame (through ``T_map_cam``) is the instance's cuboid. A large object's mask also keeps its
+  unsegmented pixels: the pieces depth segmentation found too small to be segments are mostly
+  the object's own (a table's top seen at a grazing angle, cut up by what stands on it).
 - :func:`depthseg_labelled` (depthseg+2d): depth-segmentation segments, each labelled by the 2D
   mask it overlaps most; the segments of one mask are one object; a mask that labels no
   segment (an object too small to be one) takes its pixels near its median depth, as in
@@ -16,7 +18,7 @@ import numpy as np
 
 from fusemap.ops.geometry import transform_points, voxel_downsample
 from fusemap.perception.depthseg import DepthSegmentation, mask_object_pixels
-from fusemap.types import Cuboids, Instances2D
+from fusemap.types import LARGE_CLASSES, Cuboids, Instances2D
 
 
 def fit_box(points: np.ndarray, trim_percentile: float) -> tuple[np.ndarray, np.ndarray]:
@@ -65,13 +67,22 @@ def mask_depth_pixels(seg: DepthSegmentation, mask) -> np.ndarray:
 
 def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points: int,
                       trim_percentile: float) -> Cuboids:
-    """Algorithm 1 for every instance: crop, depth segmentation, fit box (map frame). A mask
-    whose segments give fewer than ``min_points`` object points takes its pixels near its median
-    depth (:func:`mask_depth_pixels`); instances with fewer than ``min_points`` even so are left
-    out."""
+    """Algorithm 1 for every instance: crop, depth segmentation, fit box (map frame). The mask of
+    a large class (``LARGE_CLASSES``) keeps its unsegmented pixels with depth as well: depth
+    segmentation drops pieces under its ``min_pixels``, and a large object seen at a grazing
+    angle or cut up by what stands on it is mostly such pieces, while a small object's mask rim
+    would catch the table below. A mask whose segments give fewer than ``min_points`` object
+    points takes its pixels near its median depth (:func:`mask_depth_pixels`); instances with
+    fewer than ``min_points`` even so are left out."""
     rows = []
-    for mask, probs, score in zip(instances.masks, instances.probs, instances.scores):
-        pixels = np.flatnonzero(mask_object_pixels(seg, mask))
+    names = np.asarray(instances.class_list)
+    large = np.isin(names[instances.labels], sorted(LARGE_CLASSES)) if len(instances) else np.zeros(0, bool)
+    unsegmented = (seg.labels == 0) & seg.valid
+    for mask, probs, score, is_large in zip(instances.masks, instances.probs, instances.scores, large):
+        own = mask_object_pixels(seg, mask)
+        if is_large:
+            own |= np.asarray(mask, bool) & unsegmented
+        pixels = np.flatnonzero(own)
         if len(pixels) < min_points:
             pixels = mask_depth_pixels(seg, mask)
         if len(pixels) >= min_points:

@@ -73,6 +73,40 @@ def test_algorithm1_keeps_the_objects_own_points_where_a_box_crop_takes_the_back
     assert np.median(ours) > 0.7 and np.median(naive) < 0.2
 
 
+def test_algorithm1_keeps_the_unsegmented_pieces_of_a_large_object():
+    # company:5's long tables seen at grazing angles, cut up by chairs and what stands on them:
+    # most of a table's top is pieces smaller than a depth segment; the table's mask keeps them
+    from fusemap.perception.depthseg import mask_object_pixels
+    from fusemap.perception.rectify import fit_box, rectify_instances
+    world = World.build("company:5")
+    poses, _ = world.trajectory()
+    K = world.intrinsics(320, 240)
+    boxes = {o["id"]: o for o in world.ground_truth()["objects"]}
+    ours, segments_only, on_table = [], [], []
+    for i in range(0, len(poses), 10):
+        out = world.render(poses[i], 320, 240, i)
+        seg = segment_depth(out.depth, K, poses[i])
+        ids, inst = _oracle_instances(world, out)
+        for k, j in enumerate(ids):
+            own = mask_object_pixels(seg, inst.masks[k])
+            if world.instance_classes[int(j)] != "table" or own.sum() < 20:
+                continue
+            vc, ve = _visible_box(poses[i], K, out, inst.masks[k])
+            got = rectify_instances(seg, Instances2D(inst.boxes[k:k + 1], inst.masks[k:k + 1], inst.probs[k:k + 1],
+                                                     inst.scores[k:k + 1]), 20, 2.0)
+            c, e = fit_box(transform_points(poses[i], seg.points_cam[own].astype(np.float64)), 2.0)
+            covered = lambda bc, be: intersection_volume(bc, be, vc[None], ve[None])[0, 0] / cuboid_volume(ve[None])[0]
+            ours.append(covered(got.centroids, got.extents))
+            segments_only.append(covered(c[None], e[None]))
+            g = boxes[int(j)]
+            on_table.append(intersection_volume(got.centroids, got.extents, np.array([g["centroid"]]),
+                                                np.array([g["extent"]]))[0, 0] / cuboid_volume(got.extents)[0])
+    assert len(ours) >= 10
+    # share of the table's visible part inside its box: the segments alone give a strip
+    assert np.median(ours) > 0.4 and np.median(segments_only) < 0.25
+    assert np.median(on_table) > 0.8                       # and the box stays on the table
+
+
 def _small_objects_mapped(rectify, unsegmented) -> tuple[int, list[float]]:
     """Over office:5's frames, the small objects whose ground-truth mask ``unsegmented(seg,
     mask)`` calls too small for depth segmentation, one at a time through ``rectify``: how
