@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 from fusemap.mapping import MapperSettings, ObjectMap
 from fusemap.models.registry import load_2d, load_3d
-from fusemap.perception.fusion import BRANCHES, VIEW_STEP, FusionSettings, fuse_frame
+from fusemap.perception.fusion import BRANCHES, VIEW_STEP, FusionSettings, fuse_frame, selects_proposals
 
 
 @dataclass
@@ -92,7 +92,8 @@ class Pipeline:
                 t["fusion"] = t.get("fusion", 0.0) + time.perf_counter() - t0
                 res.fused += len(fused)
                 t0 = time.perf_counter()
-                res.map.integrate(frame.seq, fused, pose=frame.T_map_cam, view=view)
+                res.map.integrate(frame.seq, fused, pose=frame.T_map_cam, view=view,
+                                  selected=selects_proposals(mode) and inst is not None)
                 t["mapper"] = t.get("mapper", 0.0) + time.perf_counter() - t0
                 res.frames += 1
             if progress is not None:

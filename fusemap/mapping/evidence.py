@@ -159,6 +159,7 @@ class TrackedObject:
     geometry: SizeRule | None = None   # the map's size rule (None: no branch's points preferred)
     sightings: list = field(default_factory=list)      # [seq, branch or None], by seq, the latest kept
     branch_counts: dict = field(default_factory=dict)  # branch -> observations of that provenance
+    unconfirmed: int = 0               # lone 3D detections in frames whose fusion selected proposals with 2D ones
     _cache: tuple | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -219,7 +220,14 @@ class TrackedObject:
         self.last_hit = max(self.last_hit, other.last_hit)
         for branch, n in other.branch_counts.items():
             self.branch_counts[branch] = self.branch_counts.get(branch, 0) + n
+        self.unconfirmed += other.unconfirmed
         self._cache = None
+
+    @property
+    def never_confirmed(self) -> bool:
+        """Proposal selection over the stream: a 2D proposal could have confirmed it (its 3D
+        detections came in frames the 2D branch saw) and none ever did."""
+        return self.unconfirmed > 0 and not (self.branch_counts.get("2d", 0) or self.branch_counts.get("both", 0))
 
     # -- views -------------------------------------------------------------------------------
     def points(self) -> np.ndarray:

@@ -169,11 +169,15 @@ class ObjectMap:
         self._changes: set[int] = set()    # ids of objects added, changed or removed since mark_saved()
 
     # -- updates -----------------------------------------------------------------------------
-    def integrate(self, seq: int, detections: Cuboids, pose=None, view: DepthView | None = None) -> MapChange:
+    def integrate(self, seq: int, detections: Cuboids, pose=None, view: DepthView | None = None,
+                  selected: bool = False) -> MapChange:
         """Add one frame's map-frame detections, with the camera's pose ``T_map_cam`` (4x4) and
         the frame's subsampled depth ``view`` when known (without a view no object counts a
-        miss). A frame already integrated (same seq) is ignored, so a frame computed twice
-        counts once. Detections over another class list raise ValueError."""
+        miss). ``selected``: the frame's fusion selected proposals (``fused+propsel``) with the
+        2D branch's result at hand, so its lone 3D detections went unconfirmed; an object no 2D
+        proposal confirms in any frame is dropped at the end (:meth:`finish`). A frame already
+        integrated (same seq) is ignored, so a frame computed twice counts once. Detections over
+        another class list raise ValueError."""
         if tuple(detections.class_list) != self.class_list:
             raise ValueError(f"detections are over a class list of {len(detections.class_list)} classes, "
                              f"the map's has {len(self.class_list)}")
@@ -183,7 +187,7 @@ class ObjectMap:
         self.frames += 1
         if pose is not None:
             self._add_pose(int(seq), pose)
-        changed, new, added = self._associate(int(seq), _detections(detections, self.settings))
+        changed, new, added = self._associate(int(seq), _detections(detections, self.settings), selected)
         touched = set(changed) | set(new)
         missed = []
         if view is not None:
@@ -217,7 +221,7 @@ class ObjectMap:
             visible, _ = visible_points(obj.points(), view, self.settings.occlusion_margin)
             obj.saw(visible, np.isin(obj.keys, voxel_keys(np.concatenate(keys), obj.voxel)))
 
-    def _associate(self, seq: int, dets: list[_Detection]) -> tuple[list[int], list[int], dict]:
+    def _associate(self, seq: int, dets: list[_Detection], selected: bool = False) -> tuple[list[int], list[int], dict]:
         """Match the detections to objects (new ones for the rest); returns the ids changed,
         the ids new and, per object, the points this frame gave it."""
         s = self.settings
@@ -254,6 +258,7 @@ class ObjectMap:
                 obj = self._new_object(seq)
                 new.append(obj.id)
             self._observe(obj, seq, d)
+            obj.unconfirmed += int(selected and d.branch == "3d")
             added.setdefault(obj.id, []).append(d.points)
         return sorted(set(changed)), new, added
 
@@ -397,12 +402,16 @@ class ObjectMap:
 
     def finish(self, missing=None) -> list[int]:
         """End of stream: merge the pieces of objects, prune objects that probably are not
-        there (existence below ``min_existence``); returns the ids no longer in the map.
+        there (existence below ``min_existence``) and, under proposal selection, those no 2D
+        proposal confirmed in any frame (:attr:`TrackedObject.never_confirmed`: a 3D proposal
+        alone in one frame may be an object the 2D branch missed there, one alone in every frame
+        is not); returns the ids no longer in the map.
         ``missing``: the announced seqs the map completes without (kept, ascending, in
         :attr:`missing`; None when not known)."""
         before = set(self.objects)
         self._merge(sorted(self.objects, key=lambda i: -self.objects[i].observations))
-        for i in [i for i, o in self.objects.items() if o.existence(self.settings) < self.settings.min_existence]:
+        for i in [i for i, o in self.objects.items()
+                  if o.existence(self.settings) < self.settings.min_existence or o.never_confirmed]:
             del self.objects[i]
             self._changes.add(i)
         self.complete = True
@@ -523,7 +532,8 @@ def _object_dict(o: TrackedObject) -> dict:
     return {"id": o.id, "keys": _b64(o.keys), "counts": _b64(o.counts), "seen": _b64(o.seen), "held": _b64(o.held), "voxel": o.voxel,
             "lows": o.lows, "highs": o.highs, "label_sum": o.label_sum.tolist(), "weight": o.weight,
             "observations": o.observations, "first_seq": o.first_seq, "last_seq": o.last_seq, "hits": o.hits,
-            "misses": o.misses, "last_hit": o.last_hit, "hit_weight": o.hit_weight, "last_score": o.last_score, "measured": o.measured, "sightings": o.sightings, "branch_counts": o.branch_counts}
+            "misses": o.misses, "last_hit": o.last_hit, "hit_weight": o.hit_weight, "last_score": o.last_score, "measured": o.measured, "sightings": o.sightings, "branch_counts": o.branch_counts,
+            "unconfirmed": o.unconfirmed}
 
 
 def _object_from_dict(o: dict, s: MapperSettings, geometry: SizeRule | None = None) -> TrackedObject:
@@ -536,7 +546,8 @@ def _object_from_dict(o: dict, s: MapperSettings, geometry: SizeRule | None = No
                         int(o["first_seq"]), int(o["last_seq"]), hits=int(o.get("hits", o["observations"])),
                         misses=int(o.get("misses", 0)), last_hit=int(o.get("last_hit", o["last_seq"])),
                         sightings=[[int(q), b] for q, b in o.get("sightings", [])],
-                        branch_counts={str(b): int(n) for b, n in o.get("branch_counts", {}).items()})
+                        branch_counts={str(b): int(n) for b, n in o.get("branch_counts", {}).items()},
+                        unconfirmed=int(o.get("unconfirmed", 0)))       # older maps: none counted
     obj.measured = bool(o.get("measured", False))
     obj.geometry = geometry
     obj.hit_weight = float(o.get("hit_weight", obj.hits))        # older maps: every hit counted whole

@@ -26,12 +26,10 @@ import numpy as np
 
 from fusemap.ops.geometry import cuboid_volume, intersection_volume, iou_matrix, nms_3d
 from fusemap.perception.depthseg import DepthSegmentation, segment_depth
+from fusemap.perception.modes import BRANCHES, MODES, selects_proposals
 from fusemap.perception.rectify import depthseg_labelled, rectify_instances
 from fusemap.types import CLASS_LIST, LARGE_CLASSES, Cuboids, Instances2D, top_labels
 
-MODES = ("3d", "2d", "depthseg+2d", "fused", "fused+propsel")
-BRANCHES = {"3d": ("detector3d",), "2d": ("detector2d",), "depthseg+2d": ("detector2d",),
-            "fused": ("detector2d", "detector3d"), "fused+propsel": ("detector2d", "detector3d")}
 IS_LARGE = np.array([c in LARGE_CLASSES for c in CLASS_LIST])      # by class index
 VIEW_STEP = 4           # the mapper gets every 4th depth pixel of a frame to count its misses
 
@@ -213,7 +211,7 @@ def fuse_frame(depth, K, T_map_cam, settings: FusionSettings, instances: Instanc
     elif mode in ("2d", "depthseg+2d"):
         out = rectified
     else:
-        out = fuse_branches(proposals, rectified, settings, select=(mode == "fused+propsel"))
+        out = fuse_branches(proposals, rectified, settings, select=selects_proposals(mode))
     out = out[out.scores >= settings.min_score] if len(out) else out
     out = nms(out, settings.nms_iou)
     timings["fuse"] = time.perf_counter() - t0

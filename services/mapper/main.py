@@ -47,6 +47,7 @@ import numpy as np
 from fusemap.mapping import MapperSettings, ObjectMap
 from fusemap.mapping.in_order import InOrder
 from fusemap.mapping.store import MapStore
+from fusemap.perception.modes import selects_proposals
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
 from fusemap.runtime.seq_ranges import compact_ranges
@@ -193,7 +194,8 @@ class MapperService(Service):
             t0 = time.perf_counter()
             try:
                 change = m.integrate(msg.seq, cuboids_from_message(msg), pose=msg.T_map_cam,
-                                     view=view_from_message(msg))
+                                     view=view_from_message(msg),
+                                     selected=selects_proposals(msg.mode) and "detector2d" not in msg.late)
             except ValueError as e:      # e.g. probabilities over another class list
                 self.bad_message(keys.fused(msg.job), e)
                 continue

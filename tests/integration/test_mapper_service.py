@@ -14,12 +14,12 @@ from services.mapper.main import MapperService
 C = len(CLASS_LIST)
 
 
-def _fused(job, seq, cls="chair", at=(0.0, 0.0, 0.45)):
+def _fused(job, seq, cls="chair", at=(0.0, 0.0, 0.45), branch="both", mode="fused+propsel", late=()):
     p = np.full((1, C), 0.2 / (C - 1), np.float32)
     p[0, CLASS_IDS[cls]] = 0.8
     p /= p.sum(axis=1, keepdims=True)
-    return FusedDetections(job, seq, float(seq), "fused+propsel", np.array([at]), np.array([[0.5, 0.5, 0.9]]), p,
-                           np.array([0.9], np.float32), ["both"]).encode()
+    return FusedDetections(job, seq, float(seq), mode, np.array([at]), np.array([[0.5, 0.5, 0.9]]), p,
+                           np.array([0.9], np.float32), [branch], late=list(late)).encode()
 
 
 def _snapshot(session, job):
@@ -151,5 +151,24 @@ def test_the_map_query_answers_the_kept_snapshot_until_the_map_changes(bus_confi
         client.put(keys.control("jobk"), Control("jobk", "delete").encode())
         assert wait_for(lambda: list(client.get(keys.map_("jobk"), timeout=5))[0].ok is None, 10)
         assert "jobk" not in mapper._answers
+    finally:
+        mapper.close()
+
+
+def test_under_proposal_selection_the_map_drops_what_no_2d_proposal_ever_confirmed(bus_config, bus, tmp_path):
+    # three frames of a 3D proposal alone: dropped at the end when the 2D branch saw those
+    # frames (fused+propsel); kept when it was late for them or the mode selects nothing
+    mapper = MapperService(state_dir=tmp_path, mapper_grace=5, bus=bus_config, instance="m1")
+    client = bus()
+    jobs = {"seen": {}, "late": {"late": ["detector2d"]}, "fused": {"mode": "fused"}}
+    try:
+        for job, how in jobs.items():
+            client.put(keys.control(job), Control(job, "start").encode())
+            for seq in range(3):
+                client.put(keys.fused(job), _fused(job, seq, "table", branch="3d", **how))
+            client.put(keys.control(job), Control(job, "end-of-stream", frames=3).encode())
+        for job in jobs:
+            assert wait_for(lambda: _snapshot(client, job).complete, 10)
+        assert [len(_snapshot(client, job).objects) for job in jobs] == [0, 1, 1]
     finally:
         mapper.close()

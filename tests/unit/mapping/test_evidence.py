@@ -211,6 +211,25 @@ def test_an_object_detected_once_among_many_frames_that_saw_it_is_pruned():
     assert gone == [cup_id] and m.snapshot().label_names == ["chair"]
 
 
+def test_under_proposal_selection_an_object_no_2d_proposal_ever_confirmed_is_dropped():
+    shelf = face([0, -1.0, 0.0], [0, -0.3, 1.2])       # what only the 3D branch calls a table
+    chair = face([0, 0.5, 0.0], [0, 1.0, 0.9])
+
+    def mapped(selected, chair_branch="3d", confirm_shelf_at=None):
+        m = ObjectMap("j")
+        for seq in range(6):
+            shelf_branch = "both" if seq == confirm_shelf_at else "3d"
+            m.integrate(seq, Cuboids.cat([detection(shelf, "table", branch=shelf_branch),
+                                          detection(chair, "chair", branch=chair_branch if seq else "both")]),
+                        view=view(), selected=selected)
+        m.finish()
+        return sorted(m.snapshot().label_names)
+
+    assert mapped(selected=True) == ["chair"]                    # the chair: confirmed once, in frame 0
+    assert mapped(selected=True, confirm_shelf_at=4) == ["chair", "table"]
+    assert mapped(selected=False) == ["chair", "table"]          # fused: no selection; or the 2D branch was late
+
+
 def test_an_object_hidden_or_out_of_view_counts_no_miss():
     cup = face([-1.5, -0.05, 0.45], [-1.5, 0.05, 0.55], 4)
     m = ObjectMap("j")

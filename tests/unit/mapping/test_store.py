@@ -23,7 +23,8 @@ def state(m: ObjectMap) -> dict:
 
 def stream(m: ObjectMap, frames: int, rng, store: MapStore | None = None) -> list:
     """A few objects seen in pieces (a table's two halves), jittered, and a one-off a frame that
-    the next frames see no more (removed), with views and poses; saved each frame when ``store``."""
+    the next frames see no more (removed), with views and poses, every other frame's fusion
+    selecting proposals (the chair's 3D detections unconfirmed there); saved each frame when ``store``."""
     table_l, table_r = face([0, -0.6, 0.75], [0.0, 0.2, 0.75]), face([0, 0.0, 0.75], [0.0, 0.8, 0.75])
     chair, cup = face([0.5, -1.0, 0.0], [0.5, -0.6, 0.9]), face([-1.5, -0.05, 0.45], [-1.5, 0.05, 0.55], 4)
     chair_bled = face([0.5, -1.3, 0.0], [0.5, -0.6, 0.9])      # a 2D mask that ran on (the size rule keeps it out of the box)
@@ -37,7 +38,7 @@ def stream(m: ObjectMap, frames: int, rng, store: MapStore | None = None) -> lis
         if seq % 4 == 1:                                     # a spurious box somewhere in view, once
             parts.append(detection(face([rng.uniform(-2, 1), rng.uniform(-1, 1), 0.3], [rng.uniform(-2, 1), 1.2, 0.6], 5),
                                    "bed", 0.5))
-        change = m.integrate(seq, Cuboids.cat(parts), pose=T_LOOK_X, view=view())
+        change = m.integrate(seq, Cuboids.cat(parts), pose=T_LOOK_X, view=view(), selected=seq % 2 == 0)
         removed += change.removed
         if store is not None:
             store.save(m)
@@ -48,7 +49,7 @@ def test_a_map_saved_frame_by_frame_loads_back_exactly(tmp_path):
     store = MapStore(tmp_path / MapStore.FILE)
     m = ObjectMap("job1", settings=MapperSettings(poses=10))          # poses let go past 10
     removed = stream(m, 40, np.random.default_rng(0), store)
-    assert removed and len(m.objects) >= 2
+    assert removed and len(m.objects) >= 2 and any(o.unconfirmed for o in m.objects.values())
     store.close()
     maps, problems = MapStore(tmp_path / MapStore.FILE).load_all(MapperSettings(poses=10))
     assert problems == [] and list(maps) == ["job1"]
