@@ -199,7 +199,9 @@ def test_the_mapper_serves_provenance_and_the_trajectory_and_publishes_poses(bus
         client.put(keys.control("j1"), Control("j1", "end-of-stream", frames=4).encode())
         assert wait_for(lambda: _snapshot(client, keys.map_("j1")).complete, 10)
         final = updates[-1]
-        assert {o.id for o in final.changed} == {o.id for o in rich.objects}
+        # fused+propsel: no 2D proposal ever confirmed the table, so the completed map drops it
+        table = next(o.id for o in rich.objects if CLASS_LIST[int(np.argmax(o.probs))] == "table")
+        assert {o.id for o in final.changed} == {o.id for o in rich.objects} - {table} and table in final.removed
         assert all(sum(provenance_of(o)["branch_counts"].values()) == o.observations == 4 for o in final.changed)
     finally:
         mapper.close()
