@@ -39,7 +39,7 @@ from fusemap.perception.rectify import POINT_VOXEL
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 METHODS = ("segments", "votenet")
-MIN_SCORE = {"segments": 0.9, "votenet": 0.05}      # each method's default (see Branch3D)
+MIN_SCORE = {"segments": 0.95, "votenet": 0.05}     # each method's default (see Branch3D)
 BG = CLASS_LIST.index("background")
 LARGE_IDS = np.array([i for i, c in enumerate(CLASS_LIST) if c in LARGE_CLASSES])
 
@@ -76,8 +76,9 @@ class Branch3D:
 
     ``min_score``: proposals below it are dropped (score = 1 - p(background) for ``segments``,
     the best class probability for ``votenet``; None: the method's default, :data:`MIN_SCORE`:
-    0.9 for ``segments``, chosen on the validation split, where about 30 % of its proposals at
-    0.05 overlap an object and 83 % at 0.9, see docs/benchmarks.md); ``nms_iou``: 3D IoU above which a proposal of
+    0.95 for ``segments``, chosen on the validation split over 0.9-0.97 on three layout seeds,
+    where about 30 % of its proposals at 0.05 overlap an object and 83 % at 0.9, see
+    docs/benchmarks.md); ``nms_iou``: 3D IoU above which a proposal of
     the same class with a lower score is suppressed; ``min_points``: smallest segment
     classified; ``amodal``: use the classifier's whole-object box (True), the visible points'
     bounding box (False), or the whole-object box for proposals of a large class only
