@@ -75,8 +75,7 @@ def rectify_instances(seg: DepthSegmentation, instances: Instances2D, min_points
     points takes its pixels near its median depth (:func:`mask_depth_pixels`); instances with
     fewer than ``min_points`` even so are left out."""
     rows = []
-    names = np.asarray(instances.class_list)
-    large = np.isin(names[instances.labels], sorted(LARGE_CLASSES)) if len(instances) else np.zeros(0, bool)
+    large = [instances.class_list[k] in LARGE_CLASSES for k in instances.labels]
     unsegmented = (seg.labels == 0) & seg.valid
     for mask, probs, score, is_large in zip(instances.masks, instances.probs, instances.scores, large):
         own = mask_object_pixels(seg, mask)
