@@ -31,6 +31,8 @@ DATA = Path("data")
 PURITY = 0.5
 SIZE = (320, 240)
 TRAIN = dict(split="train", seeds=(0, 1, 2), frames=20)
+# the segment classifier trains on twice the layouts (its training is minutes; VoteNet keeps TRAIN)
+SEGMENTS_TRAIN = dict(split="train", seeds=(0, 1, 2, 3, 4, 5), frames=20)
 VAL = dict(split="val", seeds=(0,), frames=12)
 
 

@@ -2,7 +2,7 @@
 
     .venv/bin/python -m training.train_pointcls --out fusemap/models/weights/pointcls.onnx
 
-Data: depth segments of the train split (variations 1-3, layout seeds 0-2, 20 frames per scene
+Data: depth segments of the train split (variations 1-3, layout seeds 0-5, 20 frames per scene
 and seed at 320x240; training/data3d.py renders and caches them under data/). Validation
 (variation 4) is only reported. Fixed seeds; one CPU thread. Writes the ONNX file and its model
 card (the .md beside it).
@@ -90,7 +90,7 @@ def evaluate(model, d):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="fusemap/models/weights/pointcls.onnx")
-    ap.add_argument("--epochs", type=int, default=25)
+    ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -98,7 +98,7 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     t0 = time.time()
-    tr = data3d.load(**data3d.TRAIN)
+    tr = data3d.load(**data3d.SEGMENTS_TRAIN)
     va = data3d.load(**data3d.VAL)
     t_data = time.time() - t0
     X, Fe = torch.from_numpy(tr["seg_points"]), torch.from_numpy(tr["seg_feats"])
@@ -166,12 +166,14 @@ features, then 160-128-128 and two heads: `logits` (31 classes, background last)
   a random 128 of the 256 points per step
 - data: {n} segments ({int((tr['seg_label'] != BG).sum())} matched to an object) from
   {int(tr['n_frames'])} depth frames of the train split (variations 1-3, layout seeds
-  {data3d.TRAIN['seeds']}, {data3d.TRAIN['frames']} frames per scene, 320x240); label = the
+  {data3d.SEGMENTS_TRAIN['seeds']}, {data3d.SEGMENTS_TRAIN['frames']} frames per scene, 320x240); label = the
   ground-truth instance holding >= {data3d.PURITY:.0%} of the segment's pixels, else background
 - time: data {t_data:.0f} s in this run (rendering + segmentation of the cache took
   {float(tr['seconds']) + float(va['seconds']):.0f} s when it was built), training {t_train:.0f} s
   on {_machine()}
-- validation (variation 4, seed 0, 12 frames per scene; never used to choose anything):
+- recipe: six layouts and 40 epochs were chosen on the validation split's maps over three
+  layouts and 25 epochs and six layouts and 25 (`bench_modes.py --split val`, see docs/benchmarks.md)
+- validation (variation 4, seed 0, 12 frames per scene; these numbers chose nothing):
   segment accuracy {val['accuracy']:.3f}, object-segment accuracy {val['object_accuracy']:.3f},
   background recall {val['background_recall']:.3f}, box L1 {val['box_l1']:.3f}
   ({val['segments']} segments, {val['object_segments']} objects)

@@ -77,7 +77,7 @@ class Branch3D:
     ``min_score``: proposals below it are dropped (score = 1 - p(background) for ``segments``,
     the best class probability for ``votenet``; None: the method's default, :data:`MIN_SCORE`:
     0.95 for ``segments``, chosen on the validation split over 0.9-0.97 on three layout seeds,
-    where about 30 % of its proposals at 0.05 overlap an object and 83 % at 0.9, see
+    and chosen again for the classifier retrained on six layouts (0.9 and 0.97 no better), see
     docs/benchmarks.md); ``nms_iou``: 3D IoU above which a proposal of
     the same class with a lower score is suppressed; ``min_points``: smallest segment
     classified; ``amodal``: use the classifier's whole-object box (True), the visible points'
