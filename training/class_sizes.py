@@ -3,8 +3,8 @@
     .venv/bin/python -m training.class_sizes --out fusemap/mapping/class_sizes.json
 
 Reads the ground truth of the train split (variations 1-3, layout seeds 0-2, the layouts
-VoteNet-lite is trained on; the segment classifier adds seeds 3-5); nothing is rendered, so it takes about a second. No map box
-grows past a multiple of its class's largest size here (``MapperSettings.size_bound``), and the
+VoteNet-lite is trained on; the segment classifier adds seeds 3-5); nothing is rendered, so it
+takes about a second. No map box grows past a multiple of its class's largest size here (``MapperSettings.size_bound``), and the
 mapper merges side-by-side pieces of a large object only while the merged box stays within it:
 the pieces of a 5 m conference table join, two chairs side by side do not
 (fusemap.mapping.evidence, fusemap.mapping.object_map).

@@ -171,8 +171,8 @@ features, then 160-128-128 and two heads: `logits` (31 classes, background last)
 - time: data {t_data:.0f} s in this run (rendering + segmentation of the cache took
   {float(tr['seconds']) + float(va['seconds']):.0f} s when it was built), training {t_train:.0f} s
   on {_machine()}
-- recipe: six layouts and 40 epochs were chosen on the validation split's maps over three
-  layouts and 25 epochs and six layouts and 25 (`bench_modes.py --split val`, see docs/benchmarks.md)
+- recipe: six layouts for 40 epochs, chosen on the validation split's maps over three layouts
+  for 25 epochs and six for 25 (`bench_modes.py --split val`, see docs/benchmarks.md)
 - validation (variation 4, seed 0, 12 frames per scene; these numbers chose nothing):
   segment accuracy {val['accuracy']:.3f}, object-segment accuracy {val['object_accuracy']:.3f},
   background recall {val['background_recall']:.3f}, box L1 {val['box_l1']:.3f}
