@@ -7,6 +7,15 @@ the object's voxels coarsen by 2); the object's cuboid is the per-axis trimmed e
 voxels, so views from several sides grow it to the object's full extent while a few stray
 points do not. When ``boxes_extend`` is set, the median of the recent detection boxes may extend
 it too (the 3D branch's amodal boxes reach the hidden back and bottom of an object).
+Each voxel also keeps how precisely it was measured: the smallest depth noise (:func:`depth_sigma`
+at the point's z-depth in its camera) of the detections that put a point there. A voxel measured
+more than ``noise_ratio`` times less precisely than the object's best that lies within
+``noise_reach`` of its own noise of a voxel measured that well is a noisy sample of that surface,
+not more object: it stays out of the box. A 4 cm television seen at 2 m and again at 7 m (sigma
+1 cm and 9 cm) is 10 cm thick, not the 30 cm the far views' points spread over; a voxel seen
+only from afar, with no precise one near it, still counts (val 40 frames, three layouts, day and
+night: fused+propsel 0.511 -> 0.514; the median box taken over the precise detections only as
+well: 0.509).
 The paper's size rule holds for the map's boxes as for fusion's: each voxel knows which branch's
 geometry put it there, and a large-class object's box comes from the voxels of the 3D branch's
 geometry, a small one's from the 2D branch's, when that branch measured it (a chair's 2D mask
@@ -33,8 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fusemap.ops.geometry import voxel_centres, voxel_keys
+from fusemap.ops.geometry import nearest_distances, voxel_centres, voxel_keys
 from fusemap.types import LARGE_CLASSES, top_labels
+from fusemap.types.units import DEPTH_NOISE, depth_sigma
 
 
 @dataclass
@@ -51,6 +61,9 @@ class MapperSettings:
     trim_percentile: float = 3.0       # per axis, of an object's voxels (chosen on val over 1, 2, 4, 5)
     min_support: float = 0.3           # a voxel is the object's when detections held it this share of the times they could
     boxes_extend: bool = True          # the median detection box may extend the point box
+    noise_ratio: float = 3.0           # a voxel measured this many times less precisely than one ...
+    noise_reach: float = 3.0           # ... within this many of its own depth sigmas is noise of that surface (0: off)
+    depth_noise: tuple = DEPTH_NOISE   # the sensor's sigma(z) = a + b (z - c)^2, as (a, b, c)
     size_rule: bool = True             # a large-class object's box from its 3D-branch points, a small one's from its 2D ones
     box_history: int = 30              # recent detection boxes an object keeps
     min_score: float = 0.05            # detections below this are ignored
@@ -111,10 +124,12 @@ class SizeRule:
         return str(self._branch[top_labels(np.asarray(probs)[None], self.class_list)[0]])
 
 
-def _tally(keys: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Sorted unique keys with each of ``values`` summed per key."""
+def _tally(keys: np.ndarray, sigma: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Sorted unique keys, the smallest ``sigma`` per key, and each of ``values`` summed per key."""
     unique, inverse = np.unique(keys, return_inverse=True)
-    return (unique, *(np.bincount(inverse, v, len(unique)).astype(np.int64) for v in values))
+    least = np.full(len(unique), np.inf)
+    np.minimum.at(least, inverse.ravel(), sigma)
+    return (unique, least, *(np.bincount(inverse, v, len(unique)).astype(np.int64) for v in values))
 
 
 def densest_window(x: np.ndarray, weights: np.ndarray, width: float) -> tuple[float, float]:
@@ -156,11 +171,12 @@ class TrackedObject:
     seen: np.ndarray = None            # per voxel: detections of the object in frames that saw the voxel
     measured: bool = False             # whether any detection came with its points (not only a box)
     held: np.ndarray = None            # (K, 2) per voxel: detections with 3D-branch / 2D-branch geometry that put a point there
+    sigma: np.ndarray = None           # per voxel: the smallest depth sigma of the points put there (inf: not known)
     geometry: SizeRule | None = None   # the map's size rule (None: no branch's points preferred)
     sightings: list = field(default_factory=list)      # [seq, branch or None], by seq, the latest kept
     branch_counts: dict = field(default_factory=dict)  # branch -> observations of that provenance
     unconfirmed: int = 0               # lone 3D detections in frames whose fusion selected proposals with 2D ones
-    _cache: tuple | None = field(default=None, repr=False, compare=False)
+    _cache: dict | None = field(default=None, repr=False, compare=False)   # views computed since the last new evidence
 
     def __post_init__(self) -> None:
         if self.counts is None:
@@ -169,27 +185,32 @@ class TrackedObject:
             self.seen = self.counts.copy()
         if self.held is None:
             self.held = np.zeros((len(self.keys), 2), np.int64)
+        if self.sigma is None:
+            self.sigma = np.full(len(self.keys), np.inf)
 
     # -- evidence ----------------------------------------------------------------------------
     def add_points(self, points: np.ndarray, s: MapperSettings, counts=None, seen=None, held=None,
-                   branch: str | None = None) -> None:
+                   branch: str | None = None, sigma=None) -> None:
         """Add points: each voxel they fall in counts once (or ``counts`` / ``seen`` / ``held``
         times, for the voxels of another object merged into this one), and once for ``branch``
-        (``3d`` or ``2d``: whose geometry the detection carries) when given."""
+        (``3d`` or ``2d``: whose geometry the detection carries) when given; ``sigma``: per
+        point (per voxel with ``counts``), the depth noise it was measured with (inf or None:
+        not known)."""
         new = voxel_keys(points, self.voxel)
+        sigma = np.full(len(new), np.inf) if sigma is None else np.asarray(sigma, np.float64)
         if counts is None:
-            new = np.unique(new)
+            new, sigma = _tally(new, sigma)
             counts = seen = np.ones(len(new), np.int64)
             held = np.zeros((len(new), 2), np.int64)
             if branch in GEOMETRY_BRANCHES:
                 held[:, GEOMETRY_BRANCHES.index(branch)] = 1
-        self.keys, self.counts, self.seen, *held = _tally(
-            np.concatenate([self.keys, new]), np.concatenate([self.counts, counts]), np.concatenate([self.seen, seen]),
-            *np.concatenate([self.held, held]).T)
+        self.keys, self.sigma, self.counts, self.seen, *held = _tally(
+            np.concatenate([self.keys, new]), np.concatenate([self.sigma, sigma]),
+            np.concatenate([self.counts, counts]), np.concatenate([self.seen, seen]), *np.concatenate([self.held, held]).T)
         while len(self.keys) > s.max_voxels:        # coarsen: the object's grid doubles
             self.voxel *= 2.0
-            self.keys, self.counts, self.seen, *held = _tally(
-                voxel_keys(voxel_centres(self.keys, self.voxel / 2.0), self.voxel), self.counts, self.seen, *held)
+            self.keys, self.sigma, self.counts, self.seen, *held = _tally(
+                voxel_keys(voxel_centres(self.keys, self.voxel / 2.0), self.voxel), self.sigma, self.counts, self.seen, *held)
         self.held = np.stack(held, axis=1)
         self._cache = None
 
@@ -207,7 +228,7 @@ class TrackedObject:
 
     def absorb(self, other: "TrackedObject", s: MapperSettings) -> None:
         """Merge ``other`` (another piece of the same object) into this one."""
-        self.add_points(other.points(), s, other.counts, other.seen, other.held)
+        self.add_points(other.points(), s, other.counts, other.seen, other.held, sigma=other.sigma)
         self.lows, self.highs = (self.lows + other.lows)[-s.box_history:], (self.highs + other.highs)[-s.box_history:]
         self.label_sum = self.label_sum + other.label_sum
         self.weight += other.weight
@@ -231,8 +252,12 @@ class TrackedObject:
 
     # -- views -------------------------------------------------------------------------------
     def points(self) -> np.ndarray:
-        """(K, 3) the centres of the object's voxels."""
-        return voxel_centres(self.keys, self.voxel)
+        """(K, 3) the centres of the object's voxels (read-only, recomputed only after new evidence)."""
+        cache = self._views()
+        if "points" not in cache:
+            cache["points"] = voxel_centres(self.keys, self.voxel)
+            cache["points"].flags.writeable = False
+        return cache["points"]
 
     def supported(self, s: MapperSettings) -> np.ndarray:
         """(K', 3) the centres of its voxels the detections held at least ``min_support`` of the
@@ -242,14 +267,46 @@ class TrackedObject:
         return self.points()[self._supported_voxels(s)]
 
     def _supported_voxels(self, s: MapperSettings) -> np.ndarray:
-        """The voxels of :meth:`supported`, as a mask."""
+        """The voxels of :meth:`supported`, as a mask, recomputed only after new evidence."""
+        cache = self._views()
+        if "supported" not in cache:
+            cache["supported"] = self._find_supported_voxels(s)
+        return cache["supported"]
+
+    def _views(self) -> dict:
+        if self._cache is None:
+            self._cache = {}
+        return self._cache
+
+    def _find_supported_voxels(self, s: MapperSettings) -> np.ndarray:
         keep = self.counts >= s.min_support * np.maximum(self.seen, 1)
         branch = self.geometry_branch() if s.size_rule else ""
         if branch:
             mine = keep & (self.held[:, GEOMETRY_BRANCHES.index(branch)] > 0)
             if mine.sum() >= 4:
                 keep = mine
-        return keep if keep.sum() >= 4 else np.ones(len(self.keys), bool)
+        if keep.sum() < 4:
+            return np.ones(len(self.keys), bool)
+        precise = keep & ~self._depth_noise(keep, s)
+        return precise if precise.sum() >= 4 else keep
+
+    def _depth_noise(self, keep: np.ndarray, s: MapperSettings) -> np.ndarray:
+        """Of the voxels ``keep``, those measured ``noise_ratio`` times less precisely than
+        the best of them that lie within ``noise_reach`` of their own sigma (plus a voxel) of
+        a voxel measured that precisely: the noise of a surface measured better (the module
+        docstring)."""
+        noisy = np.zeros(len(self.keys), bool)
+        known = keep & np.isfinite(self.sigma)
+        if s.noise_reach <= 0 or not known.any():
+            return noisy
+        precise = known & (self.sigma <= s.noise_ratio * self.sigma[known].min())
+        vague = np.flatnonzero(known & ~precise)
+        if not len(vague):
+            return noisy
+        P = self.points()
+        distance = nearest_distances(P[vague], P[precise])
+        noisy[vague[distance <= s.noise_reach * self.sigma[vague] + self.voxel]] = True
+        return noisy
 
     def geometry_branch(self) -> str:
         """Whose points make its box by the size rule on its top label (:func:`top_labels`, as
@@ -304,10 +361,11 @@ class TrackedObject:
 
     def cuboid(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
         """Centroid and extent, recomputed only after new evidence."""
-        if self._cache is None:
+        cache = self._views()
+        if "cuboid" not in cache:
             lo, hi = self.bounds(s)
-            self._cache = ((lo + hi) / 2.0, hi - lo)
-        return self._cache
+            cache["cuboid"] = ((lo + hi) / 2.0, hi - lo)
+        return cache["cuboid"]
 
     def sample(self, s: MapperSettings, n: int = 64) -> np.ndarray:
         """At most ``n`` of its supported points, evenly spread over its voxels."""

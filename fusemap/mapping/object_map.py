@@ -51,6 +51,7 @@ from fusemap.mapping.visibility import seen_objects, visible_points
 from fusemap.ops.assignment import linear_sum_assignment
 from fusemap.ops.geometry import cuboid_volume, intersection_volume, iou_matrix, voxel_keys
 from fusemap.types import CLASS_LIST, Cuboids, DepthView, MapObjects, top_labels
+from fusemap.types.units import depth_sigma
 
 BRANCHES = ("2d", "3d", "both")        # fusion's provenance of a detection
 
@@ -128,6 +129,10 @@ def shared_voxels(a: TrackedObject, b: TrackedObject) -> float:
     return len(np.intersect1d(ka, kb, assume_unique=True)) / min(len(ka), len(kb))
 
 
+SIGMA_DIGITS = 4          # depth sigmas are kept to 0.1 mm (decimal digits of a metre), as saved
+SIGMA_UNKNOWN = 65535     # the saved units of a sigma not known
+
+
 class _Detection(NamedTuple):
     centroid: np.ndarray
     extent: np.ndarray
@@ -136,17 +141,25 @@ class _Detection(NamedTuple):
     branch: str | None
     points: np.ndarray
     has_points: bool                   # False: ``points`` is a grid over the box
+    sigma: np.ndarray | None           # per point, its depth noise from its camera (None: not known)
 
 
-def _detections(det: Cuboids, s: MapperSettings) -> list[_Detection]:
+def _detections(det: Cuboids, s: MapperSettings, T_map_cam: np.ndarray | None = None) -> list[_Detection]:
+    """The detections the map takes (score at least ``min_score``, no zero extent); with the
+    frame's camera pose, each point's depth noise (:func:`depth_sigma` at its z-depth)."""
     keep = (det.scores >= s.min_score) & np.all(det.extents > 0, axis=1)
     out = []
     for i in np.flatnonzero(keep):
         c, e = det.centroids[i], det.extents[i]
         pts = det.points[i]
         has = pts is not None and len(pts) > 0
+        points = np.asarray(pts, np.float64) if has else box_grid(c, e)
+        sigma = None
+        if has and T_map_cam is not None:
+            z = (points - T_map_cam[:3, 3]) @ T_map_cam[:3, 2]          # z-depth in the camera
+            sigma = np.round(depth_sigma(np.maximum(z, 0.0), *s.depth_noise), SIGMA_DIGITS)
         out.append(_Detection(c, e, det.probs[i].astype(np.float64), float(det.scores[i]), str(det.provenance[i]),
-                              np.asarray(pts, np.float64) if has else box_grid(c, e), has))
+                              points, has, sigma))
     return out
 
 
@@ -187,7 +200,8 @@ class ObjectMap:
         self.frames += 1
         if pose is not None:
             self._add_pose(int(seq), pose)
-        changed, new, added = self._associate(int(seq), _detections(detections, self.settings), selected)
+        camera = np.asarray(pose, np.float64) if pose is not None else view.camera.T_map_cam if view is not None else None
+        changed, new, added = self._associate(int(seq), _detections(detections, self.settings, camera), selected)
         touched = set(changed) | set(new)
         missed = []
         if view is not None:
@@ -280,7 +294,7 @@ class ObjectMap:
 
     def _observe(self, obj: TrackedObject, seq: int, d: _Detection) -> None:
         s = self.settings
-        obj.add_points(d.points, s, branch=self._geometry_of(d) if d.has_points else None)
+        obj.add_points(d.points, s, branch=self._geometry_of(d) if d.has_points else None, sigma=d.sigma)
         obj.measured = obj.measured or d.has_points
         obj.add_box(d.centroid - d.extent / 2, d.centroid + d.extent / 2, s)
         obj.label_sum = obj.label_sum + d.score * d.probs
@@ -528,8 +542,22 @@ def _from_b64(text: str) -> np.ndarray:
     return np.frombuffer(base64.b64decode(text), "<i8").astype(np.int64)
 
 
+def _b64_sigma(sigma: np.ndarray) -> str:
+    """Depth sigmas (multiples of 0.1 mm, :data:`SIGMA_DIGITS`; inf: not known) as uint16 units."""
+    sigma = np.asarray(sigma, np.float64)
+    known = np.isfinite(sigma)
+    units = np.full(len(sigma), SIGMA_UNKNOWN, "<u2")
+    units[known] = np.minimum(np.rint(sigma[known] * 10.0 ** SIGMA_DIGITS), SIGMA_UNKNOWN - 1)
+    return base64.b64encode(units.tobytes()).decode("ascii")
+
+
+def _from_b64_sigma(text: str) -> np.ndarray:
+    units = np.frombuffer(base64.b64decode(text), "<u2").astype(np.float64)
+    return np.where(units == SIGMA_UNKNOWN, np.inf, units / 10.0 ** SIGMA_DIGITS)
+
+
 def _object_dict(o: TrackedObject) -> dict:
-    return {"id": o.id, "keys": _b64(o.keys), "counts": _b64(o.counts), "seen": _b64(o.seen), "held": _b64(o.held), "voxel": o.voxel,
+    return {"id": o.id, "keys": _b64(o.keys), "counts": _b64(o.counts), "seen": _b64(o.seen), "held": _b64(o.held), "sigma": _b64_sigma(o.sigma), "voxel": o.voxel,
             "lows": o.lows, "highs": o.highs, "label_sum": o.label_sum.tolist(), "weight": o.weight,
             "observations": o.observations, "first_seq": o.first_seq, "last_seq": o.last_seq, "hits": o.hits,
             "misses": o.misses, "last_hit": o.last_hit, "hit_weight": o.hit_weight, "last_score": o.last_score, "measured": o.measured, "sightings": o.sightings, "branch_counts": o.branch_counts,
@@ -555,6 +583,7 @@ def _object_from_dict(o: dict, s: MapperSettings, geometry: SizeRule | None = No
     if "keys" in o:
         obj.keys, obj.counts, obj.seen = _from_b64(o["keys"]), _from_b64(o["counts"]), _from_b64(o["seen"])
         obj.held = _from_b64(o["held"]).reshape(-1, 2) if "held" in o else np.zeros((len(obj.keys), 2), np.int64)
+        obj.sigma = _from_b64_sigma(o["sigma"]) if "sigma" in o else np.full(len(obj.keys), np.inf)   # older maps: not known
     else:
         for lo, hi in zip(obj.lows, obj.highs):
             lo, hi = np.array(lo), np.array(hi)

@@ -6,7 +6,7 @@ Three tables:
   completeness, the announced frames a complete map lacks: ``missing``, absent in rows written
   before it was kept) as JSON: a few hundred bytes, rewritten at every save;
 - ``objects``: one row per map object, its bounded state as :class:`ObjectMap` serialises an
-  object (``_object_dict``: voxel keys and counts base64-encoded, recent boxes, label and
+  object (``_object_dict``: voxel keys, counts and depth noise base64-encoded, recent boxes, label and
   existence evidence, provenance), JSON compressed with zlib;
 - ``frames``: one row per integrated frame, its seq and camera pose (12 floats as JSON; NULL when
   the frame came without one or the map has let the pose go, keeping only its latest ones).

@@ -195,3 +195,23 @@ def voxel_centres(keys, voxel: float) -> np.ndarray:
 def voxel_downsample(points, voxel: float) -> np.ndarray:
     """(M, 3) float32: one point (the voxel's centre) per occupied voxel, in key order."""
     return voxel_centres(np.unique(voxel_keys(points, voxel)), voxel).astype(np.float32)
+
+
+def nearest_distances(points, others, block: int = 1 << 20) -> np.ndarray:
+    """(N,) the distance from each of (N, 3) ``points`` to the nearest of (M, 3) ``others``
+    (inf when ``others`` is empty): brute force in blocks of at most ``block`` pairs, through
+    |a - b|^2 = |a|^2 + |b|^2 - 2 a.b (a map object's few thousand voxels; numpy alone, so the
+    mapper's image needs no scipy: docs/design-notes.md)."""
+    a, b = np.asarray(points, np.float64).reshape(-1, 3), np.asarray(others, np.float64).reshape(-1, 3)
+    out = np.full(len(a), np.inf)
+    if not len(a) or not len(b):
+        return out
+    origin = b.mean(axis=0)                  # near the points, so the squares do not lose the metres' digits
+    a, b = a - origin, b - origin
+    b2 = np.einsum("ij,ij->i", b, b)
+    rows = max(1, block // len(b))
+    for start in range(0, len(a), rows):
+        chunk = a[start:start + rows]
+        d2 = np.einsum("ij,ij->i", chunk, chunk)[:, None] + b2[None] - 2.0 * chunk @ b.T
+        out[start:start + rows] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+    return out

@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose, transform_points
+from fusemap.types.units import DEPTH_NOISE, depth_sigma
 
 __all__ = ["DepthSegParams", "DepthSegmentation", "segment_depth", "mask_object_pixels",
            "connected_components", "work_grid", "KINDS"]
@@ -80,9 +81,9 @@ class DepthSegParams:
     concave_step: int = 3           # pixels between the two normals compared for a concave crease
     concave_eps: float = 0.002      # (n_i - n).(p_i - p) must be below -eps * z to count as concave
     noise_k: float = 3.0            # jump thresholds add noise_k * sigma(z) of the sensor:
-    noise_a: float = 0.0012         # sigma(z) = a + b (z - z0)^2 (Nguyen et al. 2012, structured light)
-    noise_b: float = 0.0019
-    noise_z0: float = 0.4
+    noise_a: float = DEPTH_NOISE[0]  # sigma(z) = a + b (z - z0)^2 (fusemap.types.units.depth_sigma)
+    noise_b: float = DEPTH_NOISE[1]
+    noise_z0: float = DEPTH_NOISE[2]
     grow_iters: int = 4             # rounds of giving edge pixels back to neighbouring segments
     min_pixels: int = 40            # smallest candidate object (at 320x240, see scale_with_image)
     scale_with_image: bool = True   # scale pixel counts by H*W / (320*240)
@@ -382,7 +383,7 @@ def _edges(P, z: np.ndarray, n, okn: np.ndarray, valid: np.ndarray, p: DepthSegP
     """
     H, W = z.shape
     edge = ~valid
-    sig = p.noise_k * (p.noise_a + p.noise_b * (z - p.noise_z0) ** 2)
+    sig = p.noise_k * depth_sigma(z, p.noise_a, p.noise_b, p.noise_z0)
     cos_c = np.cos(np.radians(p.concave_deg))
     c = p.concave_step
     block = max(8, _STRIP_PIXELS // W)   # rows at a time, so the temporaries stay in cache

@@ -15,6 +15,7 @@ import numpy as np
 
 from fusemap.ops.geometry import check_intrinsics, check_pose, pixel_rays
 from fusemap.sim.materials import PATTERNS
+from fusemap.types.units import DEPTH_NOISE, depth_sigma
 
 
 @dataclass(frozen=True)
@@ -30,16 +31,16 @@ class DepthSensor:
     """A structured-light RGB-D sensor (Kinect / RealSense class)."""
     min_range: float = 0.25
     max_range: float = 8.0
-    noise_a: float = 0.0012          # sigma(z) = a + b (z - c)^2   (Nguyen et al. 2012)
-    noise_b: float = 0.0019
-    noise_c: float = 0.4
+    noise_a: float = DEPTH_NOISE[0]  # sigma(z) = a + b (z - c)^2   (fusemap.types.units.depth_sigma)
+    noise_b: float = DEPTH_NOISE[1]
+    noise_c: float = DEPTH_NOISE[2]
     grazing_cos: float = 0.12        # no return below this |cos| of the incidence angle
     edge_jump: float = 0.05          # relative depth jump to a neighbour that marks an edge
     edge_dropout: float = 0.6        # chance an edge pixel returns nothing
     quantum: float = 0.001           # metres per depth unit
 
     def sigma(self, z):
-        return self.noise_a + self.noise_b * (np.asarray(z) - self.noise_c) ** 2
+        return depth_sigma(z, self.noise_a, self.noise_b, self.noise_c)
 
 
 @dataclass

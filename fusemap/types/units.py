@@ -1,4 +1,5 @@
-"""Depth units: the one place depth is converted between metres and integer units.
+"""Depth units: the one place depth is converted between metres and integer units, and the
+depth sensor's noise model (:func:`depth_sigma`) the renderer, depth segmentation and the map use.
 
 In memory depth is float32 metres with 0 for no return (a :class:`fusemap.types.Frame`'s
 ``depth``). On the wire it is uint16 millimetres; on disk uint16 units of 1/``scale`` metre
@@ -12,6 +13,15 @@ import numpy as np
 
 MM_PER_M = 1000.0
 MAX_UNITS = 65535
+# the axial noise of a structured-light depth sensor (Kinect class; Nguyen, Izadi and Lovell
+# 2012): sigma(z) = a + b (z - c)^2 metres at z-depth z metres, as (a, b, c)
+DEPTH_NOISE = (0.0012, 0.0019, 0.4)
+
+
+def depth_sigma(z, a: float = DEPTH_NOISE[0], b: float = DEPTH_NOISE[1], c: float = DEPTH_NOISE[2]):
+    """The standard deviation (metres) of a depth measured at z-depth ``z`` (metres, array or
+    scalar, dtype kept): ``a + b (z - c)^2`` (:data:`DEPTH_NOISE`)."""
+    return a + b * (np.asarray(z) - c) ** 2
 
 
 def depth_to_units(depth_m, scale: float = MM_PER_M) -> np.ndarray:

@@ -9,6 +9,7 @@ import numpy as np
 from fusemap.mapping import MapperSettings, ObjectMap
 from fusemap.ops.geometry import intrinsics
 from fusemap.types import BACKGROUND, CLASS_IDS, CLASS_LIST, Cuboids, DepthView, Camera
+from fusemap.types.units import depth_sigma
 
 C = len(CLASS_LIST)
 # a camera at (-3, 0, 0.5) looking along +x (the map's z up): image x is the map's -y, image y its -z
@@ -193,6 +194,58 @@ def test_a_box_spans_its_points_not_the_faces_of_their_voxels():
     assert np.allclose(m.snapshot().extents[0], 0.1, atol=0.012)
 
 
+def looking_along_x(x: float, sign: float = 1.0) -> np.ndarray:
+    """A camera pose at (x, 0, 1) looking along +x (``sign`` 1) or -x (-1)."""
+    T = np.array(T_LOOK_X, float)
+    T[:3, 3] = [x, 0.0, 1.0]
+    T[:3, 0] *= sign
+    T[:3, 2] *= sign
+    return T
+
+
+def measured_from(points: np.ndarray, camera_x: float, rng) -> np.ndarray:
+    """``points`` as a depth sensor at x = ``camera_x`` looking along x measures them: each
+    off along x by the sensor's noise at its distance."""
+    sigma = depth_sigma(np.abs(points[:, 0] - camera_x))
+    return points + np.c_[rng.normal(0.0, 1.0, len(points)) * sigma, np.zeros((len(points), 2))]
+
+
+def test_a_thin_object_seen_near_and_far_is_as_thin_as_the_near_views_show():
+    # a television 4 cm deep on the wall at x = 2, seen from 1.5 m (sigma 4 mm) and from 7 m
+    # (sigma 8 cm): the far views spread its points over 30 cm, the near ones do not (and most
+    # views are near, so the median detection box does not extend it either)
+    rng = np.random.default_rng(0)
+    tv = np.vstack([face([2.0, -0.6, 0.8], [2.0, 0.6, 1.5], 30), face([2.04, -0.6, 0.8], [2.04, 0.6, 1.5], 30)])
+    extents = {}
+    for reach in (3.0, 0.0):
+        m = ObjectMap("j", settings=MapperSettings(noise_reach=reach))
+        for seq in range(6):
+            m.integrate(seq, detection(measured_from(tv, 0.5, rng), "tv"), pose=looking_along_x(0.5))
+        for seq in range(6, 10):
+            m.integrate(seq, detection(measured_from(tv, -5.0, rng), "tv"), pose=looking_along_x(-5.0))
+        extents[reach] = m.snapshot().extents[0]
+    assert extents[3.0][0] < 0.1                      # 4 cm, the near views' noise and a voxel
+    assert extents[0.0][0] > 0.3                      # every view alike: the far views' spread
+    assert np.allclose(extents[3.0][1:], [1.2, 0.7], atol=0.08)
+
+
+def test_a_side_only_seen_from_afar_still_counts():
+    # a cabinet's front at x = 2 seen from 1.5 m; its back, 60 cm behind, and its top seen only
+    # from 7 m behind
+    rng = np.random.default_rng(1)
+    front = face([2.0, -0.4, 0.5], [2.0, 0.4, 1.3], 20)
+    back = np.vstack([face([2.6, -0.4, 0.5], [2.6, 0.4, 1.3], 20), face([2.0, -0.4, 1.3], [2.6, 0.4, 1.3], 20)])
+    m = ObjectMap("j", settings=MapperSettings(boxes_extend=False))      # the box from the points alone
+    for seq in range(4):
+        m.integrate(seq, detection(measured_from(front, 0.5, rng), "refrigerator"), pose=looking_along_x(0.5))
+    for seq in range(4, 8):
+        m.integrate(seq, detection(measured_from(back, 9.6, rng), "refrigerator"), pose=looking_along_x(9.6, -1.0))
+    objs = m.snapshot()
+    assert len(objs) == 1
+    assert objs.centroids[0, 0] + objs.extents[0, 0] / 2 > 2.5      # the back is in the box
+    assert objs.centroids[0, 0] - objs.extents[0, 0] / 2 < 2.05     # and so is the front
+
+
 def test_an_object_detected_once_among_many_frames_that_saw_it_is_pruned():
     cup = face([-1.5, -0.05, 0.45], [-1.5, 0.05, 0.55], 4)      # 1.5 m from the camera
     chair = face([0, 0.5, 0.0], [0, 1.0, 0.9])
@@ -292,3 +345,4 @@ def test_state_is_bounded_by_the_objects_not_the_frames(tmp_path):
     assert sizes[1] < 1.5 * sizes[0] + 4000        # only the seqs and poses lists grow, by a few bytes a frame
     back = ObjectMap.load(tmp_path / "m.json")
     assert back.object_map() == m.object_map()
+    assert np.array_equal(back.objects[1].sigma, m.objects[1].sigma) and np.isfinite(m.objects[1].sigma).all()

@@ -7,7 +7,8 @@ import pytest
 
 from fusemap.ops.geometry import (
     GeometryError, backproject, check_intrinsics, check_pose, cuboid_from_points, intersection_volume,
-    intrinsics_for_fov, invert_pose, iou, iou_matrix, nms_3d, project, scale_intrinsics, transform_points,
+    intrinsics_for_fov, invert_pose, iou, iou_matrix, nearest_distances, nms_3d, project, scale_intrinsics,
+    transform_points,
 )
 
 
@@ -75,3 +76,14 @@ def test_cuboid_iou_intersection_and_nms():
     assert list(keep) == [1, 2]                         # box 0 overlaps the better box 1 by 1/3
     centroid, extent = cuboid_from_points(np.array([[0, 0, 0], [2, 1, 4]], float))
     assert np.allclose(centroid, [1, 0.5, 2]) and np.allclose(extent, [2, 1, 4])
+
+
+def test_nearest_distances_match_a_kd_tree_in_any_block_size():
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(0)
+    points, others = rng.normal(5.0, 0.3, (700, 3)), rng.normal(5.0, 0.3, (400, 3))   # far from the origin, 2 cm apart
+    expected, _ = cKDTree(others).query(points)
+    for block in (1, 1000, 1 << 20):
+        assert np.allclose(nearest_distances(points, others, block=block), expected, atol=1e-9)
+    assert nearest_distances(points[:3], others[:0]).tolist() == [np.inf] * 3
+    assert nearest_distances(points[:0], others).shape == (0,)
