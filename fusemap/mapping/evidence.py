@@ -125,11 +125,15 @@ class SizeRule:
 
 
 def _tally(keys: np.ndarray, sigma: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Sorted unique keys, the smallest ``sigma`` per key, and each of ``values`` summed per key."""
-    unique, inverse = np.unique(keys, return_inverse=True)
-    least = np.full(len(unique), np.inf)
-    np.minimum.at(least, inverse.ravel(), sigma)
-    return (unique, least, *(np.bincount(inverse, v, len(unique)).astype(np.int64) for v in values))
+    """Sorted unique keys, the smallest ``sigma`` per key, and each of ``values`` summed per key
+    (one sort; each reduction over the runs of equal keys)."""
+    if not len(keys):
+        return (np.zeros(0, np.int64), np.zeros(0), *(np.zeros(0, np.int64) for _ in values))
+    order = np.argsort(keys, kind="stable")
+    ordered = keys[order]
+    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+    return (ordered[starts], np.minimum.reduceat(np.asarray(sigma, np.float64)[order], starts),
+            *(np.add.reduceat(np.asarray(v, np.int64)[order], starts) for v in values))
 
 
 def densest_window(x: np.ndarray, weights: np.ndarray, width: float) -> tuple[float, float]:
@@ -368,9 +372,13 @@ class TrackedObject:
         return cache["cuboid"]
 
     def sample(self, s: MapperSettings, n: int = 64) -> np.ndarray:
-        """At most ``n`` of its supported points, evenly spread over its voxels."""
-        P = self.supported(s)
-        return P if len(P) <= n else P[np.linspace(0, len(P) - 1, n).astype(np.int64)]
+        """At most ``n`` of its supported points, evenly spread over its voxels (recomputed only
+        after new evidence: every frame's visibility check takes it for every object)."""
+        cache = self._views()
+        if ("sample", n) not in cache:
+            P = self.supported(s)
+            cache[("sample", n)] = P if len(P) <= n else P[np.linspace(0, len(P) - 1, n).astype(np.int64)]
+        return cache[("sample", n)]
 
     def existence(self, s: MapperSettings) -> float:
         """P(the object is there) from its hits, each weighed by the frame's best detection score
