@@ -293,7 +293,8 @@ def test_a_frame_fusion_could_not_fuse_leaves_the_window(setup):
     try:                                                              # ...and says so for each frame
         t0 = time.monotonic()
         assert isinstance(setup.bus.ask(seq_request("jerr", window=2)), SourceStatus)
-        assert wait_for(lambda: "end-of-stream" in setup.bus.actions("jerr"), 10)
+        # frames and controls reach the recorder on different keys, in no fixed order between them
+        assert wait_for(lambda: "end-of-stream" in setup.bus.actions("jerr") and len(setup.bus.seqs("jerr")) >= 6, 10)
         assert setup.bus.seqs("jerr") == list(range(6)) and time.monotonic() - t0 < 5    # stall timeout: 10 s
         assert setup.source.streams["jerr"].state == "ended"
     finally:
