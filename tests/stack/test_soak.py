@@ -32,7 +32,8 @@ def test_a_small_soak_loses_no_frame_silently_and_every_killed_process_comes_bac
     assert r["jobs"] >= 4 and not r["not_ended"], r["by_state"]
     assert set(r["by_state"]) <= {"completed", "degraded", "failed"}, r["by_state"]
     for job in r["jobs_detail"]:            # each job accounted for: what its map lacks is said
-        lacks = max(job["frames"]["total"], job["frames"]["sent"]) - (job["map_frames"] or 0)
+        # a job that failed before its source knew the sequence's length has no frame total
+        lacks = max(job["frames"]["total"] or 0, job["frames"]["sent"] or 0) - (job["map_frames"] or 0)
         if job["state"] == "completed":
             assert lacks == 0 and job["map_complete"], job
         elif job["state"] == "degraded":
