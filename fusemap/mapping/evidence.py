@@ -54,7 +54,7 @@ class MapperSettings:
     merge_overlap: float = 0.5         # two objects merge: IoU, containment or point share inside
     merge_agreement: float = 0.5
     piece_gap: float = 0.1             # metres: side-by-side pieces of a large object this close may merge
-    piece_fill: float = 0.8            # ... when their footprints fill this share of the merged footprint
+    piece_fill: float = 0.65           # ... when their footprints fill this share of the merged footprint (chosen on val layouts 0-8 over 0.5 / 0.65 / 0.8)
     size_bound: float = 1.5            # an object's box, merged pieces' too, is at most this times its class's largest size (class_sizes.json)
     voxel: float = 0.02                # metres: an object's point grid (the detectors thin to the same)
     max_voxels: int = 4000             # per object; past it the object's grid coarsens

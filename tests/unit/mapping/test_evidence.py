@@ -151,6 +151,18 @@ def test_the_pieces_of_a_long_table_seen_side_by_side_become_one_table():
     assert len(apart) == 2
 
 
+def test_the_pieces_of_a_long_table_one_partly_hidden_become_one_table():
+    # the far half seen only behind the chairs (its near 0.7 m hidden): the two footprints fill
+    # 74 % of the footprint around both, still one table; two tables in an L (a desk and a side
+    # table across its end) fill less and stay two
+    pieces = [table_piece(0.0, 2.0), table_piece(2.05, 4.0, 0.7, 1.4)]
+    objs = side_by_side_in_every_frame(pieces, "table").snapshot()
+    assert len(objs) == 1 and objs.label_names == ["table"]
+    assert abs(objs.extents[0, 0] - 4.0) < 0.1 and abs(objs.extents[0, 1] - 1.4) < 0.1
+    ell = [table_piece(0.0, 2.0, 0.0, 0.8), table_piece(2.05, 2.85, 0.0, 2.0)]
+    assert len(side_by_side_in_every_frame(ell, "table").snapshot()) == 2
+
+
 def test_two_chairs_side_by_side_stay_two_chairs():
     # two chairs 5 cm apart fill the box around both as two table halves do, but a box
     # 1.05 m wide is no chair (the class's largest in the train split is about 0.6 m)
