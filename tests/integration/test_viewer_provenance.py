@@ -171,7 +171,11 @@ def _fused(job, seq, rows=SCENE):
 
 
 def _snapshot(session, selector):
-    (reply,) = list(session.get(selector, timeout=5))
+    """The snapshot, asked again until the mapper's queryable is reachable (a mapper just
+    started declares it through the router: a query before that finds nobody to answer)."""
+    got = []
+    assert wait_for(lambda: got.append(list(session.get(selector, timeout=5))) or len(got[-1]) > 0, 20), selector
+    (reply,) = got[-1]
     return MapSnapshot.decode(payload_bytes(reply.ok))
 
 
