@@ -23,7 +23,9 @@ that ran onto the table beside it, a book's 3D segment that took the shelf, stay
 val 40 frames, fused+propsel day / night 0.426 / 0.428 -> 0.435 / 0.443). Along x and y no box
 grows past ``size_bound`` times the largest object of its class in the train split
 (``class_sizes.json``, :meth:`SizeRule.largest`): where an object's voxels spread wider, its box
-is the window of that width holding the most detections' points.
+is the window of that width holding the most detections' points. With ``size_prior`` each side
+is at least the smallest of its class's there and the shorter horizontal side at most the
+widest (:meth:`TrackedObject._class_sized`).
 
 Existence: a hit when a frame detected the object, a miss when a frame saw where it is and did
 not detect it (:mod:`fusemap.mapping.visibility` decides). The log-odds of existence add
@@ -34,6 +36,7 @@ saw its place is pruned while a small object the detector finds every third fram
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import math
@@ -56,6 +59,7 @@ class MapperSettings:
     piece_gap: float = 0.1             # metres: side-by-side pieces of a large object this close may merge
     piece_fill: float = 0.65           # ... when their footprints fill this share of the merged footprint (chosen on val layouts 0-8 over 0.5 / 0.65 / 0.8)
     size_bound: float = 1.5            # an object's box, merged pieces' too, is at most this times its class's largest size (class_sizes.json)
+    size_prior: bool = True            # ... at least its class's smallest along each axis, its shorter side at most its class's widest (class_sizes.json)
     voxel: float = 0.02                # metres: an object's point grid (the detectors thin to the same)
     max_voxels: int = 4000             # per object; past it the object's grid coarsens
     trim_percentile: float = 3.0       # per axis, of an object's voxels (chosen on val over 1, 2, 4, 5)
@@ -92,36 +96,53 @@ GEOMETRY_BRANCHES = ("3d", "2d")     # the columns of TrackedObject.held
 CLASS_SIZES = Path(__file__).resolve().parent / "class_sizes.json"   # written by training/class_sizes.py
 
 
-def load_class_sizes(path=CLASS_SIZES) -> dict[str, float]:
-    """{class: its largest horizontal extent in the train split, metres} (training/class_sizes.py)."""
-    return dict(_read_class_sizes(str(path)))
+def load_class_sizes(path=CLASS_SIZES) -> dict[str, dict]:
+    """The train split's class sizes (training/class_sizes.py), metres: ``largest`` {class: its
+    largest horizontal extent}, ``smallest`` {class: [its smallest shorter horizontal side,
+    longer horizontal side, height]}, ``widest_short_side`` {class: its largest shorter
+    horizontal side}."""
+    return copy.deepcopy(_read_class_sizes(str(path)))
 
 
 @functools.lru_cache(maxsize=4)
-def _read_class_sizes(path: str) -> tuple[tuple[str, float], ...]:
+def _read_class_sizes(path: str) -> dict[str, dict]:
     """The file read once per path: every map makes a SizeRule."""
-    return tuple((str(c), float(v)) for c, v in json.loads(Path(path).read_text())["largest"].items())
+    return {k: v for k, v in json.loads(Path(path).read_text()).items() if k != "source"}
 
 
 class SizeRule:
     """The paper's size rule over a class list: whose geometry an object of a label takes, the
     3D branch's for a large class, the 2D branch's for a small one (fusion's rule, by the same
-    top label); and how large an object of each class gets (``largest``, metres, NaN for a
-    class the size table does not know: :func:`load_class_sizes`)."""
+    top label); and how large and how small an object of each class gets (:func:`load_class_sizes`;
+    NaN for a class the table does not know)."""
 
-    def __init__(self, class_list, sizes: dict[str, float] | None = None):
+    def __init__(self, class_list, sizes: dict | None = None):
         self.class_list = tuple(class_list)
         self._branch = np.array(["3d" if c in LARGE_CLASSES else "2d" for c in self.class_list])
         sizes = load_class_sizes() if sizes is None else sizes
-        self._largest = np.array([sizes.get(c, np.nan) for c in self.class_list], np.float64)
+        nan3 = [np.nan] * 3
+        self._largest = np.array([sizes.get("largest", {}).get(c, np.nan) for c in self.class_list], np.float64)
+        self._smallest = np.array([sizes.get("smallest", {}).get(c, nan3) for c in self.class_list], np.float64)
+        self._widest_short = np.array([sizes.get("widest_short_side", {}).get(c, np.nan) for c in self.class_list], np.float64)
+
+    def _top(self, probs: np.ndarray) -> int:
+        return int(top_labels(np.asarray(probs)[None], self.class_list)[0])
 
     def largest(self, probs: np.ndarray) -> float:
-        """The largest known size of the top label of a distribution (NaN when not known)."""
-        return float(self._largest[top_labels(np.asarray(probs)[None], self.class_list)[0]])
+        """The largest horizontal extent of the top label of a distribution."""
+        return float(self._largest[self._top(probs)])
+
+    def smallest(self, probs: np.ndarray) -> np.ndarray:
+        """(3,) the top label's smallest shorter horizontal side, longer horizontal side and height."""
+        return self._smallest[self._top(probs)].copy()
+
+    def widest_short_side(self, probs: np.ndarray) -> float:
+        """The top label's largest shorter horizontal side (how thick a clock or a television gets)."""
+        return float(self._widest_short[self._top(probs)])
 
     def branch(self, probs: np.ndarray) -> str:
         """``3d`` or ``2d`` for a distribution (or score-weighted sum of them) over the class list."""
-        return str(self._branch[top_labels(np.asarray(probs)[None], self.class_list)[0]])
+        return str(self._branch[self._top(probs)])
 
 
 def _tally(keys: np.ndarray, sigma: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -350,18 +371,36 @@ class TrackedObject:
         there). A 2D mask that ran onto the books beside a book, the table around a bottle,
         the table behind a chair makes a box twice too wide; the object is where most
         detections put it (val 40 frames, fused+propsel day / night 0.455 / 0.471 -> 0.466 /
-        0.481, ``2d`` 0.402 -> 0.435 by day)."""
+        0.481, ``2d`` 0.402 -> 0.435 by day). With ``size_prior``, then :meth:`_class_sized`."""
         if self.geometry is None or self.weight <= 0:
             return lo, hi
         width = s.size_bound * self.geometry.largest(self.label_sum)
-        if not np.isfinite(width) or np.all(hi[:2] - lo[:2] <= width):
-            return lo, hi
         lo, hi = lo.copy(), hi.copy()
-        for axis in (0, 1):
-            if hi[axis] - lo[axis] > width:
-                start, end = densest_window(P[:, axis], weights, width)
-                lo[axis], hi[axis] = max(lo[axis], start), min(hi[axis], end)
-        return lo, hi
+        if np.isfinite(width):
+            for axis in (0, 1):
+                if hi[axis] - lo[axis] > width:
+                    start, end = densest_window(P[:, axis], weights, width)
+                    lo[axis], hi[axis] = max(lo[axis], start), min(hi[axis], end)
+        return self._class_sized(lo, hi, P, weights) if s.size_prior else (lo, hi)
+
+    def _class_sized(self, lo, hi, P, weights) -> tuple[np.ndarray, np.ndarray]:
+        """The box's shorter horizontal side no wider than the widest of its class's in the train
+        split (the densest window of that width, as above), then each side, the shorter and the
+        longer horizontal one and the height, grown about the box's centre to at least the
+        smallest of its class's (:meth:`SizeRule.smallest`): what the sensor missed of an object
+        (a wine glass's stem, a laptop's base under its lid, a bottle's neck) or what depth
+        noise added (a wall clock seen from afar 20 cm thick) is, for a box, its class's size
+        range (val layouts 0-8, 40 frames, fused+propsel day / night 0.505 / 0.503 -> 0.524 /
+        0.518; the growing alone 0.517 / 0.514, the cut alone 0.512 / 0.508; every mode gains
+        about as much)."""
+        short = 0 if hi[0] - lo[0] <= hi[1] - lo[1] else 1
+        widest = self.geometry.widest_short_side(self.label_sum)
+        if np.isfinite(widest) and hi[short] - lo[short] > widest:
+            start, end = densest_window(P[:, short], weights, widest)
+            lo[short], hi[short] = max(lo[short], start), min(hi[short], end)
+        smallest = self.geometry.smallest(self.label_sum)[[0, 1, 2] if short == 0 else [1, 0, 2]]
+        grow = np.where(np.isfinite(smallest), np.maximum(smallest - (hi - lo), 0.0), 0.0) / 2.0
+        return lo - grow, hi + grow
 
     def cuboid(self, s: MapperSettings) -> tuple[np.ndarray, np.ndarray]:
         """Centroid and extent, recomputed only after new evidence."""

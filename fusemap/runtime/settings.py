@@ -150,6 +150,7 @@ class MapperServiceSettings(ServiceSettings):
     state_dir: Path = Field(Path("state/mapper"), description="folder where the mapper keeps every job's map")
     mapper_grace: float = Field(30.0, gt=0, description="seconds after end-of-stream before a map completes with the frames it has")
     mapper_min_existence: float = Field(MapperSettings.min_existence, gt=0, lt=1, description="existence probability an object needs to stay in a completed map (from the frames that saw its place and detected it or not)")
+    mapper_size_prior: bool = Field(MapperSettings.size_prior, description="bound each box by its class's size range in the train split (fusemap/mapping/class_sizes.json): off for objects sized unlike ours")
     mapper_save_interval: float = Field(1.0, ge=0, description="most seconds between saves of a changing map")
 
 

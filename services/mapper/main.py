@@ -75,7 +75,7 @@ class MapperService(Service):
         self.state_dir = Path(s.state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.grace = s.mapper_grace
-        self.map_settings = MapperSettings(min_existence=s.mapper_min_existence)
+        self.map_settings = MapperSettings(min_existence=s.mapper_min_existence, size_prior=s.mapper_size_prior)
         self.save_interval = s.mapper_save_interval
         self._dirty: dict[str, float] = {}                    # job -> when it first changed unsaved
         self.lock = threading.RLock()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from fusemap.mapping import MapperSettings, ObjectMap
+from fusemap.mapping.evidence import load_class_sizes
 from fusemap.ops.geometry import intrinsics
 from fusemap.types import BACKGROUND, CLASS_IDS, CLASS_LIST, Cuboids, DepthView, Camera
 from fusemap.types.units import depth_sigma
@@ -42,20 +43,20 @@ def detection(points: np.ndarray, cls: str = "couch", score: float = 0.9, branch
 
 
 def test_an_object_seen_from_two_sides_gets_its_full_extent():
-    # from the front: the front face and the near 60 % of the top; from behind: the back face and the far 60 %
+    # a table 0.9 x 1.0 x 0.8 m (within the sizes tables get); from the front: the front face and the near 60 % of the top; from behind: the back face and the far 60 %
     front = np.vstack([face([0, -0.5, 0], [0, 0.5, 0.8]), face([0, -0.5, 0.8], [0.55, 0.5, 0.8])])
     back = np.vstack([face([0.9, -0.5, 0], [0.9, 0.5, 0.8]), face([0.35, -0.5, 0.8], [0.9, 0.5, 0.8])])
     m = ObjectMap("j")
     for seq in range(4):
-        m.integrate(seq, detection(front))
+        m.integrate(seq, detection(front, "table"))
     for seq in range(4, 8):
-        m.integrate(seq, detection(back))
+        m.integrate(seq, detection(back, "table"))
     m.finish()
     objs = m.snapshot()
     assert len(objs) == 1
     assert np.allclose(objs.extents[0], [0.9, 1.0, 0.8], atol=0.08)
     single = ObjectMap("k")
-    single.integrate(0, detection(front))
+    single.integrate(0, detection(front, "table"))
     assert single.snapshot().extents[0, 0] < 0.65
 
 
@@ -194,6 +195,46 @@ def test_a_box_stays_within_the_size_its_class_gets():
     assert min(hi, 0.07) - max(lo, 0.0) >= 0.05                       # and it holds the bottle
     assert abs(objs.extents[0, 1] - 0.07) < 0.03                      # the narrow side is untouched
     assert mapped(MapperSettings(size_bound=100.0)).extents[0, 0] > 0.4   # the bound is what does it
+
+
+def test_a_box_is_at_least_as_large_as_the_smallest_of_its_class():
+    # a wine glass whose thin stem the depth never caught: its bowl alone is 10 cm high, while
+    # no wine glass in the train split is under 17.5 cm; its box grows about its centre to that
+    bowl = np.vstack([face([0.0, 0.0, 0.85], [0.08, 0.0, 0.95], 8), face([0.0, 0.0, 0.85], [0.0, 0.08, 0.95], 8)])
+    def mapped(settings=None):
+        m = ObjectMap("j", settings=settings)
+        for seq in range(4):
+            m.integrate(seq, detection(bowl, "wine glass"))
+        m.finish()
+        return m.snapshot()
+    smallest = load_class_sizes()["smallest"]["wine glass"]
+    objs = mapped()
+    assert objs.label_names == ["wine glass"]
+    assert abs(objs.extents[0, 2] - smallest[2]) < 1e-6 and abs(objs.centroids[0, 2] - 0.9) < 0.01
+    assert np.allclose(objs.extents[0, :2], 0.08, atol=0.01)            # already as wide as wine glasses get
+    assert abs(mapped(MapperSettings(size_prior=False)).extents[0, 2] - 0.1) < 0.01
+
+
+def test_a_box_is_no_thicker_than_its_class_gets():
+    # a wall clock 30 cm across at x = 0 whose far views' depth scattered points up to 25 cm in
+    # front of it, a few in every frame: its shorter side is at most the thickest clock of the
+    # train split (under 10 cm) and holds the clock's face, where every detection put points
+    rng = np.random.default_rng(3)
+    dial = face([0.0, -0.15, 1.5], [0.0, 0.15, 1.8], 10)
+    def mapped(settings=None):
+        m = ObjectMap("j", settings=settings)
+        for seq in range(6):
+            scatter = np.column_stack([rng.uniform(0.0, 0.25, 40), rng.uniform(-0.15, 0.15, 40), rng.uniform(1.5, 1.8, 40)])
+            m.integrate(seq, detection(np.vstack([dial, scatter]), "clock"))
+        m.finish()
+        return m.snapshot()
+    objs = mapped()
+    widest = load_class_sizes()["widest_short_side"]["clock"]
+    assert objs.label_names == ["clock"]
+    lo = objs.centroids[0, 0] - objs.extents[0, 0] / 2
+    assert objs.extents[0, 0] <= widest + 1e-6 and lo <= 0.01          # thin, from the face on
+    assert abs(objs.extents[0, 1] - 0.3) < 0.03 and abs(objs.extents[0, 2] - 0.3) < 0.03
+    assert mapped(MapperSettings(size_prior=False)).extents[0, 0] > 0.2
 
 
 def test_a_box_spans_its_points_not_the_faces_of_their_voxels():

@@ -71,6 +71,9 @@ def test_overrides_beat_the_environment(monkeypatch):
     s = load(MapperServiceSettings, mapper_grace=7, instance="m1", state_dir=None)   # None: not given
     assert (s.mapper_grace, s.instance, s.state_dir) == (7.0, "m1", Path("state/mapper"))
     assert load(MapperServiceSettings).instance_id() == "from-env"
+    assert load(MapperServiceSettings).mapper_size_prior is True
+    monkeypatch.setenv("FUSEMAP_MAPPER_SIZE_PRIOR", "false")
+    assert load(MapperServiceSettings).mapper_size_prior is False
 
 
 def test_settings_are_read_once_and_frozen(monkeypatch):
