@@ -168,6 +168,16 @@ def densest_window(x: np.ndarray, weights: np.ndarray, width: float) -> tuple[fl
     return float(xs[k]), float(xs[last[k]])
 
 
+def _densest_within(lo: float, hi: float, x: np.ndarray, weights: np.ndarray, width: float) -> tuple[float, float]:
+    """A box side from ``lo`` to ``hi`` cut to the densest window ``width`` wide of the values
+    ``x`` (:func:`densest_window`): the part of the side inside the window, or the window itself
+    where the side holds none of it (its points' trimmed tail)."""
+    start, end = densest_window(x, weights, width)
+    if max(lo, start) < min(hi, end):
+        return max(lo, start), min(hi, end)
+    return start, end
+
+
 def box_grid(centroid, extent, n: int = 3) -> np.ndarray:
     """(n^3, 3) points spread over a box: the points of a detection that came without any."""
     t = np.linspace(-0.5, 0.5, n)
@@ -379,8 +389,7 @@ class TrackedObject:
         if np.isfinite(width):
             for axis in (0, 1):
                 if hi[axis] - lo[axis] > width:
-                    start, end = densest_window(P[:, axis], weights, width)
-                    lo[axis], hi[axis] = max(lo[axis], start), min(hi[axis], end)
+                    lo[axis], hi[axis] = _densest_within(lo[axis], hi[axis], P[:, axis], weights, width)
         return self._class_sized(lo, hi, P, weights) if s.size_prior else (lo, hi)
 
     def _class_sized(self, lo, hi, P, weights) -> tuple[np.ndarray, np.ndarray]:
@@ -396,8 +405,7 @@ class TrackedObject:
         short = 0 if hi[0] - lo[0] <= hi[1] - lo[1] else 1
         widest = self.geometry.widest_short_side(self.label_sum)
         if np.isfinite(widest) and hi[short] - lo[short] > widest:
-            start, end = densest_window(P[:, short], weights, widest)
-            lo[short], hi[short] = max(lo[short], start), min(hi[short], end)
+            lo[short], hi[short] = _densest_within(lo[short], hi[short], P[:, short], weights, widest)
         smallest = self.geometry.smallest(self.label_sum)[[0, 1, 2] if short == 0 else [1, 0, 2]]
         grow = np.where(np.isfinite(smallest), np.maximum(smallest - (hi - lo), 0.0), 0.0) / 2.0
         return lo - grow, hi + grow

@@ -399,3 +399,13 @@ def test_state_is_bounded_by_the_objects_not_the_frames(tmp_path):
     back = ObjectMap.load(tmp_path / "m.json")
     assert back.object_map() == m.object_map()
     assert np.array_equal(back.objects[1].sigma, m.objects[1].sigma) and np.isfinite(m.objects[1].sigma).all()
+
+
+def test_a_side_cut_to_its_densest_window_keeps_the_part_inside_it():
+    from fusemap.mapping.evidence import _densest_within
+    x = np.r_[np.linspace(0.30, 0.38, 9), 0.6, 0.9]          # most detections' points near 0.3-0.38
+    w = np.r_[np.full(9, 5), 1, 1]
+    assert np.allclose(_densest_within(0.25, 0.95, x, w, 0.1), (0.30, 0.38))
+    assert np.allclose(_densest_within(0.33, 0.95, x, w, 0.1), (0.33, 0.38))   # the side's part inside the window
+    # a side (its points' trimmed tail) that holds none of the window becomes the window
+    assert np.allclose(_densest_within(0.5, 0.95, x, w, 0.1), (0.30, 0.38))
