@@ -14,7 +14,11 @@ takes about a second. Per class it writes
   ``widest_short_side``: the largest shorter horizontal side. With ``MapperSettings.size_prior``
   a map box is at least that small along each axis and its shorter horizontal side no wider
   (a wine glass whose stem the depth missed, a laptop seen as its lid, a wall clock that the
-  far views' depth noise made 20 cm thick)
+  far views' depth noise made 20 cm thick);
+- ``thickness``: the median of its objects' thinnest side (the shorter horizontal side or the
+  height). A small class thinner than ``fusemap.types.classes.THIN`` takes its map geometry
+  from the 2D branch, any other from the 3D branch (``GEOMETRY_FROM_3D``; a test checks the
+  two agree)
 
 (fusemap.mapping.evidence, fusemap.mapping.object_map).
 """
@@ -48,10 +52,12 @@ def document(split: str = "train", seeds=SEEDS) -> dict:
     sizes = class_extents(split, seeds)
     return {"source": f"ground truth of the {split} split, layout seeds {', '.join(map(str, seeds))}, metres: "
                       "per class the largest horizontal extent (max of x and y); the smallest shorter "
-                      "horizontal side, longer horizontal side and height; the widest shorter horizontal side",
+                      "horizontal side, longer horizontal side and height; the widest shorter horizontal side; "
+                      "the median thinnest side (shorter horizontal side or height)",
             "largest": {c: round(float(a[:, 1].max()), 3) for c, a in sizes.items()},
             "smallest": {c: [round(float(v), 3) for v in a.min(axis=0)] for c, a in sizes.items()},
-            "widest_short_side": {c: round(float(a[:, 0].max()), 3) for c, a in sizes.items()}}
+            "widest_short_side": {c: round(float(a[:, 0].max()), 3) for c, a in sizes.items()},
+            "thickness": {c: round(float(np.median(a[:, [0, 2]].min(axis=1))), 3) for c, a in sizes.items()}}
 
 
 def main(argv=None) -> int:

@@ -16,11 +16,14 @@ not more object: it stays out of the box. A 4 cm television seen at 2 m and agai
 only from afar, with no precise one near it, still counts (val 40 frames, three layouts, day and
 night: fused+propsel 0.511 -> 0.514; the median box taken over the precise detections only as
 well: 0.509).
-The paper's size rule holds for the map's boxes as for fusion's: each voxel knows which branch's
-geometry put it there, and a large-class object's box comes from the voxels of the 3D branch's
-geometry, a small one's from the 2D branch's, when that branch measured it (a chair's 2D mask
-that ran onto the table beside it, a book's 3D segment that took the shelf, stay out of the box;
-val 40 frames, fused+propsel day / night 0.426 / 0.428 -> 0.435 / 0.443). Along x and y no box
+The size rule holds for the map's boxes as for fusion's: each voxel knows which branch's
+geometry put it there, and an object's box comes from the voxels of the 3D branch's geometry, a
+thin small class's (``fusemap.types.classes.THIN_CLASSES``) from the 2D branch's, when that
+branch measured it (a chair's 2D mask that ran onto the table beside it, a cup's mask rim on the
+table behind it, a book's 3D segment that took the shelf, stay out of the box; val 40 frames,
+fused+propsel day / night 0.426 / 0.428 -> 0.435 / 0.443 with the paper's rule, large classes
+from 3D; small ones thicker than 5 cm from 3D as well, val layouts 0-8, 0.524 / 0.519 -> 0.530 /
+0.529). Along x and y no box
 grows past ``size_bound`` times the largest object of its class in the train split
 (``class_sizes.json``, :meth:`SizeRule.largest`): where an object's voxels spread wider, its box
 is the window of that width holding the most detections' points. With ``size_prior`` each side
@@ -46,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from fusemap.ops.geometry import nearest_distances, voxel_centres, voxel_keys
-from fusemap.types import LARGE_CLASSES, top_labels
+from fusemap.types import GEOMETRY_FROM_3D, top_labels
 from fusemap.types.units import DEPTH_NOISE, depth_sigma
 
 
@@ -68,7 +71,7 @@ class MapperSettings:
     noise_ratio: float = 3.0           # a voxel measured this many times less precisely than one ...
     noise_reach: float = 3.0           # ... within this many of its own depth sigmas is noise of that surface (0: off)
     depth_noise: tuple = DEPTH_NOISE   # the sensor's sigma(z) = a + b (z - c)^2, as (a, b, c)
-    size_rule: bool = True             # a large-class object's box from its 3D-branch points, a small one's from its 2D ones
+    size_rule: bool = True             # an object's box from its 3D-branch points, a thin small class's from its 2D ones
     box_history: int = 30              # recent detection boxes an object keeps
     min_score: float = 0.05            # detections below this are ignored
     p_detect: float = 0.6              # P(detected | object there and in view)
@@ -111,14 +114,14 @@ def _read_class_sizes(path: str) -> dict[str, dict]:
 
 
 class SizeRule:
-    """The paper's size rule over a class list: whose geometry an object of a label takes, the
-    3D branch's for a large class, the 2D branch's for a small one (fusion's rule, by the same
-    top label); and how large and how small an object of each class gets (:func:`load_class_sizes`;
+    """The size rule over a class list: whose geometry an object of a label takes, the 3D
+    branch's, but the 2D branch's for a thin small class (``fusemap.types.classes.THIN_CLASSES``;
+    fusion's rule, by the same top label); and how large and how small an object of each class gets (:func:`load_class_sizes`;
     NaN for a class the table does not know)."""
 
     def __init__(self, class_list, sizes: dict | None = None):
         self.class_list = tuple(class_list)
-        self._branch = np.array(["3d" if c in LARGE_CLASSES else "2d" for c in self.class_list])
+        self._branch = np.array(["3d" if c in GEOMETRY_FROM_3D else "2d" for c in self.class_list])
         sizes = load_class_sizes() if sizes is None else sizes
         nan3 = [np.nan] * 3
         self._largest = np.array([sizes.get("largest", {}).get(c, np.nan) for c in self.class_list], np.float64)
@@ -345,8 +348,8 @@ class TrackedObject:
 
     def geometry_branch(self) -> str:
         """Whose points make its box by the size rule on its top label (:func:`top_labels`, as
-        fusion decides): ``3d`` for a large class, ``2d`` for a small one, "" when the map did
-        not say."""
+        fusion decides): ``2d`` for a thin small class, ``3d`` for any other, "" when the map
+        did not say."""
         if self.geometry is None or self.weight <= 0:
             return ""
         return self.geometry.branch(self.label_sum)

@@ -5,7 +5,9 @@
 - **Matching** (``fused``): a 3D proposal and a rectified 2D proposal with 3D IoU above
   ``propsel_iou`` (0.5), or whose 2D box lies within the 3D one, are one object, whatever their
   labels; its label distribution is the normalised product of both, and the **size rule** on that label picks the geometry: the 3D
-  proposal's for large classes, the 2D one's for small ones (:func:`fuse_branches`). A 2D
+  proposal's, but the 2D one's for a thin small class (``fusemap.types.classes.THIN_CLASSES``:
+  a book, a phone, a clock, which depth segmentation cannot cut from what they lie against;
+  the paper takes 2D geometry for every small class) (:func:`fuse_branches`). A 2D
   proposal without a 3D partner keeps its rectified geometry, whatever its size.
 - **Proposal selection** (``fused+propsel``): a 3D proposal no 2D proposal confirms is dropped
   (``unconfirmed="drop"``, the paper's rule) or down-weighted (``"downweight"``, the default,
@@ -28,9 +30,9 @@ from fusemap.ops.geometry import cuboid_volume, intersection_volume, iou_matrix,
 from fusemap.perception.depthseg import DepthSegmentation, segment_depth
 from fusemap.perception.modes import BRANCHES, MODES, selects_proposals
 from fusemap.perception.rectify import depthseg_labelled, rectify_instances
-from fusemap.types import CLASS_LIST, LARGE_CLASSES, Cuboids, Instances2D, top_labels
+from fusemap.types import CLASS_LIST, GEOMETRY_FROM_3D, Cuboids, Instances2D, top_labels
 
-IS_LARGE = np.array([c in LARGE_CLASSES for c in CLASS_LIST])      # by class index
+TAKES_3D = np.array([c in GEOMETRY_FROM_3D for c in CLASS_LIST])    # the size rule, by class index
 VIEW_STEP = 4           # the mapper gets every 4th depth pixel of a frame to count its misses
 
 
@@ -121,9 +123,9 @@ def _merge_pairs(proposals: Cuboids, rectified: Cuboids, pairs: list[tuple[int, 
     w3, w2 = proposals.scores[i3].astype(np.float64), rectified.scores[i2].astype(np.float64)
     probs = np.clip(proposals.probs[i3].astype(np.float64), 1e-6, None) * np.clip(rectified.probs[i2].astype(np.float64), 1e-6, None)
     probs = probs / probs.sum(axis=1, keepdims=True)      # two independent classifiers' evidence
-    large = IS_LARGE[top_labels(probs, proposals.class_list)]
-    pick = lambda a, b: np.where(large[:, None] if a.ndim == 2 else large, a, b)  # noqa: E731
-    points = [p3 if big else p2 for p3, p2, big in zip(proposals.points[i3], rectified.points[i2], large)]
+    take3 = TAKES_3D[top_labels(probs, proposals.class_list)]
+    pick = lambda a, b: np.where(take3[:, None] if a.ndim == 2 else take3, a, b)  # noqa: E731
+    points = [p3 if t else p2 for p3, p2, t in zip(proposals.points[i3], rectified.points[i2], take3)]
     return Cuboids(pick(proposals.centroids[i3], rectified.centroids[i2]), pick(proposals.extents[i3], rectified.extents[i2]),
                    probs, np.maximum(w3, w2), np.full(len(pairs), "both"),
                    pick(proposals.support[i3], rectified.support[i2]), proposals.class_list, points)

@@ -8,10 +8,11 @@ mapper to the API.
   (:mod:`fusemap.types.units`).
 """
 
-from fusemap.types.classes import BACKGROUND, CLASS_IDS, CLASS_LIST, LARGE_CLASSES, SMALL_CLASSES, canonical_class, top_labels
+from fusemap.types.classes import (BACKGROUND, CLASS_IDS, CLASS_LIST, GEOMETRY_FROM_3D, LARGE_CLASSES, SMALL_CLASSES,
+                                   canonical_class, top_labels)
 from fusemap.types.cuboids import PROVENANCE, Cuboids, MapObjects
 from fusemap.types.frame import Camera, DepthView, Frame
 from fusemap.types.instances import Instances2D
 
-__all__ = ["BACKGROUND", "CLASS_IDS", "CLASS_LIST", "LARGE_CLASSES", "SMALL_CLASSES", "PROVENANCE", "Camera", "DepthView",
+__all__ = ["BACKGROUND", "CLASS_IDS", "CLASS_LIST", "GEOMETRY_FROM_3D", "LARGE_CLASSES", "SMALL_CLASSES", "PROVENANCE", "Camera", "DepthView",
            "Cuboids", "Frame", "Instances2D", "MapObjects", "canonical_class", "top_labels"]

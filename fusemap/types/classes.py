@@ -47,6 +47,23 @@ LARGE_CLASSES: frozenset[str] = frozenset({
 })
 SMALL_CLASSES: frozenset[str] = frozenset(OBJECT_CLASSES) - LARGE_CLASSES
 
+# Small classes whose objects are thinner than THIN metres (the median of the train split's
+# objects' thinnest side, fusemap/mapping/class_sizes.json "thickness"; a test checks the two
+# agree). Depth segmentation cuts an object from what it lies on or leans against only where it
+# stands out by 0.006 z + 3 sigma(z), 3-6 cm at the 2-3 m our cameras see them from: a book
+# between books, a phone on a desk, a clock on a wall are no segment of their own, so their
+# geometry comes from the 2D masks. Every other class, a cup or a bottle on a table as much as
+# a chair, is a segment of its own, cleaner than a 320x240 mask's rim (val layouts 0-8,
+# fused+propsel day / night 0.524 / 0.519 -> 0.530 / 0.529; the paper's rule, large classes only,
+# was chosen for a 3D detector poor at small objects).
+THIN = 0.05
+THIN_CLASSES: frozenset[str] = frozenset({
+    "banana", "book", "cell phone", "clock", "fork", "keyboard", "knife", "mouse", "spoon",
+})
+# Classes whose geometry the fused pipeline takes from the 3D branch (the size rule, fusion's and
+# the mapper's): every class but the thin small ones.
+GEOMETRY_FROM_3D: frozenset[str] = frozenset(OBJECT_CLASSES) - THIN_CLASSES
+
 
 def canonical_class(name: str, synonyms: dict[str, str] | None = None) -> str | None:
     """The class-list name ``name`` stands for (synonyms honoured, case ignored), or None."""

@@ -61,13 +61,16 @@ def test_an_object_seen_from_two_sides_gets_its_full_extent():
 
 
 def test_the_size_rule_picks_whose_points_make_the_box():
-    """A chair's box from the 3D branch's points though some 2D masks bled onto the table beside
-    it; a cup's from the 2D branch's though the 3D branch's segment took the saucer too. Without
-    the size rule both boxes span every branch's points."""
+    """A chair's and a cup's boxes from the 3D branch's points though some 2D masks ran onto the
+    table beside the chair and behind the cup; a book's (a thin class) from the 2D branch's though
+    the 3D branch's segment took the book beside it too. Without the size rule every box spans
+    every branch's points."""
     chair = face([0, 0, 0], [0.5, 0, 0.9])
     chair_bled = face([0, 0, 0], [0.9, 0, 0.9])             # the mask ran 40 cm onto the table
     cup = face([2.0, 0, 0.75], [2.08, 0, 0.85], 6)
-    cup_saucer = face([1.94, 0, 0.72], [2.14, 0, 0.85], 8)
+    cup_bled = face([2.0, 0, 0.75], [2.2, 0, 0.85], 8)      # the mask's rim on the table behind
+    book = face([4.0, 0, 0.75], [4.15, 0, 0.97], 8)
+    books = face([4.0, 0, 0.75], [4.3, 0, 0.97], 12)        # the segment took the next book
     extents = {}
     for rule in (True, False):
         # no bound on class sizes here: without the size rule it would narrow the chair too
@@ -76,25 +79,27 @@ def test_the_size_rule_picks_whose_points_make_the_box():
             bled = seq in (1, 4, 6)                         # three frames of eight
             m.integrate(seq, Cuboids.cat([
                 detection(chair_bled if bled else chair, "chair", branch="2d" if bled else "3d"),
-                detection(cup_saucer if bled else cup, "cup", branch="3d" if bled else "2d")]))
+                detection(cup_bled if bled else cup, "cup", branch="2d" if bled else "3d"),
+                detection(books if bled else book, "book", branch="3d" if bled else "2d")]))
         m.finish()
         objs = m.snapshot()
-        assert sorted(objs.label_names) == ["chair", "cup"]
+        assert sorted(objs.label_names) == ["book", "chair", "cup"]
         extents[rule] = {n: objs.extents[i] for i, n in enumerate(objs.label_names)}
     assert abs(extents[True]["chair"][0] - 0.5) < 0.03 and abs(extents[True]["cup"][0] - 0.08) < 0.03
-    assert extents[False]["chair"][0] > 0.85 and extents[False]["cup"][0] > 0.18
+    assert abs(extents[True]["book"][0] - 0.15) < 0.03
+    assert extents[False]["chair"][0] > 0.85 and extents[False]["cup"][0] > 0.18 and extents[False]["book"][0] > 0.28
 
 
 def test_an_object_only_one_branch_measured_keeps_that_branch_s_points():
     """The size rule prefers a branch's points, it does not need them: a chair only the 2D branch
-    found, a cup only the 3D branch found, keep the boxes of their points."""
-    chair, cup = face([0, 0, 0], [0.5, 0, 0.9]), face([2.0, 0, 0.75], [2.08, 0, 0.85], 6)
+    found, a book only the 3D branch found, keep the boxes of their points."""
+    chair, book = face([0, 0, 0], [0.5, 0, 0.9]), face([2.0, 0, 0.75], [2.15, 0, 0.97], 8)
     m = ObjectMap("j")
     for seq in range(3):
-        m.integrate(seq, Cuboids.cat([detection(chair, "chair", branch="2d"), detection(cup, "cup", branch="3d")]))
+        m.integrate(seq, Cuboids.cat([detection(chair, "chair", branch="2d"), detection(book, "book", branch="3d")]))
     objs = m.snapshot()
     got = {n: objs.extents[i] for i, n in enumerate(objs.label_names)}
-    assert abs(got["chair"][0] - 0.5) < 0.03 and abs(got["cup"][2] - 0.1) < 0.03
+    assert abs(got["chair"][0] - 0.5) < 0.03 and abs(got["book"][2] - 0.22) < 0.03
 
 
 def seen_in_turn(first: np.ndarray, then: np.ndarray, cls: str) -> ObjectMap:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusemap.types.classes import CLASS_IDS, CLASS_LIST, LARGE_CLASSES
+from fusemap.types.classes import CLASS_IDS, CLASS_LIST, GEOMETRY_FROM_3D
 from fusemap.perception.depthseg import segment_depth
 from fusemap.perception.fusion import FusionSettings, fuse_branches, fuse_frame
 from fusemap.ops.geometry import backproject, cuboid_from_points, cuboid_volume, intersection_volume, iou_matrix, transform_points
@@ -184,20 +184,20 @@ def _at(cuboids, x):
 
 
 def test_fusion_matches_by_geometry_and_takes_geometry_by_size():
-    props = _cuboids([[0, 0, 0.5], [3, 0, 0.5], [6, 0, 0.5], [9, 0, 0.5]], ["chair", "chair", "couch", "cup"],
+    props = _cuboids([[0, 0, 0.5], [3, 0, 0.5], [6, 0, 0.5], [9, 0, 0.5]], ["chair", "chair", "couch", "book"],
                      [0.8, 0.8, 0.8, 0.7], "3d")
     rect = _cuboids([[0.05, 0, 0.5], [3.6, 0, 0.5], [6, 0, 0.5], [9.1, 0, 0.5], [12, 0, 0.5], [15, 0, 0.5]],
-                    ["chair", "chair", "toilet", "cup", "bottle", "table"], [0.6, 0.9, 0.9, 0.9, 0.5, 0.5], "2d")
+                    ["chair", "chair", "toilet", "book", "bottle", "table"], [0.6, 0.9, 0.9, 0.9, 0.5, 0.5], "2d")
     drop = fuse_branches(props, rect, FusionSettings(unconfirmed="drop"), select=True)
-    # chair 0, the couch / toilet and the cup are one object each (IoU > 0.5, classes play no part);
+    # chair 0, the couch / toilet and the book are one object each (IoU > 0.5, classes play no part);
     # chair 3 (IoU 0.25 with the 2D chair at 3.6) is unconfirmed and dropped; every 2D proposal
     # without a partner stays, the large table too
     assert sorted(drop.provenance.tolist()) == ["2d", "2d", "2d", "both", "both", "both"]
     assert np.allclose(sorted(drop.centroids[:, 0]), [0, 3.6, 6, 9.1, 12, 15])
-    chair, cup, pair = _at(drop, 0), _at(drop, 9.1), _at(drop, 6)
+    chair, book, pair = _at(drop, 0), _at(drop, 9.1), _at(drop, 6)
     assert drop.probs[chair, CLASS_IDS["chair"]] > 0.99              # both said chair: the product is sure
     assert drop.label_names[pair] in ("couch", "toilet") and drop.provenance[pair] == "both"
-    assert drop.provenance[cup] == "both"                            # cup: small, 2D geometry
+    assert drop.provenance[book] == "both"                           # a book: thin, 2D geometry
     soft = fuse_branches(props, rect, FusionSettings(unconfirmed="downweight"), select=True)
     assert sorted(soft.provenance) == ["2d", "2d", "2d", "3d", "both", "both", "both"]
     assert soft.scores[_at(soft, 3)] == pytest.approx(0.4)
@@ -214,13 +214,15 @@ def test_a_2d_only_object_of_a_large_class_survives_and_an_unconfirmed_3d_one_do
         assert ("couch" in out.label_names) == (mode == "fused")
 
 
-def test_fused_modes_take_large_objects_from_3d_and_small_ones_from_2d(scene):
+def test_fused_modes_take_the_3d_geometry_but_a_thin_small_class_s_from_2d(scene):
+    """A matched pair's box is the 3D proposal's, but Algorithm 1's for a thin small class (the
+    clock on the wall here), which depth segmentation cannot cut from what it hangs on."""
     world, T, out = scene
     ids, inst = _oracle_instances(world, out)
     gc, ge = _gt(world, ids)
     classes = [world.instance_classes[int(i)] for i in ids]
-    large = np.array([c in LARGE_CLASSES for c in classes])
-    assert large.any() and (~large).any()
+    takes3 = np.array([c in GEOMETRY_FROM_3D for c in classes])
+    assert takes3.any() and (~takes3).any() and "clock" in classes
     # the 3D branch proposes every object, exactly at its ground-truth cuboid
     props = Cuboids(gc, ge, np.stack([_onehot(c) for c in classes]), np.full(len(ids), 0.8, np.float32),
                     support=np.full(len(ids), 100))
@@ -229,10 +231,10 @@ def test_fused_modes_take_large_objects_from_3d_and_small_ones_from_2d(scene):
                          instances=inst, proposals=props)
     both = [k for k, p in enumerate(full.provenance) if p == "both"]
     assert both and all(p in ("both", "2d") for p in full.provenance)
+    assert {full.label_names[k] for k in both} >= {"clock"}
     giou = iou_matrix(full.centroids, full.extents, gc, ge)
-    for k in both:                         # large: the 3D box itself; small: Algorithm 1's box
-        is_large = CLASS_LIST[full.labels[k]] in LARGE_CLASSES
-        assert (giou[k].max() > 0.999) == is_large
+    for k in both:                         # the 3D box itself; for a thin class Algorithm 1's box
+        assert (giou[k].max() > 0.999) == (CLASS_LIST[full.labels[k]] in GEOMETRY_FROM_3D)
     only3d, _ = fuse_frame(out.depth, K, T, FusionSettings(mode="3d"), instances=inst, proposals=props)
     assert len(only3d) == len(ids)
 
