@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from fusemap.ops.geometry import nearest_distances, voxel_centres, voxel_keys
-from fusemap.types import GEOMETRY_FROM_3D, top_labels
+from fusemap.types import GEOMETRY_FROM_3D, LARGE_CLASSES, top_labels
 from fusemap.types.units import DEPTH_NOISE, depth_sigma
 
 
@@ -122,6 +122,7 @@ class SizeRule:
     def __init__(self, class_list, sizes: dict | None = None):
         self.class_list = tuple(class_list)
         self._branch = np.array(["3d" if c in GEOMETRY_FROM_3D else "2d" for c in self.class_list])
+        self._large = np.array([c in LARGE_CLASSES for c in self.class_list])
         sizes = load_class_sizes() if sizes is None else sizes
         nan3 = [np.nan] * 3
         self._largest = np.array([sizes.get("largest", {}).get(c, np.nan) for c in self.class_list], np.float64)
@@ -142,6 +143,10 @@ class SizeRule:
     def widest_short_side(self, probs: np.ndarray) -> float:
         """The top label's largest shorter horizontal side (how thick a clock or a television gets)."""
         return float(self._widest_short[self._top(probs)])
+
+    def is_large(self, probs: np.ndarray) -> bool:
+        """Whether the top label is a large class (furniture, appliances: ``LARGE_CLASSES``)."""
+        return bool(self._large[self._top(probs)])
 
     def branch(self, probs: np.ndarray) -> str:
         """``3d`` or ``2d`` for a distribution (or score-weighted sum of them) over the class list."""

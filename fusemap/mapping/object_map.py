@@ -355,7 +355,7 @@ class ObjectMap:
         (val 40 frames, fused+propsel day / night 0.442 / 0.458 -> 0.455 / 0.471; without the size
         bound the 2d map's adjacent chairs merge, 0.400 -> 0.384 by day)."""
         s = self.settings
-        if self.geometry.branch(a.label_sum) != "3d":
+        if not self.geometry.is_large(a.label_sum):
             return False
         largest = self.geometry.largest(a.label_sum)
         if not np.isfinite(largest):

@@ -181,6 +181,16 @@ def test_two_chairs_side_by_side_stay_two_chairs():
     assert unbounded.label_names == ["chair"]
 
 
+def test_two_cups_side_by_side_stay_two_cups():
+    # only a large object is seen in side-by-side pieces: two cups 1 cm apart whose boxes the
+    # 3D branch gives (a cup's geometry is its 3D segment's) fill the box around both and are
+    # together within 1.5x the largest cup, but they are two cups
+    cups = [face([0.0, 0.0, 0.75], [0.08, 0.08, 0.85], 6), face([0.09, 0.0, 0.75], [0.17, 0.08, 0.85], 6)]
+    objs = side_by_side_in_every_frame(cups, "cup").snapshot()
+    assert objs.label_names == ["cup", "cup"]
+    assert np.allclose(sorted(objs.extents[:, 0]), [0.084, 0.084], atol=0.01)
+
+
 def test_a_box_stays_within_the_size_its_class_gets():
     # a bottle (at most 9 cm across in the train split) whose masks run onto the table beside it
     # in every frame, half of them to the left, half to the right: its box stays where every
