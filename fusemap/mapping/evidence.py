@@ -23,12 +23,11 @@ branch measured it (a chair's 2D mask that ran onto the table beside it, a cup's
 table behind it, a book's 3D segment that took the shelf, stay out of the box; val 40 frames,
 fused+propsel day / night 0.426 / 0.428 -> 0.435 / 0.443 with the paper's rule, large classes
 from 3D; small ones thicker than 5 cm from 3D as well, val layouts 0-8, 0.524 / 0.519 -> 0.530 /
-0.529). Along x and y no box
-grows past ``size_bound`` times the largest object of its class in the train split
-(``class_sizes.json``, :meth:`SizeRule.largest`): where an object's voxels spread wider, its box
-is the window of that width holding the most detections' points. With ``size_prior`` each side
-is at least the smallest of its class's there and the shorter horizontal side at most the
-widest (:meth:`TrackedObject._class_sized`).
+0.529). Along x and y no box grows past ``size_bound`` times the largest object of its class in
+the train split (``class_sizes.json``, :meth:`SizeRule.largest`): where an object's voxels spread
+wider, its box is the window of that width holding the most detections' points. With
+``size_prior`` each side is at least the smallest of its class's there and the shorter
+horizontal side at most the widest (:meth:`TrackedObject._class_sized`).
 
 Existence: a hit when a frame detected the object, a miss when a frame saw where it is and did
 not detect it (:mod:`fusemap.mapping.visibility` decides). The log-odds of existence add
@@ -116,8 +115,8 @@ def _read_class_sizes(path: str) -> dict[str, dict]:
 class SizeRule:
     """The size rule over a class list: whose geometry an object of a label takes, the 3D
     branch's, but the 2D branch's for a thin small class (``fusemap.types.classes.THIN_CLASSES``;
-    fusion's rule, by the same top label); and how large and how small an object of each class gets (:func:`load_class_sizes`;
-    NaN for a class the table does not know)."""
+    fusion's rule, by the same top label); and how large and how small an object of each class
+    gets (:func:`load_class_sizes`; NaN for a class the table does not know)."""
 
     def __init__(self, class_list, sizes: dict | None = None):
         self.class_list = tuple(class_list)
