@@ -227,7 +227,10 @@ def test_a_source_killed_mid_stream_and_started_again_gets_the_job_delivered(sta
 
     procs = [start()]
     try:
-        with stack.api(runner={"source_lost_timeout": 8.0}) as client:
+        # resend_wait at its default (3 s, not FAST's 1 s): the restarted source builds the job's
+        # world before its first re-sent frame (1.2 s seen on a busy machine), and a second round
+        # within that time would send 8-11 twice
+        with stack.api(runner={"source_lost_timeout": 8.0, "resend_wait": 3.0}) as client:
             runner = client.app.state.runner
             assert wait_for(lambda: runner._sources.ids("source") == ["src-p"], 60)
             job = client.post("/jobs", json=job_body(12)).json()["id"]
