@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from fusemap.sim.sensor import SENSOR_LOOKS
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("sim", help="the synthetic RVSU-style world",
@@ -35,6 +37,9 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0); (scene, seed) fixes the output")
     p.add_argument("--time", choices=("day", "night"), default=None,
                    help="time of day (default: odd variations day, even ones night)")
+    p.add_argument("--sensor", choices=SENSOR_LOOKS, default="render",
+                   help="the images' look: the renderer's own (default) or a Kinect's (depth noise and "
+                        "dropouts, motion blur, exposure, vignetting, JPEG; docs/architecture.md)")
 
 
 def _fail(message: str) -> int:
@@ -64,7 +69,7 @@ def run_generate(args) -> int:
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be at least 1, got {args.frames}")
         path = generate_sequence(args.scene, args.out, args.seed, args.frames, size, args.time,
-                                 overwrite=args.overwrite, progress=not args.quiet)
+                                 overwrite=args.overwrite, progress=not args.quiet, sensor=args.sensor)
     except (ValueError, SequenceError, OSError) as e:
         return _fail(str(e))
     print(path)
@@ -77,7 +82,7 @@ def run_preview(args) -> int:
     from fusemap.sim.world import World
 
     try:
-        world = World.build(args.scene, args.seed, args.time)
+        world = World.build(args.scene, args.seed, args.time, args.sensor)
         write_rgb(args.out, preview(world))
     except (ValueError, OSError) as e:
         return _fail(str(e))

@@ -4,7 +4,9 @@ RGB: Lambertian shading from the face normal under the scene's lights (one of th
 shadows), per-material patterns on the map-frame hit point, emissive screens and lamps; at night
 low light, a colour cast and sensor noise. Depth: z-depth in metres through a structured-light
 sensor model (axial noise growing with the square of distance, no return outside the working
-range, at grazing incidence and along depth discontinuities), quantised to millimetres.
+range, at grazing incidence and along depth discontinuities), quantised to millimetres. A
+:class:`~fusemap.sim.sensor.SensorLook` (``World(sensor="kinect")``) makes both images a real
+camera's instead (fusemap.sim.sensor).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import numpy as np
 
 from fusemap.ops.geometry import check_intrinsics, check_pose, pixel_rays
 from fusemap.sim.materials import PATTERNS
+from fusemap.sim.sensor import SensorLook, kinect_colour, kinect_depth, neighbour_range
+from fusemap.types.classes import CLASS_IDS
 from fusemap.types.units import DEPTH_NOISE, depth_sigma
 
 
@@ -143,12 +147,16 @@ class Renderer:
         nrm[facing > 0] *= -1                             # shade both sides
         return _Hits(idx, tri, points, nrm, np.abs(facing), t_hit[idx])
 
-    def _shade(self, hits: _Hits) -> np.ndarray:
-        """(N, 3) float32 linear colour of each hit: patterned albedo under the lights, emission."""
+    def _albedo(self, hits: _Hits) -> np.ndarray:
+        """(N, 3) float32 patterned albedo of each hit."""
+        m = self.tri_material[hits.tri]
+        w = self._patterns(hits.points, m)[:, None]
+        return self.color[m] * (1 - w) + self.color2[m] * w
+
+    def _shade(self, hits: _Hits, albedo: np.ndarray) -> np.ndarray:
+        """(N, 3) float32 linear colour of each hit: its albedo under the lights, emission."""
         points, nrm = hits.points, hits.normals
         m = self.tri_material[hits.tri]
-        w = self._patterns(points, m)[:, None]
-        albedo = self.color[m] * (1 - w) + self.color2[m] * w
         light = np.full((len(hits.idx), 3), self.ambient, np.float32)
         for L in self.lights:
             to_l = np.asarray(L.position, np.float32) - points
@@ -171,12 +179,22 @@ class Renderer:
             img += rng.normal(0.0, 0.008, img.shape).astype(np.float32)
         return (np.clip(img, 0, 1) ** (1 / 2.2) * 255 + 0.5).astype(np.uint8).reshape(height, width, 3)
 
-    def render(self, T_map_cam, K, width: int, height: int, rng: np.random.Generator) -> RenderOutput:
+    def render(self, T_map_cam, K, width: int, height: int, rng: np.random.Generator,
+               look: SensorLook | None = None, motion=(0.0, 0.0)) -> RenderOutput:
+        """One view. ``look`` None is the renderer's own look; a :class:`SensorLook` makes the
+        images a real RGB-D camera's (fusemap.sim.sensor), ``motion`` the pixels the image moved
+        during the exposure."""
         hits = self._hits(T_map_cam, K, width, height)
 
+        albedo = self._albedo(hits)
         img = np.zeros((width * height, 3), np.float32)
-        img[hits.idx] = self._shade(hits)
-        rgb = self._expose(img, width, height, rng)
+        img[hits.idx] = self._shade(hits, albedo)
+        if look is None:
+            rgb = self._expose(img, width, height, rng)
+        else:
+            if self.night:
+                img = img * np.array([1.0, 0.82, 0.6], np.float32)
+            rgb = kinect_colour(img.reshape(height, width, 3), rng, look, motion)
 
         inst = np.zeros(width * height, np.uint16)
         inst[hits.idx] = self.tri_instance[hits.tri]
@@ -187,8 +205,41 @@ class Renderer:
         true_z = np.full(width * height, np.inf, np.float32)
         true_z[hits.idx] = hits.t
         true_z = true_z.reshape(height, width)
-        depth = self._sense(true_z, hits.cos_inc, hits.idx, rng)
+        if look is None:
+            depth = self._sense(true_z, hits.cos_inc, hits.idx, rng)
+        else:
+            dropout = self._dropout(hits, albedo, true_z, T_map_cam, look)
+            depth = kinect_depth(true_z, rng, look, dropout, self.sensor.edge_jump,
+                                 (self.sensor.noise_a, self.sensor.noise_b, self.sensor.noise_c))
         return RenderOutput(rgb, depth, instance, semantic, true_z)
+
+    def _dropout(self, hits: _Hits, albedo, true_z, T_map_cam, look: SensorLook) -> np.ndarray:
+        """(H, W) chance that a pixel returns no depth under ``look``: outside the range, at
+        grazing incidence, at depth edges (as the renderer's sensor), in the projector's shadow,
+        on dark surfaces, screens and glass."""
+        s = self.sensor
+        hgt, wid = true_z.shape
+        p = np.zeros(hgt * wid, np.float32)
+        lum = albedo @ np.array([0.299, 0.587, 0.114], np.float32)
+        m = self.tri_material[hits.tri]
+        cls = self.instance_class[self.tri_instance[hits.tri]]
+        hit = np.zeros(len(hits.idx), np.float32)
+        hit = np.maximum(hit, np.where(lum < look.dark_albedo, look.dark_dropout, 0.0))
+        hit = np.maximum(hit, np.where(self.emissive[m] > 0, look.screen_dropout, 0.0))
+        for name, chance in look.glass_dropout:
+            if name in CLASS_IDS:
+                hit = np.maximum(hit, np.where(cls == CLASS_IDS[name], chance, 0.0))
+        T = check_pose(T_map_cam)
+        projector = T[:3, :3] @ np.array([look.baseline, 0.0, 0.0]) + T[:3, 3]
+        hit = np.where(self._visible(hits.points, projector), hit, 1.0)
+        hit = np.where(hits.cos_inc < s.grazing_cos, 1.0, hit)
+        p[hits.idx] = hit
+        p = p.reshape(hgt, wid)
+        z = np.where(np.isfinite(true_z), true_z, 1e3)
+        p = np.where((z < s.min_range) | (z > s.max_range), 1.0, p)
+        lo, hi = neighbour_range(z)
+        edge = (hi - lo) > s.edge_jump * z
+        return np.where(edge, np.maximum(p, s.edge_dropout * (1 - look.flying_share)), p)
 
     def _sense(self, true_z, cos_inc, idx, rng) -> np.ndarray:
         s = self.sensor

@@ -20,11 +20,12 @@ import numpy as np
 
 from fusemap.types.classes import BACKGROUND, CLASS_IDS, CLASS_LIST
 from fusemap.types.frame import Frame
-from fusemap.ops.geometry import intrinsics_for_fov
+from fusemap.ops.geometry import intrinsics_for_fov, invert_pose, project, transform_points
 from fusemap.sim import materials as mat
 from fusemap.sim.layout import Placed, Room
 from fusemap.sim.mesh import Mesh, box, merge
 from fusemap.sim.render import Light, Renderer
+from fusemap.sim.sensor import check_look
 from fusemap.sim.scenes import FURNISH, SceneName, new_room, parse_scene, scene_rng
 from fusemap.sim.trajectory import default_frame_count, passive_trajectory
 
@@ -42,10 +43,13 @@ class World:
     structure: list[tuple[Mesh, list]] = field(default_factory=list)
     lights: list[Light] = field(default_factory=list)
     ambient: float = 0.4
+    sensor: str = "render"          # the images' look: the renderer's own, or "kinect" (fusemap.sim.sensor)
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
-    def build(cls, scene: str | SceneName, seed: int = 0, time_of_day: str | None = None) -> "World":
+    def build(cls, scene: str | SceneName, seed: int = 0, time_of_day: str | None = None,
+              sensor: str = "render") -> "World":
+        check_look(sensor)
         name = parse_scene(scene) if isinstance(scene, str) else scene
         if time_of_day is None:
             time_of_day = "day" if name.variation % 2 == 1 else "night"
@@ -54,7 +58,7 @@ class World:
         rng = scene_rng(name, seed, "layout")
         room = new_room(name, rng)
         FURNISH[name.environment](room, rng)
-        world = cls(name, int(seed), time_of_day, room)
+        world = cls(name, int(seed), time_of_day, room, sensor=sensor)
         world._build_structure(scene_rng(name, seed, "structure"))
         return world
 
@@ -162,9 +166,29 @@ class World:
                         materials, inst_class, self.lights, self.ambient, self.time_of_day == "night",
                         CLASS_IDS[BACKGROUND])
 
-    def render(self, T_map_cam, width: int, height: int, frame_index: int = 0):
+    def render(self, T_map_cam, width: int, height: int, frame_index: int = 0, motion=(0.0, 0.0)):
+        """One view; ``motion``: the pixels the image moved during the exposure (the kinect
+        look blurs along it)."""
         rng = scene_rng(self.scene, self.seed, f"sensor:{self.time_of_day}:{frame_index}")
-        return self.renderer.render(T_map_cam, self.intrinsics(width, height), width, height, rng)
+        look = check_look(self.sensor)
+        if look is None:
+            return self.renderer.render(T_map_cam, self.intrinsics(width, height), width, height, rng)
+        return self.renderer.render(T_map_cam, self.intrinsics(width, height), width, height, rng, look, motion)
+
+    def exposure_motion(self, poses, stamps, i: int, K) -> tuple[float, float]:
+        """Pixels the image centre's scene point (2 m ahead) moves during one exposure at frame
+        ``i``, from the camera's motion between its neighbouring frames."""
+        j = i - 1 if i > 0 else min(i + 1, len(poses) - 1)
+        dt = abs(float(stamps[i]) - float(stamps[j]))
+        if j == i or dt <= 0:
+            return 0.0, 0.0
+        ahead = transform_points(poses[i], np.array([[0.0, 0.0, 2.0]]))
+        uv_i, _ = project(np.array([[0.0, 0.0, 2.0]]), K)
+        uv_j, z_j = project(transform_points(invert_pose(poses[j]), ahead), K)
+        if z_j[0] <= 0:
+            return 0.0, 0.0
+        flow = (uv_i[0] - uv_j[0]) * check_look(self.sensor).exposure / dt
+        return float(flow[0]), float(flow[1])
 
     def frames(self, n_frames: int | None = None, width: int = DEFAULT_SIZE[0], height: int = DEFAULT_SIZE[1]) -> Iterator[Frame]:
         """Render the passive trajectory frame by frame."""
@@ -173,6 +197,7 @@ class World:
         poses, stamps = self.trajectory(n_frames)
         K = self.intrinsics(width, height)
         for i, (T, stamp) in enumerate(zip(poses, stamps)):
-            out = self.render(T, width, height, i)
+            motion = self.exposure_motion(poses, stamps, i, K) if self.sensor != "render" else (0.0, 0.0)
+            out = self.render(T, width, height, i, motion)
             yield Frame(seq=i, stamp=float(stamp), rgb=out.rgb, depth=out.depth, K=K, T_map_cam=T,
                         instance=out.instance, semantic=out.semantic)

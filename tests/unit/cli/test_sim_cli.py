@@ -116,3 +116,16 @@ def test_generate_will_not_overwrite_a_sequence_unless_asked(generated, tmp_path
     p = fusemap(*base, check=False)
     assert p.returncode == 2 and "already holds a sequence" in p.stderr
     fusemap(*base, "--overwrite")
+
+
+def test_generate_with_the_kinect_look_records_it_and_reads_back_as_the_world_renders_it(tmp_path):
+    out = tmp_path / "office_4"
+    fusemap("sim", "generate", "--scene", "office:4", "--frames", "3", "--size", "96x72", "--quiet",
+            "--sensor", "kinect", "--out", str(out))
+    seq = open_sequence(out)
+    assert seq.metadata["sensor"] == "kinect"
+    for frame, expected in zip(seq, World.build("office:4", sensor="kinect").frames(3, 96, 72)):
+        assert np.array_equal(frame.rgb, expected.rgb)
+        assert np.abs(frame.depth - expected.depth).max() < 1e-3
+    p = fusemap("sim", "preview", "--scene", "office:4", "--sensor", "tof", "--out", str(tmp_path / "p.png"), check=False)
+    assert p.returncode == 2 and "invalid choice: 'tof'" in p.stderr
