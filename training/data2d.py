@@ -276,12 +276,16 @@ def _randomise_world(world, rng: np.random.Generator) -> None:
 
 
 def render_randomised(frames_per_scene: int, seeds=(4, 5), size=(320, 240), cache_dir=DATA_DIR,
-                      log=True, split: str = "train") -> dict[str, np.ndarray]:
+                      log=True, split: str = "train", sensor: str = "render", clutter: bool = False) -> dict[str, np.ndarray]:
     """Frames of ``split`` (training: train, variations 1-3; ``val`` only to measure robustness to
     a renderer shift) with render-time domain randomisation: per world the
     lights, materials and sensor (``_randomise_world``), per frame the camera height (-0.55 to
     +0.35 m around the robot's 1.0-1.25 m), pitch (-12 to +10 degrees more), roll (+-6 degrees)
-    and horizontal field of view (50-95 degrees). Cached like ``render_split``."""
+    and horizontal field of view (50-95 degrees). ``sensor="kinect"`` renders them through a real
+    camera's look (fusemap.sim.sensor) with a random motion blur of up to about 20 pixels at 640
+    wide (a hand-held camera turning, as in TUM's freiburg1 sequences); ``clutter`` adds the
+    background clutter and worn materials of fusemap.sim.clutter. Cached like ``render_split``."""
+    from fusemap.sim.sensor import check_look
     from fusemap.ops.geometry import intrinsics_for_fov
     from fusemap.sim.dataset import split_scenes
     from fusemap.types.units import depth_to_units
@@ -289,7 +293,9 @@ def render_randomised(frames_per_scene: int, seeds=(4, 5), size=(320, 240), cach
 
     w, h = size
     cache_dir = Path(cache_dir)
-    path = cache_dir / f"{split}-dr_f{frames_per_scene}_s{'-'.join(map(str, seeds))}_{w}x{h}.npz"
+    look = check_look(sensor)
+    kind = "dr" + (f"-{sensor}" if look is not None else "") + ("-clutter" if clutter else "")
+    path = cache_dir / f"{split}-{kind}_f{frames_per_scene}_s{'-'.join(map(str, seeds))}_{w}x{h}.npz"
     if path.is_file():
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
@@ -299,7 +305,7 @@ def render_randomised(frames_per_scene: int, seeds=(4, 5), size=(320, 240), cach
         for seed in seeds:
             for ti, time_of_day in enumerate(TIMES_OF_DAY):
                 rng = np.random.default_rng([7919, si, int(seed), ti] + ([] if split == "train" else [len(split)]))
-                world = World.build(scene, seed, time_of_day)
+                world = World.build(scene, seed, time_of_day, clutter=clutter)
                 _randomise_world(world, rng)
                 poses, _ = world.trajectory()
                 picks = rng.choice(len(poses), size=min(frames_per_scene, len(poses)), replace=False)
@@ -308,8 +314,12 @@ def render_randomised(frames_per_scene: int, seeds=(4, 5), size=(320, 240), cach
                     T[2, 3] = np.clip(T[2, 3] + rng.uniform(-0.55, 0.35), 0.4, world.room.height - 0.3)
                     T[:3, :3] = T[:3, :3] @ _rot(0, np.radians(rng.uniform(-10, 12))) @ _rot(2, np.radians(rng.uniform(-6, 6)))
                     K = intrinsics_for_fov(w, h, float(rng.uniform(50, 95)))
-                    out = world.renderer.render(T, K, w, h, np.random.default_rng([7919, si, int(seed), ti, int(i)]
-                                                                                  + ([] if split == "train" else [len(split)])))
+                    frame_rng = np.random.default_rng([7919, si, int(seed), ti, int(i)] + ([] if split == "train" else [len(split)]))
+                    if look is None:
+                        out = world.renderer.render(T, K, w, h, frame_rng)
+                    else:
+                        motion = frame_rng.normal(0.0, 8.0 * w / 640, 2)
+                        out = world.renderer.render(T, K, w, h, frame_rng, look, motion)
                     rgb.append(out.rgb)
                     depth.append(depth_to_units(out.depth))
                     inst.append(out.instance.astype(np.uint16))

@@ -68,6 +68,9 @@ def parse_args(argv=None):
                    help="share of each batch drawn from the randomised frames (negative: in proportion to their number)")
     p.add_argument("--strong-prob", type=float, default=0.5, help="share of the training crops given the image-level randomisation")
     p.add_argument("--dr-frames", type=int, default=16, help="randomised frames per scene, seed and time")
+    p.add_argument("--dr-sensor", default="render", choices=("render", "kinect"),
+                   help="the randomised frames' look: the renderer's own or a Kinect's (fusemap.sim.sensor)")
+    p.add_argument("--dr-clutter", type=int, default=0, help="background clutter and worn materials in the randomised frames (1) or not (0)")
     p.add_argument("--hires", type=int, default=1, help="stride-2 refinement of the semantic logits and offsets (1) or not (0)")
     p.add_argument("--ckpt-every", type=int, default=250, help="save the checkpoint every this many steps")
     p.add_argument("--center-thresholds", default=",".join(map(str, THRESHOLDS)))
@@ -143,7 +146,8 @@ def train(args, log):
     n_plain = len(data["rgb"])
     if args.dr_seeds:
         t1 = time.time()
-        dr = data2d.render_randomised(args.dr_frames, seeds=tuple(int(s) for s in args.dr_seeds.split(",")))
+        dr = data2d.render_randomised(args.dr_frames, seeds=tuple(int(s) for s in args.dr_seeds.split(",")),
+                                      sensor=args.dr_sensor, clutter=bool(args.dr_clutter))
         log(f"randomised train frames: {len(dr['rgb'])} ({int(dr['night'].sum())} night), in {time.time() - t1:.0f} s")
         data = {k: np.concatenate([data[k], dr[k]]) for k in data}
     n = len(data["rgb"])

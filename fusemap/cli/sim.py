@@ -40,6 +40,9 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensor", choices=SENSOR_LOOKS, default="render",
                    help="the images' look: the renderer's own (default) or a Kinect's (depth noise and "
                         "dropouts, motion blur, exposure, vignetting, JPEG; docs/architecture.md)")
+    p.add_argument("--clutter", action="store_true",
+                   help="add background clutter (papers, cables, boxes, bags, cabinets, odds and ends) and worn "
+                        "materials; the ground truth is the same")
 
 
 def _fail(message: str) -> int:
@@ -69,7 +72,8 @@ def run_generate(args) -> int:
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be at least 1, got {args.frames}")
         path = generate_sequence(args.scene, args.out, args.seed, args.frames, size, args.time,
-                                 overwrite=args.overwrite, progress=not args.quiet, sensor=args.sensor)
+                                 overwrite=args.overwrite, progress=not args.quiet, sensor=args.sensor,
+                                 clutter=args.clutter)
     except (ValueError, SequenceError, OSError) as e:
         return _fail(str(e))
     print(path)
@@ -82,7 +86,7 @@ def run_preview(args) -> int:
     from fusemap.sim.world import World
 
     try:
-        world = World.build(args.scene, args.seed, args.time, args.sensor)
+        world = World.build(args.scene, args.seed, args.time, args.sensor, args.clutter)
         write_rgb(args.out, preview(world))
     except (ValueError, OSError) as e:
         return _fail(str(e))

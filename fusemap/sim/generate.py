@@ -30,7 +30,8 @@ def parse_size(text: str) -> tuple[int, int]:
 def generate_sequence(scene: str, out_dir, seed: int = 0, n_frames: int | None = None,
                       size: tuple[int, int] = DEFAULT_SIZE, time_of_day: str | None = None,
                       overwrite: bool = False, progress: bool = True,
-                      cancel: Callable[[], bool] | None = None, sensor: str = "render") -> Path:
+                      cancel: Callable[[], bool] | None = None, sensor: str = "render",
+                      clutter: bool = False) -> Path:
     """Render ``scene``'s trajectory into a sequence folder with its ground truth; returns the path.
 
     The sequence is whole or it is nothing: ``sequence.json`` is written only after the last
@@ -38,10 +39,11 @@ def generate_sequence(scene: str, out_dir, seed: int = 0, n_frames: int | None =
     open as a sequence (and is overwritten by the next generation with ``overwrite``).
     ``cancel`` is asked before each frame is rendered; when it returns True the frames already
     being written are finished and :class:`GenerationCancelled` is raised, so a cancel takes
-    about one frame's rendering time. ``sensor`` is the images' look (fusemap.sim.sensor).
+    about one frame's rendering time. ``sensor`` is the images' look (fusemap.sim.sensor), ``clutter``
+    adds background clutter (fusemap.sim.clutter).
     """
     stop = cancel or (lambda: False)
-    world = World.build(scene, seed, time_of_day, sensor)
+    world = World.build(scene, seed, time_of_day, sensor, clutter)
     width, height = size
     n = world.default_frame_count() if n_frames is None else int(n_frames)
     if n < 1:
@@ -73,7 +75,7 @@ def generate_sequence(scene: str, out_dir, seed: int = 0, n_frames: int | None =
             raise GenerationCancelled(f"generating {world.name} was cancelled after {len(writer)} of {n} frames")
         writer.close(metadata={
             "generator": "fusemap.sim", "scene": world.name, "environment": world.scene.environment,
-            "variation": world.scene.variation, "seed": world.seed, "time_of_day": world.time_of_day, "sensor": world.sensor,
+            "variation": world.scene.variation, "seed": world.seed, "time_of_day": world.time_of_day, "sensor": world.sensor, "clutter": world.clutter,
             "room": {"width": world.room.width, "depth": world.room.depth, "height": world.room.height},
             "hard_cases": world.hard_cases(),
             "visible_pixels": {str(i): int(visible[i]) for i in world.instance_classes},

@@ -69,12 +69,34 @@ class _Hits:
     t: np.ndarray
 
 
+def _cell_noise(p: np.ndarray, scale: float) -> np.ndarray:
+    """Smooth value noise in [0, 1] on map-frame points: hashed lattice values, trilinear."""
+    q = p / scale
+    base = np.floor(q).astype(np.int64)
+    f = q - base
+    f = f * f * (3 - 2 * f)
+    out = np.zeros(len(p), np.float32)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                c = base + np.array([dx, dy, dz])
+                h = ((c[:, 0] * 73856093) ^ (c[:, 1] * 19349663) ^ (c[:, 2] * 83492791)) & 0xFFFF
+                w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1]) * (f[:, 2] if dz else 1 - f[:, 2])
+                out += (h / 65535.0).astype(np.float32) * w.astype(np.float32)
+    return out
+
+
+def worn(points: np.ndarray) -> np.ndarray:
+    """Per point in [0, 1]: how stained or scuffed the surface is there (large stains, fine scuffs)."""
+    return np.clip(1.6 * (0.6 * _cell_noise(points, 0.25) + 0.4 * _cell_noise(points, 0.03)) - 0.6, 0.0, 1.0)
+
+
 class Renderer:
     """Holds the raycasting scene of one world; ``render`` draws one view of it."""
 
     def __init__(self, vertices, triangles, tri_instance, tri_material, materials, instance_class,
                  lights: list[Light], ambient: float, night: bool, background_class: int,
-                 sensor: DepthSensor = DepthSensor()):
+                 sensor: DepthSensor = DepthSensor(), wear: float = 0.0):
         import open3d as o3d
 
         self._o3d = o3d
@@ -92,6 +114,7 @@ class Renderer:
         self.lights, self.ambient, self.night = lights, ambient, night
         self.background_class = background_class
         self.sensor = sensor
+        self.wear = wear                                             # worn materials: stains, scuffs
 
     def _cast(self, origins, directions):
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
@@ -151,7 +174,10 @@ class Renderer:
         """(N, 3) float32 patterned albedo of each hit."""
         m = self.tri_material[hits.tri]
         w = self._patterns(hits.points, m)[:, None]
-        return self.color[m] * (1 - w) + self.color2[m] * w
+        albedo = self.color[m] * (1 - w) + self.color2[m] * w
+        if self.wear > 0:
+            albedo = albedo * (1.0 - self.wear * worn(hits.points))[:, None]
+        return albedo
 
     def _shade(self, hits: _Hits, albedo: np.ndarray) -> np.ndarray:
         """(N, 3) float32 linear colour of each hit: its albedo under the lights, emission."""

@@ -25,11 +25,13 @@ from fusemap.sim import materials as mat
 from fusemap.sim.layout import Placed, Room
 from fusemap.sim.mesh import Mesh, box, merge
 from fusemap.sim.render import Light, Renderer
+from fusemap.sim.clutter import add_clutter
 from fusemap.sim.sensor import check_look
 from fusemap.sim.scenes import FURNISH, SceneName, new_room, parse_scene, scene_rng
 from fusemap.sim.trajectory import default_frame_count, passive_trajectory
 
 TIMES_OF_DAY = ("day", "night")
+WEAR = 0.3                  # with clutter: the share of albedo that stains and scuffs take at most
 HFOV_DEG = 70.0
 DEFAULT_SIZE = (640, 480)
 
@@ -44,11 +46,12 @@ class World:
     lights: list[Light] = field(default_factory=list)
     ambient: float = 0.4
     sensor: str = "render"          # the images' look: the renderer's own, or "kinect" (fusemap.sim.sensor)
+    clutter: bool = False           # papers, cables, boxes, bags, cabinets, odds and ends; worn materials (fusemap.sim.clutter)
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
     def build(cls, scene: str | SceneName, seed: int = 0, time_of_day: str | None = None,
-              sensor: str = "render") -> "World":
+              sensor: str = "render", clutter: bool = False) -> "World":
         check_look(sensor)
         name = parse_scene(scene) if isinstance(scene, str) else scene
         if time_of_day is None:
@@ -58,7 +61,9 @@ class World:
         rng = scene_rng(name, seed, "layout")
         room = new_room(name, rng)
         FURNISH[name.environment](room, rng)
-        world = cls(name, int(seed), time_of_day, room, sensor=sensor)
+        if clutter:
+            add_clutter(room, scene_rng(name, seed, "clutter"))
+        world = cls(name, int(seed), time_of_day, room, sensor=sensor, clutter=bool(clutter))
         world._build_structure(scene_rng(name, seed, "structure"))
         return world
 
@@ -164,7 +169,7 @@ class World:
             inst_class[o.instance] = CLASS_IDS[o.cls]
         return Renderer(allmesh.vertices, allmesh.triangles, np.concatenate(tri_instance), np.concatenate(tri_material),
                         materials, inst_class, self.lights, self.ambient, self.time_of_day == "night",
-                        CLASS_IDS[BACKGROUND])
+                        CLASS_IDS[BACKGROUND], wear=WEAR if self.clutter else 0.0)
 
     def render(self, T_map_cam, width: int, height: int, frame_index: int = 0, motion=(0.0, 0.0)):
         """One view; ``motion``: the pixels the image moved during the exposure (the kinect

@@ -118,13 +118,14 @@ def test_generate_will_not_overwrite_a_sequence_unless_asked(generated, tmp_path
     fusemap(*base, "--overwrite")
 
 
-def test_generate_with_the_kinect_look_records_it_and_reads_back_as_the_world_renders_it(tmp_path):
+def test_generate_with_the_kinect_look_and_clutter_records_them_and_reads_back_as_the_world_renders_it(tmp_path):
     out = tmp_path / "office_4"
     fusemap("sim", "generate", "--scene", "office:4", "--frames", "3", "--size", "96x72", "--quiet",
-            "--sensor", "kinect", "--out", str(out))
+            "--sensor", "kinect", "--clutter", "--out", str(out))
     seq = open_sequence(out)
-    assert seq.metadata["sensor"] == "kinect"
-    for frame, expected in zip(seq, World.build("office:4", sensor="kinect").frames(3, 96, 72)):
+    assert seq.metadata["sensor"] == "kinect" and seq.metadata["clutter"] is True
+    assert seq.ground_truth["objects"] == World.build("office:4").ground_truth()["objects"]
+    for frame, expected in zip(seq, World.build("office:4", sensor="kinect", clutter=True).frames(3, 96, 72)):
         assert np.array_equal(frame.rgb, expected.rgb)
         assert np.abs(frame.depth - expected.depth).max() < 1e-3
     p = fusemap("sim", "preview", "--scene", "office:4", "--sensor", "tof", "--out", str(tmp_path / "p.png"), check=False)

@@ -131,3 +131,28 @@ def test_the_kinect_look_loses_depth_where_a_kinect_does():
 
 
 RENDER_DEPTH_SHA, RENDER_RGB_SHA = "3f507063f855", "e6f8804e33a6"       # office:4 day, frame 3 of 8, 160x120
+
+
+def test_clutter_is_background_placed_on_tables_shelves_and_floor_and_leaves_the_room_as_it_was():
+    plain = World.build("office:2", 0, "day")
+    busy = World.build("office:2", 0, "day", clutter=True)
+    assert busy.ground_truth() == plain.ground_truth()                  # nothing of our classes added or moved
+    assert [o.bounds[0].tolist() for o in busy.room.objects[:len(plain.room.objects)]] == \
+        [o.bounds[0].tolist() for o in plain.room.objects]
+    pieces = [o for o in busy.room.objects if "clutter" in o.tags]
+    assert len(pieces) >= 10 and all(o.cls == "background" and o.instance == 0 for o in pieces)
+    on_tables = [o for o in pieces if "floor" not in o.tags]
+    assert len(on_tables) >= 5 and all(o.bounds[0][2] > 0.01 for o in on_tables)        # on a surface, off the floor
+    assert any("on:table" in o.tags for o in on_tables)
+    assert [o.bounds[0].tolist() for o in World.build("office:2", 0, "day", clutter=True).room.objects] == \
+        [o.bounds[0].tolist() for o in busy.room.objects]                  # deterministic
+    # what the camera sees of the clutter is background in the instance and class images
+    poses, _ = busy.trajectory(12)
+    changed = 0
+    for i in range(0, 12, 3):
+        a, b = plain.render(poses[i], 160, 120, i), busy.render(poses[i], 160, 120, i)
+        moved = np.abs(a.true_depth - b.true_depth) > 0.01
+        moved &= np.isfinite(a.true_depth) & np.isfinite(b.true_depth)
+        changed += int(moved.sum())
+        assert (b.instance[moved & (a.instance == 0)] == 0).all()
+    assert changed > 100
