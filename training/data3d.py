@@ -34,10 +34,13 @@ TRAIN = dict(split="train", seeds=(0, 1, 2), frames=20)
 # the segment classifier trains on twice the layouts (its training is minutes; VoteNet keeps TRAIN)
 SEGMENTS_TRAIN = dict(split="train", seeds=(0, 1, 2, 3, 4, 5), frames=20)
 VAL = dict(split="val", seeds=(0,), frames=12)
+# ... and on three more layouts through a Kinect's look with clutter (fusemap.sim.sensor, clutter)
+SEGMENTS_KINECT = dict(split="train", seeds=(6, 7, 8), frames=20, sensor="kinect", clutter=True)
 
 
-def cache_path(split, seeds, frames) -> Path:
-    return DATA / f"train3d_{split}_s{''.join(map(str, seeds))}_f{frames}_{SIZE[0]}x{SIZE[1]}_v1.npz"
+def cache_path(split, seeds, frames, sensor="render", clutter=False) -> Path:
+    kind = (f"_{sensor}" if sensor != "render" else "") + ("_clutter" if clutter else "")
+    return DATA / f"train3d_{split}_s{''.join(map(str, seeds))}_f{frames}_{SIZE[0]}x{SIZE[1]}{kind}_v1.npz"
 
 
 def frame_samples(frame, gt_by_id: dict, rng):
@@ -93,13 +96,13 @@ def frame_samples(frame, gt_by_id: dict, rng):
     return segs, votes
 
 
-def build(split, seeds, frames):
+def build(split, seeds, frames, sensor="render", clutter=False):
     t0 = time.time()
     seg_parts, vote_parts = [], []
     rng = np.random.default_rng(12345)
     n = 0
     gt_cache = {}
-    for sf in sample_frames(split, frames, SIZE, times=("day",), seeds=seeds):
+    for sf in sample_frames(split, frames, SIZE, times=("day",), seeds=seeds, sensor=sensor, clutter=clutter):
         key = (sf.scene, sf.seed)
         if key not in gt_cache:
             gt_cache[key] = {o["id"]: (CLASS_IDS[o["class"]], np.array(o["centroid"]), np.array(o["extent"]))
@@ -118,11 +121,11 @@ def build(split, seeds, frames):
     return {**segs, **votes, "n_frames": np.array(n), "seconds": np.array(time.time() - t0)}
 
 
-def load(split, seeds, frames) -> dict:
-    p = cache_path(split, seeds, frames)
+def load(split, seeds, frames, sensor="render", clutter=False) -> dict:
+    p = cache_path(split, seeds, frames, sensor, clutter)
     if not p.exists():
         print(f"rendering {split} frames for the 3D branch into {p}", file=sys.stderr)
-        data = build(split, seeds, frames)
+        data = build(split, seeds, frames, sensor, clutter)
         DATA.mkdir(exist_ok=True)
         tmp = p.with_suffix(".tmp.npz")
         np.savez(tmp, **data)

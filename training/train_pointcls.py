@@ -93,12 +93,18 @@ def main(argv=None):
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--kinect", type=int, default=1,
+                    help="also train on data3d.SEGMENTS_KINECT: three more layouts through a Kinect's look with clutter (1) or not (0)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     t0 = time.time()
     tr = data3d.load(**data3d.SEGMENTS_TRAIN)
+    if args.kinect:
+        extra = data3d.load(**data3d.SEGMENTS_KINECT)
+        tr = {**{k: np.concatenate([tr[k], extra[k]]) for k in tr if k.startswith("seg_")},
+              "n_frames": tr["n_frames"] + extra["n_frames"], "seconds": tr["seconds"] + extra["seconds"]}
     va = data3d.load(**data3d.VAL)
     t_data = time.time() - t0
     X, Fe = torch.from_numpy(tr["seg_points"]), torch.from_numpy(tr["seg_feats"])
@@ -159,14 +165,14 @@ features, then 160-128-128 and two heads: `logits` (31 classes, background last)
 
 - file: `{out.as_posix()}`, {out.stat().st_size} bytes
 - SHA-256: `{data3d.sha256(out)}`
-- command: `.venv/bin/python -m training.train_pointcls --out {args.out}` (`make train-3d`)
+- command: `.venv/bin/python -m training.train_pointcls --out {args.out} --kinect {args.kinect}` (`make train-3d`)
 - seeds: torch {args.seed}, numpy {args.seed}; 1 CPU thread; {args.epochs} epochs, batch {args.batch},
   AdamW + one-cycle (max lr 3e-3), class weights 1/sqrt(frequency), label smoothing 0.05,
   smooth-L1 box loss on object segments; augmentation: 90-degree turns, mirror, 1 cm jitter,
   a random 128 of the 256 points per step
 - data: {n} segments ({int((tr['seg_label'] != BG).sum())} matched to an object) from
   {int(tr['n_frames'])} depth frames of the train split (variations 1-3, layout seeds
-  {data3d.SEGMENTS_TRAIN['seeds']}, {data3d.SEGMENTS_TRAIN['frames']} frames per scene, 320x240); label = the
+  {data3d.SEGMENTS_TRAIN['seeds']}, {data3d.SEGMENTS_TRAIN['frames']} frames per scene, 320x240{_kinect_line(args)}); label = the
   ground-truth instance holding >= {data3d.PURITY:.0%} of the segment's pixels, else background
 - time: data {t_data:.0f} s in this run (rendering + segmentation of the cache took
   {float(tr['seconds']) + float(va['seconds']):.0f} s when it was built), training {t_train:.0f} s
@@ -180,6 +186,12 @@ features, then 160-128-128 and two heads: `logits` (31 classes, background last)
 - test-split 3D mAP: see `fusemap models eval-3d` and the README of the models
 """
     card.write_text(text)
+
+
+def _kinect_line(args) -> str:
+    k = data3d.SEGMENTS_KINECT
+    return (f"; and layout seeds {k['seeds']} through a Kinect's look with clutter, fusemap.sim.sensor and "
+            f"fusemap.sim.clutter" if args.kinect else "")
 
 
 def _machine():

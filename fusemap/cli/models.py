@@ -1,5 +1,6 @@
-"""``fusemap models``: evaluate the detection branches (``eval-2d``, ``eval-3d``) and export users'
-Mask R-CNN weights (``export-maskrcnn``).
+"""``fusemap models``: evaluate the detection branches (``eval-2d``, ``eval-3d``), export users'
+Mask R-CNN weights (``export-maskrcnn``) and say what an ONNX file is and whether it fits
+(``identify``: exit 0 it fits, 2 it does not, with the reason).
 
 ``export-maskrcnn`` exit codes: 0 exported; 2 bad input (a missing weights file, a file that is
 not a state dict, a state dict of another architecture, bad options), reported as one line on
@@ -23,6 +24,27 @@ def register(subparsers) -> None:
     _register_eval_2d(sub)
     _register_eval_3d(sub)
     _register_export_maskrcnn(sub)
+    _register_identify(sub)
+
+
+def _register_identify(subparsers) -> None:
+    p = subparsers.add_parser(
+        "identify", help="what an ONNX file is to FuseMap and whether it fits",
+        description="Tries the file as each kind of model FuseMap runs (our 2D net, a Mask R-CNN export, "
+                    "the 3D segment classifier, VoteNet), runs the kind it is on one synthetic frame and "
+                    "prints its classes against ours and the settings that run it. Exit 0: it fits; 2: it "
+                    "does not (the reason is printed).")
+    p.add_argument("path", help="the ONNX file")
+    p.add_argument("--json", action="store_true", help="print the answer as one JSON document")
+    p.set_defaults(func=run_identify)
+
+
+def run_identify(args) -> int:
+    from fusemap.models.identify import describe, identify
+
+    ident = identify(args.path)
+    print(json.dumps(ident.as_dict(), indent=1) if args.json else describe(ident))
+    return EXIT_OK if ident.fits else EXIT_BAD_INPUT
 
 
 def _register_eval_2d(subparsers) -> None:

@@ -35,15 +35,17 @@ def split_scenes(split: str) -> list[str]:
 
 
 def sample_frames(split: str, frames_per_scene: int, size: tuple[int, int] = (320, 240),
-                  times=TIMES_OF_DAY, seeds=(0,), environments=None) -> Iterator[SampledFrame]:
-    """Render ``frames_per_scene`` frames of every scene of ``split`` for each time and seed."""
+                  times=TIMES_OF_DAY, seeds=(0,), environments=None, sensor: str = "render",
+                  clutter: bool = False) -> Iterator[SampledFrame]:
+    """Render ``frames_per_scene`` frames of every scene of ``split`` for each time and seed
+    (through the ``sensor`` look, with ``clutter``: fusemap.sim.sensor, fusemap.sim.clutter)."""
     width, height = size
     for scene in split_scenes(split):
         if environments is not None and scene.split(":")[0] not in environments:
             continue
         for seed in seeds:
             for time_of_day in times:
-                world = World.build(scene, seed, time_of_day)
+                world = World.build(scene, seed, time_of_day, sensor, clutter)
                 poses, stamps = world.trajectory()
                 picks = np.linspace(0, len(poses) - 1, frames_per_scene + 1)[:-1].round().astype(int)
                 picks = (picks + len(poses) // (2 * frames_per_scene)) % len(poses)

@@ -359,3 +359,17 @@ def test_export_v2_round_trip(tmp_path, capsys):
     got = model.session.run(["boxes", "labels", "scores", "masks"], {"images": preprocess(rgb)})
     _assert_match(ref, got, H, W)
     assert model.architecture == "maskrcnn_resnet50_fpn_v2"
+
+
+def test_fusemap_models_identify_names_a_mask_rcnn_export_and_its_classes(exported, capsys):
+    assert main(["models", "identify", str(exported)]) == 0
+    text = capsys.readouterr().out
+    assert "kind      maskrcnn (2D branch)" in text and "fits      yes: a 320x240 synthetic frame gave" in text
+    assert "classes   80 categories, 30 mapped onto ours (30 of our 30 covered); the rest are dropped" in text
+    assert main(["models", "identify", str(exported), "--json"]) == 0
+    ident = json.loads(capsys.readouterr().out)
+    assert ident["kind"] == "maskrcnn" and ident["fits"] and ident["branch"] == "2d"
+    c = ident["classes"]
+    assert c["count"] == 80 and c["mapped"] == 30 and len(c["ours_covered"]) == 30 and c["ours_missing"] == []
+    assert "giraffe" in c["dropped"] and "dining table" not in c["dropped"] and c["score_threshold"] == 0.5
+    assert ident["settings"] == f"FUSEMAP_DETECTOR2D_MODEL=maskrcnn FUSEMAP_DETECTOR2D_MODEL_PATH={exported}"
