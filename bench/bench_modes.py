@@ -6,8 +6,8 @@
 
 Each scene's sequence is rendered once per time of day; each frame goes through each detector
 once and is fused and mapped once per mode (fusemap.pipeline). Prints OMQ per scene and mode,
-the mean per mode and time of day with the night cost (day minus night), the sub-scores, TP / FP
-/ FN per scene, the average detection time per object (the paper's mu_T) and, with
+the mean per mode and time of day with the night cost (day minus night), the sub-scores, the
+expected calibration error of the maps' class shares (fusemap.eval.calibration), TP / FP / FN per scene, the average detection time per object (the paper's mu_T) and, with
 ``--breakdown``, where the false positives and misses are (fusemap.eval.breakdown).
 ``--oracle-2d`` replaces the 2D branch by the ground-truth instance masks
 (fusemap.models.oracle2d), through the same Algorithm 1, fusion and mapper. ``--seed`` picks
@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 from machine import describe  # noqa: E402
 from fusemap.eval import evaluate  # noqa: E402
 from fusemap.eval.breakdown import map_breakdown, tally  # noqa: E402
+from fusemap.eval.calibration import calibration_samples, expected_calibration_error  # noqa: E402
 from fusemap.perception.fusion import MODES  # noqa: E402
 from fusemap.pipeline import Pipeline  # noqa: E402
 from fusemap.sim.dataset import split_scenes  # noqa: E402
@@ -74,7 +75,9 @@ def score_mode(object_map, gt: dict) -> dict:
     scored = result
     if len(objects) != len(doc["objects"]):      # a mapper whose document differs from its snapshot
         scored = evaluate(objects.object_map(), gt)
-    return {"result": result, "breakdown": map_breakdown(scored, objects, object_map.provenance(), gt)}
+    conf, correct = calibration_samples(doc, gt, result)
+    return {"result": result, "breakdown": map_breakdown(scored, objects, object_map.provenance(), gt),
+            "calibration": (conf, correct)}
 
 
 def run_scene(pipe: Pipeline, args, scene: str, time_of_day: str) -> dict:
@@ -121,6 +124,9 @@ def mean_scores(runs, modes, time_of_day: str) -> dict:
         res = [r["modes"][m]["result"] for r in chosen]
         out[m] = {k: float(np.mean([getattr(x, k) for x in res])) for k in ("OMQ",) + SUB_SCORES}
         out[m].update({k: int(sum(getattr(x, k) for x in res)) for k in ("TP", "FP", "FN")})
+        samples = [r["modes"][m]["calibration"] for r in chosen]
+        out[m]["ECE"] = expected_calibration_error(np.concatenate([c for c, _ in samples]),
+                                                   np.concatenate([y for _, y in samples])).ece
     return out
 
 
@@ -131,6 +137,7 @@ def print_means(means: dict, modes, times) -> None:
         for key in ("OMQ",) + SUB_SCORES:
             print(row(f"{key} {t}", [f"{means[t][m][key]:.3f}" for m in modes]))
         print(row(f"TP/FP/FN {t}", [f"{means[t][m]['TP']}/{means[t][m]['FP']}/{means[t][m]['FN']}" for m in modes]))
+        print(row(f"ECE {t}", [f"{means[t][m]['ECE']:.3f}" for m in modes]))
     if "day" in means and "night" in means:
         print(row("night cost (OMQ)", [f"{means['day'][m]['OMQ'] - means['night'][m]['OMQ']:+.3f}" for m in modes]))
 

@@ -9,8 +9,8 @@ TUM's site; ``bench/real/fr1_rpy_ground_truth.json`` is its BenchBot ground trut
 is cut in two: the first half (``in``) is where settings may be chosen, the second (``out``) is
 held out and only reported. For each half and mode: the map's object count, its classes, the
 share of them of a desk's classes, its provenance (objects seen by the 2D branch only, the 3D
-branch only, or both), whether it holds the monitors and the keyboard, and OMQ against the
-ground truth. Every ``--step``-th frame is mapped (12: about 29 frames a half).
+branch only, or both), whether it holds the monitors and the keyboard, OMQ against the ground
+truth and the expected calibration error of the class shares of the objects OMQ paired. Every ``--step``-th frame is mapped (12: about 29 frames a half).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ sys.path.insert(0, str(HERE))
 
 from machine import describe  # noqa: E402
 from fusemap.eval import evaluate  # noqa: E402
+from fusemap.eval.calibration import calibration_samples, expected_calibration_error  # noqa: E402
 from fusemap.perception.modes import MODES  # noqa: E402
 from fusemap.pipeline import Pipeline  # noqa: E402
 from fusemap.sequence import open_sequence  # noqa: E402
@@ -72,13 +73,16 @@ def summarise(object_map, gt: dict) -> dict:
     objects = object_map.snapshot()
     labels = [CLASS_LIST[i] for i in top_labels(objects.probs)] if len(objects) else []
     classes = collections.Counter(labels)
-    result = evaluate(objects.object_map(), gt)
+    doc = objects.object_map()
+    result = evaluate(doc, gt)
+    cal = expected_calibration_error(*calibration_samples(doc, gt, result))
     return {"objects": len(labels), "classes": dict(classes.most_common()),
             "desk_share": sum(n for c, n in classes.items() if c in DESK_CLASSES) / max(len(labels), 1),
             "has": {c: classes.get(c, 0) >= n for c, n in MUST_HAVE.items()},
             "provenance": dict(provenance(object_map)),
             "OMQ": result.OMQ, "TP": result.TP, "FP": result.FP, "FN": result.FN,
-            "avg_spatial": result.avg_spatial, "avg_label": result.avg_label}
+            "avg_spatial": result.avg_spatial, "avg_label": result.avg_label,
+            "ECE": cal.ece, "label_accuracy": cal.accuracy}
 
 
 def main(argv=None) -> int:
@@ -98,12 +102,12 @@ def main(argv=None) -> int:
         rows = {m: summarise(results[m].map, gt) for m in args.modes}
         report["halves"][half] = {"frames": [frames[0], frames[-1], len(frames)], "seconds": seconds, "modes": rows}
         print(f"\nhalf '{half}' (frames {frames[0]}..{frames[-1]}, {len(frames)} mapped, {seconds:.0f} s)")
-        print(f"{'mode':14s} {'OMQ':>6s} {'TP':>3s} {'FP':>4s} {'FN':>3s} {'objects':>7s} {'desk':>5s} "
+        print(f"{'mode':14s} {'OMQ':>6s} {'TP':>3s} {'FP':>4s} {'FN':>3s} {'ECE':>5s} {'objects':>7s} {'desk':>5s} "
               f"{'tv>=2':>5s} {'kbd':>4s}  provenance            classes")
         for m, r in rows.items():
             prov = " ".join(f"{k} {v}" for k, v in sorted(r["provenance"].items()))
             cls = ", ".join(f"{c} {n}" for c, n in list(r["classes"].items())[:8])
-            print(f"{m:14s} {r['OMQ']:6.3f} {r['TP']:3d} {r['FP']:4d} {r['FN']:3d} {r['objects']:7d} "
+            print(f"{m:14s} {r['OMQ']:6.3f} {r['TP']:3d} {r['FP']:4d} {r['FN']:3d} {r['ECE']:5.2f} {r['objects']:7d} "
                   f"{r['desk_share']:5.2f} {'yes' if r['has']['tv'] else 'no':>5s} "
                   f"{'yes' if r['has']['keyboard'] else 'no':>4s}  {prov:21s} {cls}", flush=True)
     if args.json:

@@ -103,3 +103,22 @@ def test_the_completed_map_hardly_depends_on_the_order_frames_arrived_in():
     a, b = evaluate(in_order.object_map(), gt), evaluate(shuffled.object_map(), gt)
     assert len(in_order.objects) > 5 and abs(len(in_order.objects) - len(shuffled.objects)) <= 2
     assert abs(a.OMQ - b.OMQ) < 0.03
+
+
+def _one(cls, conf, score, branch, at=(1.0, 2.0, 0.4)):
+    return Cuboids(np.array([at]), np.array([[0.4, 0.4, 0.8]]), _onehot(cls, conf)[None], [score], provenance=[branch])
+
+
+def test_an_object_one_branch_sees_once_and_unsure_does_not_enter_the_map():
+    for score, branch in ((0.45, "2d"), (0.45, "3d"), (0.95, "2d"), (0.95, "both")):
+        m = ObjectMap("j")
+        m.integrate(0, _one("chair", 0.5, score, branch))
+        assert len(m.snapshot()) == 1                      # it is tracked while the job runs ...
+        m.finish()
+        assert len(m.snapshot()) == 0, (score, branch)     # ... and not kept: one sighting is not enough
+    m = ObjectMap("j")                                     # repeated confident views are
+    for seq in range(3):
+        m.integrate(seq, _one("chair", 0.8, 0.9, "2d"))
+    m.finish()
+    (p,) = m.snapshot().probs
+    assert len(m.snapshot()) == 1 and CLASS_LIST[int(np.argmax(p))] == "chair"
