@@ -3,6 +3,7 @@
     python bench/bench_modes.py [--split val|test] [--time day night] [--frames 60] [--size 320x240]
                                 [--seed 0] [--scenes office:4 ...] [--modes 3d fused+propsel]
                                 [--oracle-2d] [--breakdown] [--json FILE] [--unconfirmed drop|downweight]
+                                [--model-2d PATH [--model-2d-kind maskrcnn]] [--model-3d PATH]
 
 Each scene's sequence is rendered once per time of day; each frame goes through each detector
 once and is fused and mapped once per mode (fusemap.pipeline). Prints OMQ per scene and mode,
@@ -27,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
+from choose_models import add_model_args, chosen_models  # noqa: E402
 from machine import describe  # noqa: E402
 from fusemap.eval import evaluate  # noqa: E402
 from fusemap.eval.breakdown import map_breakdown, tally  # noqa: E402
@@ -57,6 +59,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--breakdown", action="store_true", help="print the FP / FN breakdown tables")
     ap.add_argument("--json", default=None, metavar="FILE", help="write everything to FILE")
     ap.add_argument("--unconfirmed", default=None, choices=("drop", "downweight"))
+    add_model_args(ap)
     args = ap.parse_args(argv)
     scenes = split_scenes(args.split)
     unknown = [s for s in args.scenes or () if s not in scenes]
@@ -94,11 +97,11 @@ def run_scene(pipe: Pipeline, args, scene: str, time_of_day: str) -> dict:
 
 def make_pipeline(args) -> Pipeline:
     fusion = {"unconfirmed": args.unconfirmed} if args.unconfirmed else {}
-    detector2d = None
+    models = chosen_models(args)
     if args.oracle_2d:
         from fusemap.models.oracle2d import Oracle2D
-        detector2d = Oracle2D()
-    return Pipeline(modes=args.modes, fusion=fusion, detector2d=detector2d)
+        models["detector2d"] = Oracle2D()
+    return Pipeline(modes=args.modes, fusion=fusion, **models)
 
 
 # -- printing ----------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
     python bench/bench_real.py --sequence DATA/rgbd_dataset_freiburg1_rpy [--step 12]
                                [--half in out] [--modes 3d fused+propsel] [--json FILE]
+                               [--model-2d PATH [--model-2d-kind maskrcnn]] [--model-3d PATH]
 
 The sequence (723 frames of a Kinect over an office desk, CC BY 4.0) is the user's download from
 TUM's site; ``bench/real/fr1_rpy_ground_truth.json`` is its BenchBot ground truth, built by
@@ -25,6 +26,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+from choose_models import add_model_args, chosen_models  # noqa: E402
 from machine import describe  # noqa: E402
 from fusemap.eval import evaluate  # noqa: E402
 from fusemap.eval.calibration import calibration_samples, expected_calibration_error  # noqa: E402
@@ -49,6 +51,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="in: the first half (choose settings here); out: the held-out second half")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     ap.add_argument("--json", default=None, metavar="FILE", help="write everything to FILE")
+    add_model_args(ap)
     args = ap.parse_args(argv)
     if args.step < 1:
         ap.error("--step must be at least 1")
@@ -92,7 +95,7 @@ def main(argv=None) -> int:
     print(f"machine: {describe()}")
     print(f"sequence {seq.name}: {len(seq)} frames, every {args.step}th mapped; "
           f"ground truth {Path(args.ground_truth).name} ({len(gt['ground_truth']['objects'])} objects)")
-    pipe = Pipeline(modes=args.modes)
+    pipe = Pipeline(modes=args.modes, **chosen_models(args))
     report = {"machine": describe(), "step": args.step, "halves": {}}
     for half in args.half:
         frames = halves(len(seq), args.step)[half]
