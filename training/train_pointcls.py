@@ -93,7 +93,7 @@ def main(argv=None):
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--kinect", type=int, default=1,
+    ap.add_argument("--kinect", type=int, default=0,
                     help="also train on data3d.SEGMENTS_KINECT: three more layouts through a Kinect's look with clutter (1) or not (0)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)

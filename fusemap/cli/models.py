@@ -41,8 +41,10 @@ def _register_identify(subparsers) -> None:
 
 def run_identify(args) -> int:
     from fusemap.models.identify import describe, identify
+    from fusemap.sim.world import World
 
-    ident = identify(args.path)
+    frame = next(iter(World.build("miniroom:1", 0, "day").frames(1, 320, 240)))
+    ident = identify(args.path, frame)
     print(json.dumps(ident.as_dict(), indent=1) if args.json else describe(ident))
     return EXIT_OK if ident.fits else EXIT_BAD_INPUT
 

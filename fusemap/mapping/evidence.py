@@ -73,7 +73,6 @@ class MapperSettings:
     size_rule: bool = True             # an object's box from its 3D-branch points, a thin small class's from its 2D ones
     box_history: int = 30              # recent detection boxes an object keeps
     min_score: float = 0.05            # detections below this are ignored
-    confidence_floor: float = 0.0      # a detection's evidence of existence: its confidence (score x top class share) above this, rescaled to 0..1
     p_detect: float = 0.6              # P(detected | object there and in view)
     p_false: float = 0.1               # P(detected | no object there, place in view)
     prior: float = 0.25                # P(object) before its first detection: one detection alone does not make an object

@@ -304,23 +304,11 @@ class ObjectMap:
         if obj.last_hit != seq:                             # one hit per frame, however many pieces
             obj.hits += 1
             obj.last_hit, obj.last_score = seq, 0.0
-        w = self._evidence(d)
-        obj.hit_weight += max(w - obj.last_score, 0.0)      # weighed by the frame's best detection of it
-        obj.last_score = max(obj.last_score, w)
+        obj.hit_weight += max(d.score - obj.last_score, 0.0)  # weighed by the frame's best detection of it
+        obj.last_score = max(obj.last_score, d.score)
         self._sighted(obj, [[seq, d.branch]])
         if d.branch is not None:
             obj.branch_counts[d.branch] = obj.branch_counts.get(d.branch, 0) + 1
-
-    def _evidence(self, d: _Detection) -> float:
-        """How much a detection says the object is there: its confidence, the score times its
-        most probable object class's share, above ``confidence_floor`` and rescaled to 0..1
-        (floor 0: the score itself). A detector unsure of what it sees, as ours are on input
-        unlike their training, adds little however often it fires."""
-        floor = self.settings.confidence_floor
-        if floor <= 0:
-            return d.score
-        shares = d.probs if self._background is None else np.delete(d.probs, self._background)
-        return max(d.score * float(shares.max()) - floor, 0.0) / (1.0 - floor)
 
     def _geometry_of(self, d: _Detection) -> str | None:
         """Whose geometry a detection carries: its branch's, or for one both branches found, the

@@ -3,8 +3,9 @@
 A file is tried as each kind of model FuseMap runs, by the wrapper that would run it (the
 wrappers refuse the wrong kind by its inputs and outputs): our 2D instance-segmentation net, a
 torchvision Mask R-CNN export, the 3D branch's segment classifier, VoteNet-lite. The kind found
-is then run once on a synthetic frame (the miniroom, 320x240) through the same code a detector
-worker uses; the file fits when that run gives detections of the right shape.
+is then run once on a frame the caller gives (``fusemap models identify`` renders the synthetic
+miniroom at 320x240) through the same code a detector worker uses; the file fits when that run
+gives detections of the right shape.
 """
 
 from __future__ import annotations
@@ -74,11 +75,7 @@ def _classes(kind: str, model) -> dict:
     return {"count": len(CLASS_LIST), "same_as_ours": True}
 
 
-def _dry_run(kind: str, model) -> str:
-    from fusemap.sim.world import World
-
-    world = World.build("miniroom:1", 0, "day")
-    frame = next(iter(world.frames(1, 320, 240)))
+def _dry_run(kind: str, model, frame) -> str:
     t0 = time.perf_counter()
     if kind in ("instance2d", "maskrcnn"):
         out = model.predict(frame.rgb, frame.depth)
@@ -88,11 +85,13 @@ def _dry_run(kind: str, model) -> str:
     else:
         out = model.predict(frame.depth, frame.K, frame.T_map_cam, rgb=frame.rgb)
         n = len(out)
-    return f"a 320x240 synthetic frame gave {n} detections in {1000 * (time.perf_counter() - t0):.0f} ms"
+    h, w = frame.depth.shape
+    return f"a {w}x{h} frame gave {n} detections in {1000 * (time.perf_counter() - t0):.0f} ms"
 
 
-def identify(path) -> Identity:
-    """What ``path`` is (:class:`Identity`); never raises for a bad file, it says why."""
+def identify(path, frame) -> Identity:
+    """What ``path`` is (:class:`Identity`), run once on ``frame`` (a :class:`Frame`); never
+    raises for a bad file, it says why."""
     p = Path(path)
     if not p.is_file():
         return Identity(str(p), 0, "", reason="no such file")
@@ -117,7 +116,7 @@ def identify(path) -> Identity:
         ident.settings = SETTINGS[kind].format(path=p)
         ident.classes = _classes(kind, model)
         try:
-            ident.reason = _dry_run(kind, model)
+            ident.reason = _dry_run(kind, model, frame)
             ident.fits = True
         except Exception as e:          # the dry run is the check: whatever stops it is the answer
             ident.reason = f"it loads as {kind} but a frame does not go through: {e}"

@@ -9,8 +9,14 @@ import pytest
 
 from fusemap.cli import main
 from fusemap.models.identify import identify
+from fusemap.sim.world import World
 
 WEIGHTS = "fusemap/models/weights"
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return next(iter(World.build("miniroom:1", 0, "day").frames(1, 320, 240)))
 
 
 @pytest.mark.parametrize("name, kind, branch, setting", [
@@ -18,16 +24,16 @@ WEIGHTS = "fusemap/models/weights"
     ("pointcls.onnx", "segments", "3d", "FUSEMAP_POINTCLS_MODEL="),
     ("votenet.onnx", "votenet", "3d", "FUSEMAP_VOTENET_MODEL="),
 ])
-def test_the_committed_models_are_named_and_fit(name, kind, branch, setting, capsys):
-    ident = identify(f"{WEIGHTS}/{name}")
+def test_the_committed_models_are_named_and_fit(name, kind, branch, setting, frame, capsys):
+    ident = identify(f"{WEIGHTS}/{name}", frame)
     assert (ident.kind, ident.branch, ident.fits) == (kind, branch, True), ident.reason
     assert ident.classes["count"] == 31 and ident.classes["same_as_ours"] and setting in ident.settings
-    assert "synthetic frame gave" in ident.reason and len(ident.sha256) == 64
+    assert "a 320x240 frame gave" in ident.reason and len(ident.sha256) == 64
     assert main(["models", "identify", f"{WEIGHTS}/{name}"]) == 0
     assert f"kind      {kind}" in capsys.readouterr().out
 
 
-def test_an_onnx_model_of_another_kind_and_a_file_that_is_no_model_do_not_fit(tmp_path, capsys):
+def test_an_onnx_model_of_another_kind_and_a_file_that_is_no_model_do_not_fit(tmp_path, frame, capsys):
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper
     g = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g",
@@ -43,4 +49,4 @@ def test_an_onnx_model_of_another_kind_and_a_file_that_is_no_model_do_not_fit(tm
     (tmp_path / "notes.onnx").write_text("not a model")
     assert main(["models", "identify", str(tmp_path / "notes.onnx")]) == 2
     assert "not a loadable ONNX model" in capsys.readouterr().out
-    assert identify(tmp_path / "missing.onnx").reason == "no such file"
+    assert identify(tmp_path / "missing.onnx", frame).reason == "no such file"

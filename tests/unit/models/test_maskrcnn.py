@@ -364,7 +364,7 @@ def test_export_v2_round_trip(tmp_path, capsys):
 def test_fusemap_models_identify_names_a_mask_rcnn_export_and_its_classes(exported, capsys):
     assert main(["models", "identify", str(exported)]) == 0
     text = capsys.readouterr().out
-    assert "kind      maskrcnn (2D branch)" in text and "fits      yes: a 320x240 synthetic frame gave" in text
+    assert "kind      maskrcnn (2D branch)" in text and "fits      yes: a 320x240 frame gave" in text
     assert "classes   80 categories, 30 mapped onto ours (30 of our 30 covered); the rest are dropped" in text
     assert main(["models", "identify", str(exported), "--json"]) == 0
     ident = json.loads(capsys.readouterr().out)
