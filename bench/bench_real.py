@@ -10,8 +10,10 @@ TUM's site; ``bench/real/fr1_rpy_ground_truth.json`` is its BenchBot ground trut
 is cut in two: the first half (``in``) is where settings may be chosen, the second (``out``) is
 held out and only reported. For each half and mode: the map's object count, its classes, the
 share of them of a desk's classes, its provenance (objects seen by the 2D branch only, the 3D
-branch only, or both), whether it holds the monitors and the keyboard, OMQ against the ground
-truth and the expected calibration error of the class shares of the objects OMQ paired. Every ``--step``-th frame is mapped (12: about 29 frames a half).
+branch only, or both), whether it holds the monitors and the keyboard, and, for its objects
+inside the ground truth's regions (where every object of our classes is annotated: the desk, the
+chair and the person; ``scored``), OMQ against the ground truth and the expected calibration
+error of the class shares of the objects OMQ paired. Every ``--step``-th frame is mapped (12: about 29 frames a half).
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -51,6 +55,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="in: the first half (choose settings here); out: the held-out second half")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     ap.add_argument("--json", default=None, metavar="FILE", help="write everything to FILE")
+    ap.add_argument("--pictures", default=None, metavar="DIR",
+                    help="write each half's fused+propsel map (or the last mode's) inside the ground truth's regions "
+                         "over the ground truth, DIR/map_<half>.png")
     add_model_args(ap)
     args = ap.parse_args(argv)
     if args.step < 1:
@@ -72,20 +79,46 @@ def provenance(object_map) -> collections.Counter:
     return out
 
 
-def summarise(object_map, gt: dict) -> dict:
+def inside(centroids: np.ndarray, regions) -> np.ndarray:
+    """Which centroids (N, 3) lie in any of the regions (x0, y0, z0, x1, y1, z1)."""
+    c = np.asarray(centroids, np.float64).reshape(-1, 3)
+    r = np.asarray(regions, np.float64).reshape(-1, 6)
+    return ((c[:, None, :] >= r[None, :, :3]) & (c[:, None, :] <= r[None, :, 3:])).all(axis=2).any(axis=1)
+
+
+def scored_part(doc: dict, regions) -> dict:
+    """The part of a BenchBot document (results or ground truth) whose objects lie in the regions."""
+    keep = inside(np.array([o["centroid"] for o in doc["objects"]]), regions) if doc["objects"] else []
+    return {**doc, "objects": [o for o, k in zip(doc["objects"], keep) if k]}
+
+
+def summarise(object_map, gt_file: dict) -> dict:
+    """One map against the ground truth, scored inside the ground truth's regions (where it is
+    complete); the counts and classes are of the whole map."""
     objects = object_map.snapshot()
     labels = [CLASS_LIST[i] for i in top_labels(objects.probs)] if len(objects) else []
     classes = collections.Counter(labels)
-    doc = objects.object_map()
+    regions = gt_file["regions"]
+    gt = scored_part(gt_file["ground_truth"], regions)
+    doc = scored_part(objects.object_map(), regions)
     result = evaluate(doc, gt)
     cal = expected_calibration_error(*calibration_samples(doc, gt, result))
-    return {"objects": len(labels), "classes": dict(classes.most_common()),
+    return {"objects": len(labels), "scored": len(doc["objects"]), "classes": dict(classes.most_common()),
             "desk_share": sum(n for c, n in classes.items() if c in DESK_CLASSES) / max(len(labels), 1),
             "has": {c: classes.get(c, 0) >= n for c, n in MUST_HAVE.items()},
             "provenance": dict(provenance(object_map)),
             "OMQ": result.OMQ, "TP": result.TP, "FP": result.FP, "FN": result.FN,
             "avg_spatial": result.avg_spatial, "avg_label": result.avg_label,
             "ECE": cal.ece, "label_accuracy": cal.accuracy}
+
+
+def map_rows(object_map) -> list[dict]:
+    """The map's objects as the map picture reads them (fusemap.viz.mapplot)."""
+    objects = object_map.snapshot()
+    labels = top_labels(objects.probs) if len(objects) else []
+    return [{"class": CLASS_LIST[k], "probability": float(p[k]), "label_probs": p.tolist(),
+             "centroid": c.tolist(), "extent": e.tolist()}
+            for k, p, c, e in zip(labels, objects.probs, objects.centroids, objects.extents)]
 
 
 def main(argv=None) -> int:
@@ -105,14 +138,24 @@ def main(argv=None) -> int:
         rows = {m: summarise(results[m].map, gt) for m in args.modes}
         report["halves"][half] = {"frames": [frames[0], frames[-1], len(frames)], "seconds": seconds, "modes": rows}
         print(f"\nhalf '{half}' (frames {frames[0]}..{frames[-1]}, {len(frames)} mapped, {seconds:.0f} s)")
-        print(f"{'mode':14s} {'OMQ':>6s} {'TP':>3s} {'FP':>4s} {'FN':>3s} {'ECE':>5s} {'objects':>7s} {'desk':>5s} "
+        print(f"{'mode':14s} {'OMQ':>6s} {'TP':>3s} {'FP':>4s} {'FN':>3s} {'ECE':>5s} {'objects':>7s} {'scored':>6s} {'desk':>5s} "
               f"{'tv>=2':>5s} {'kbd':>4s}  provenance            classes")
         for m, r in rows.items():
             prov = " ".join(f"{k} {v}" for k, v in sorted(r["provenance"].items()))
             cls = ", ".join(f"{c} {n}" for c, n in list(r["classes"].items())[:8])
-            print(f"{m:14s} {r['OMQ']:6.3f} {r['TP']:3d} {r['FP']:4d} {r['FN']:3d} {r['ECE']:5.2f} {r['objects']:7d} "
+            print(f"{m:14s} {r['OMQ']:6.3f} {r['TP']:3d} {r['FP']:4d} {r['FN']:3d} {r['ECE']:5.2f} {r['objects']:7d} {r['scored']:6d} "
                   f"{r['desk_share']:5.2f} {'yes' if r['has']['tv'] else 'no':>5s} "
                   f"{'yes' if r['has']['keyboard'] else 'no':>4s}  {prov:21s} {cls}", flush=True)
+        if args.pictures:
+            from fusemap.viz.mapplot import write_map_png
+
+            mode = "fused+propsel" if "fused+propsel" in args.modes else args.modes[-1]
+            Path(args.pictures).mkdir(parents=True, exist_ok=True)
+            poses = [seq.frame(i).T_map_cam[:2, 3] for i in frames]
+            rows = [o for o in map_rows(results[mode].map) if inside(np.array([o["centroid"]]), gt["regions"])[0]]
+            write_map_png(Path(args.pictures) / f"map_{half}.png", rows, scored_part(gt["ground_truth"], gt["regions"]),
+                          scene=f"{seq.name} ({half} half, inside the ground truth's regions)", mode=mode,
+                          frames=len(frames), camera_path=poses)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
     return 0

@@ -15,7 +15,10 @@ cluster is the object's surface in that view; an object's points are its views' 
 together, its box their 1st to 99th percentile on each axis, grown down to the plane it stands
 on. A table is the points of the fused desk plane inside a hand-drawn footprint (1st to 99th
 percentile), from the floor to its top; so are objects lying side by side that no cluster tells
-apart (books): the fused points above the desk inside a footprint drawn on the top-down view. The picture shows every box projected into four frames
+apart (books): the fused points above the desk inside a footprint drawn on the top-down view.
+The file's ``regions`` (map-frame boxes x0, y0, z0, x1, y1, z1) are where the ground truth is
+complete: the annotation's regions and each floor object's box grown by 0.3 m. A map is scored
+inside them (bench/bench_real.py). The picture shows every box projected into four frames
 and top down over the fused cloud, so anyone can check it by eye.
 """
 
@@ -39,6 +42,7 @@ VOXEL = 0.01
 ON_PLANE = 0.008         # points this close to the supporting plane belong to it
 CLUSTER_EPS = 0.03
 PERCENTILES = (1.0, 99.0)
+REGION_MARGIN = 0.3      # metres: a floor object's box grown by this is a region where the ground truth is complete
 
 
 def fuse(seq, step: int = 2, max_depth: float = 3.0):
@@ -215,9 +219,14 @@ def main(argv=None) -> int:
     planes = {"floor": plane_through(cloud, (-0.2, 0.3))}
     planes |= {a["name"]: plane_through(cloud, (0.6, 0.9), a["footprint"]) for a in notes["footprints"] if a["class"] == "table"}
     objects = [object_box(seq, a, planes) for a in notes["objects"]] + [footprint_box(cloud, a, planes) for a in notes["footprints"]]
+    regions = [r["box"] for r in notes["regions"]]
+    regions += [[round(float(v), 4) for v in (np.subtract(o["centroid"], np.divide(o["extent"], 2)) - REGION_MARGIN).tolist()
+                 + (np.add(o["centroid"], np.divide(o["extent"], 2)) + REGION_MARGIN).tolist()]
+                for o, a in zip(objects, notes["objects"]) if a["on"] == "floor"]
     doc = {"ground_truth": {"objects": [{k: o[k] for k in ("class", "centroid", "extent")} | {"id": i, "name": o["name"]}
                                         for i, o in enumerate(objects)],
                             "class_list": list(CLASS_LIST)},
+           "regions": regions,
            "sequence": notes["sequence"], "method": "bench/real/ground_truth.py",
            "planes": {k: [round(float(v), 5) for v in p] for k, p in planes.items()}}
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")

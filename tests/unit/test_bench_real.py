@@ -5,6 +5,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
+
 from fusemap.eval import evaluate
 from fusemap.eval.formats import load_ground_truth
 from fusemap.sequence import open_sequence
@@ -26,7 +28,11 @@ def test_the_ground_truth_of_the_desk_is_a_benchbot_document_of_its_objects():
     gt = load_ground_truth(GROUND_TRUTH)
     doc = json.loads(GROUND_TRUTH.read_text())["ground_truth"]
     classes = sorted(o["class"] for o in doc["objects"])
-    assert classes == sorted(["tv"] * 3 + ["keyboard", "mouse", "cup", "chair", "person"] + ["book"] * 3 + ["table"] * 2)
+    assert classes == sorted(["tv"] * 3 + ["keyboard", "mouse", "cup", "chair", "person"] + ["book"] * 4 + ["table"] * 2)
+    regions = json.loads(GROUND_TRUTH.read_text())["regions"]
+    bench = load_script()
+    assert bench.inside(np.array([o["centroid"] for o in doc["objects"]]), regions).all()   # complete where scored
+    assert not bench.inside(np.array([[-2.0, 2.0, 1.0], [0.0, 0.0, 2.5]]), regions).any()       # the shelves, the ceiling
     assert evaluate({"objects": [{"label_probs": [float(n == o["class"]) for n in doc["class_list"]],
                                   "centroid": o["centroid"], "extent": o["extent"]} for o in doc["objects"]],
                      "class_list": doc["class_list"]}, gt).OMQ > 0.99
@@ -37,7 +43,8 @@ def test_the_ground_truth_of_the_desk_is_a_benchbot_document_of_its_objects():
 def test_bench_real_maps_each_half_in_every_mode_and_scores_it(tmp_path, capsys):
     bench = load_script()
     out = tmp_path / "real.json"
-    assert bench.main(["--sequence", str(SAMPLE), "--step", "1", "--json", str(out)]) == 0
+    assert bench.main(["--sequence", str(SAMPLE), "--step", "1", "--json", str(out), "--pictures", str(tmp_path)]) == 0
+    assert (tmp_path / "map_in.png").stat().st_size > 10000 and (tmp_path / "map_out.png").is_file()
     text = capsys.readouterr().out
     assert "half 'in' (frames 0..1, 2 mapped" in text and "half 'out' (frames 2..4, 3 mapped" in text
     doc = json.loads(out.read_text())
@@ -46,7 +53,7 @@ def test_bench_real_maps_each_half_in_every_mode_and_scores_it(tmp_path, capsys)
     for half in doc["halves"].values():
         assert set(half["modes"]) == {"3d", "2d", "depthseg+2d", "fused", "fused+propsel"}
         for mode, r in half["modes"].items():
-            assert r["TP"] + r["FN"] == n_gt and r["TP"] + r["FP"] == r["objects"], (mode, r)
+            assert r["TP"] + r["FN"] == n_gt and r["TP"] + r["FP"] == r["scored"] <= r["objects"], (mode, r)
             assert sum(r["provenance"].values()) == r["objects"] == sum(r["classes"].values())
             assert 0.0 <= r["OMQ"] <= 1.0 and 0.0 <= r["desk_share"] <= 1.0
         assert set(half["modes"]["3d"]["provenance"]) <= {"3d"} and set(half["modes"]["2d"]["provenance"]) <= {"2d"}
