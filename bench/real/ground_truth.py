@@ -202,7 +202,7 @@ def picture(seq, cloud, objects: list[dict], frames, out: Path) -> None:
     top.set_aspect("equal"); top.set_title("top down (map frame, metres)", fontsize=9)
     fig.suptitle(f"{seq.name}: the hand-built ground truth, {len(objects)} objects", fontsize=11)
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
+    fig.savefig(out, dpi=60)
 
 
 def main(argv=None) -> int:
