@@ -37,7 +37,6 @@ from fusemap.eval.calibration import calibration_samples, expected_calibration_e
 from fusemap.perception.modes import MODES  # noqa: E402
 from fusemap.pipeline import Pipeline  # noqa: E402
 from fusemap.sequence import open_sequence  # noqa: E402
-from fusemap.types.classes import CLASS_LIST, top_labels  # noqa: E402
 
 GROUND_TRUTH = HERE / "real" / "fr1_rpy_ground_truth.json"
 # What one finds on and around an office desk: a map of such a desk should be made of these.
@@ -96,7 +95,7 @@ def summarise(object_map, gt_file: dict) -> dict:
     """One map against the ground truth, scored inside the ground truth's regions (where it is
     complete); the counts and classes are of the whole map."""
     objects = object_map.snapshot()
-    labels = [CLASS_LIST[i] for i in top_labels(objects.probs)] if len(objects) else []
+    labels = objects.label_names
     classes = collections.Counter(labels)
     regions = gt_file["regions"]
     gt = scored_part(gt_file["ground_truth"], regions)
@@ -115,10 +114,9 @@ def summarise(object_map, gt_file: dict) -> dict:
 def map_rows(object_map) -> list[dict]:
     """The map's objects as the map picture reads them (fusemap.viz.mapplot)."""
     objects = object_map.snapshot()
-    labels = top_labels(objects.probs) if len(objects) else []
-    return [{"class": CLASS_LIST[k], "probability": float(p[k]), "label_probs": p.tolist(),
-             "centroid": c.tolist(), "extent": e.tolist()}
-            for k, p, c, e in zip(labels, objects.probs, objects.centroids, objects.extents)]
+    return [{"class": n, "probability": float(q), "label_probs": p.tolist(), "centroid": c.tolist(), "extent": e.tolist()}
+            for n, q, p, c, e in zip(objects.label_names, objects.label_probabilities, objects.probs,
+                                     objects.centroids, objects.extents)]
 
 
 def main(argv=None) -> int:

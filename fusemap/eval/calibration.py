@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fusemap.types.classes import top_labels
+
 from .formats import ResultsMap
 from .omq import OMQResult, as_ground_truth, as_results_map, evaluate
 
@@ -36,15 +38,14 @@ def calibration_samples(results, ground_truth, result: OMQResult | None = None) 
     gt = as_ground_truth(ground_truth)
     res: ResultsMap = as_results_map(results)
     result = evaluate(res, gt) if result is None else result
-    names = list(res.class_list)
-    objects = [i for i, n in enumerate(names) if n != "background"]
-    conf, correct = [], []
-    for pair in result.pairs:
-        shares = res.label_probs[pair.proposal_index, objects]
-        k = int(np.argmax(shares))
-        conf.append(float(shares[k]))
-        correct.append(names[objects[k]] == gt.class_list[int(gt.class_ids[pair.gt_index])])
-    return np.array(conf, np.float64), np.array(correct, bool)
+    rows = np.array([p.proposal_index for p in result.pairs], np.int64)
+    if not len(rows):
+        return np.zeros(0, np.float64), np.zeros(0, bool)
+    shares = res.label_probs[rows]
+    top = top_labels(shares, res.class_list)
+    truth = [gt.class_list[int(gt.class_ids[p.gt_index])] for p in result.pairs]
+    correct = np.array([res.class_list[k] == t for k, t in zip(top, truth)], bool)
+    return shares[np.arange(len(rows)), top].astype(np.float64), correct
 
 
 def expected_calibration_error(confidence, correct, bins: int = 10) -> Calibration:

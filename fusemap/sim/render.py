@@ -69,6 +69,12 @@ class _Hits:
     t: np.ndarray
 
 
+def _cell_value(cells: np.ndarray) -> np.ndarray:
+    """A value in [0, 1] per integer lattice cell (N, 3), hashed: the same cell, the same value."""
+    h = (cells[:, 0] * 73856093) ^ (cells[:, 1] * 19349663) ^ (cells[:, 2] * 83492791)
+    return ((h & 0xFFFF) / 65535.0).astype(np.float32)
+
+
 def _cell_noise(p: np.ndarray, scale: float) -> np.ndarray:
     """Smooth value noise in [0, 1] on map-frame points: hashed lattice values, trilinear."""
     q = p / scale
@@ -79,10 +85,8 @@ def _cell_noise(p: np.ndarray, scale: float) -> np.ndarray:
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                c = base + np.array([dx, dy, dz])
-                h = ((c[:, 0] * 73856093) ^ (c[:, 1] * 19349663) ^ (c[:, 2] * 83492791)) & 0xFFFF
                 w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1]) * (f[:, 2] if dz else 1 - f[:, 2])
-                out += (h / 65535.0).astype(np.float32) * w.astype(np.float32)
+                out += _cell_value(base + np.array([dx, dy, dz])) * w.astype(np.float32)
     return out
 
 
@@ -139,9 +143,7 @@ class Renderer:
         f = np.floor(q[checker]).astype(np.int64)
         w[checker] = (f.sum(axis=1) & 1).astype(np.float32)
         noise = kind == PATTERNS.index("noise")
-        cell = np.floor(q[noise]).astype(np.int64)
-        h = (cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)
-        w[noise] = ((h & 0xFFFF) / 65535.0).astype(np.float32)
+        w[noise] = _cell_value(np.floor(q[noise]).astype(np.int64))
         grain = kind == PATTERNS.index("grain")
         across = np.take_along_axis(q[grain], ((self.axis[mat_idx][grain] + 1) % 3)[:, None], 1)[:, 0]
         w[grain] = 0.5 + 0.5 * np.sin(2 * np.pi * (along[grain] + 0.35 * np.sin(1.7 * across)))
