@@ -4,10 +4,11 @@ client of it (for services under test), and sessions connected to it."""
 from __future__ import annotations
 
 import socket
-import time
 from contextlib import contextmanager
 
 import pytest
+
+from tests.waiting import wait_until
 
 
 def free_port() -> int:
@@ -89,7 +90,6 @@ def serving(app, join_timeout: float = 10.0):
     """The app served by a real uvicorn on a free loopback port (lifespan on), in a thread;
     yields its base URL and stops the server on exit."""
     import threading
-    import time
 
     import uvicorn
 
@@ -97,9 +97,7 @@ def serving(app, join_timeout: float = 10.0):
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", lifespan="on"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(lambda: server.started, 20, what=f"uvicorn serving on port {port}")
     try:
         yield f"http://127.0.0.1:{port}"
     finally:
@@ -126,10 +124,11 @@ JOB_ENDED = ("completed", "degraded", "failed", "cancelled")
 def wait_state(client, job: str, states=JOB_ENDED, timeout: float = 60) -> dict:
     """The API's ``GET /jobs/{job}`` once the job is in one of ``states`` (by default: ended);
     AssertionError after ``timeout`` seconds, with the job as it was."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        body = client.get(f"/jobs/{job}").json()
-        if body["state"] in states:
-            return body
-        time.sleep(0.05)
-    raise AssertionError(f"job {job} still {body['state']} after {timeout} s: {body}")
+    last = {}
+
+    def in_states():
+        last.update(body=client.get(f"/jobs/{job}").json())
+        return last["body"] if last["body"]["state"] in states else None
+
+    return wait_until(in_states, timeout, interval=0.05,
+                      what=lambda: f"job {job} in one of {states} (it is {last['body']['state']}: {last['body']})")

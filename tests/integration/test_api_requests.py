@@ -4,12 +4,11 @@
 from __future__ import annotations
 
 import re
-import time
 
 import httpx
 import pytest
 
-from tests.conftest import serving
+from tests.conftest import serving, wait_state
 from fusemap.runtime.bus import BusConfig
 from services.api.app import create_app
 
@@ -88,12 +87,7 @@ def test_a_job_with_no_pipeline_fails_with_its_reason_and_cannot_be_cancelled_af
     r = client.post("/jobs", json={"source": "miniroom:1", "options": {"frames": 6, "size": "64x48"}})
     assert r.status_code == 202
     job = r.json()["id"]
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        state = client.get(f"/jobs/{job}").json()
-        if state["state"] in ("failed", "completed", "degraded", "cancelled"):
-            break
-        time.sleep(0.2)
+    state = wait_state(client, job)
     assert state["state"] == "failed" and "fusion service" in state["error"]
     assert {k: state["frames"][k] for k in ("total", "sent", "fused", "failed")} == {"total": 6, "sent": 4, "fused": 0,
                                                                                  "failed": 0}   # back-pressure: window of 4

@@ -13,6 +13,7 @@ from fusemap.runtime.dispatch import DispatchError, Dispatcher
 from fusemap.runtime.liveness import track_services, track_workers
 from fusemap.runtime.settings import ServiceSettings, SettingsError, load
 from proto import keys
+from tests.waiting import assert_stays
 
 
 class Worker:
@@ -37,7 +38,7 @@ class Worker:
             with self._lock:
                 self.active += 1
                 self.peak = max(self.peak, self.active)
-            time.sleep(self.delay)
+            time.sleep(self.delay)       # the inference time of this fake worker: the load under test, not a wait
             with self._lock:
                 self.active -= 1
             if self.fail_on is not None and payload == self.fail_on:
@@ -152,8 +153,9 @@ def test_requests_wait_for_a_worker_to_appear(bus):
     d = Dispatcher(bus(), "detector2d", timeout=2)
     try:
         fut = d.submit(b"early")
-        time.sleep(0.3)
-        assert not fut.done()
+        # what is tested is that nothing happens: with no worker live the request waits (no error,
+        # no reply) for as long as it takes one to appear
+        assert_stays(lambda: not fut.done(), 0.3, what="the request waits while no worker is live")
         Worker(bus(), "late")
         assert fut.result(timeout=10) == b"late:early"
     finally:

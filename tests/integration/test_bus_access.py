@@ -19,10 +19,11 @@ from fusemap.runtime.settings import ServiceSettings, SettingsError
 from proto import Control, keys
 from services.mapper.main import MapperService
 from tests.conftest import free_port, session_factory
+from tests.waiting import assert_stays
 from tests.integration.test_mapper_service import _fused, _snapshot
 
 ROUTER_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "router.json5"
-SETTLE = 1.5           # seconds a dropped put is given to arrive anyway
+SETTLE = 1.5           # seconds a dropped put is given to arrive anyway (and must not)
 
 
 @pytest.fixture
@@ -85,11 +86,14 @@ def test_only_the_roles_that_own_a_key_reach_the_mapper(secured, login, tmp_path
         detector.put(keys.control("forged"), Control("forged", "end-of-stream", frames=0).encode())
         detector.put(keys.control("forged"), Control("forged", "start").encode())
         api.put(keys.fused("forged2"), _fused("forged2", 0))        # the API may send controls, not fused frames
-        time.sleep(SETTLE)
-        assert mapper.metrics.get("frames_integrated_total") == 2
-        assert set(mapper.maps) == {"job1"} and "job1" not in mapper.expected
-        assert not mapper.maps["job1"].complete
-        assert mapper.metrics.get("bad_messages_total", key="fused") == 0
+        # what is tested is that nothing arrives: a dropped put leaves no trace to wait for, so the
+        # mapper is watched for SETTLE seconds and must not change
+        assert_stays(lambda: mapper.metrics.get("frames_integrated_total") == 2 and set(mapper.maps) == {"job1"}
+                     and "job1" not in mapper.expected and not mapper.maps["job1"].complete
+                     and mapper.metrics.get("bad_messages_total", key="fused") == 0, SETTLE,
+                     what=lambda: f"the mapper untouched by the forged puts (integrated "
+                                  f"{mapper.metrics.get('frames_integrated_total')}, maps {sorted(mapper.maps)}, "
+                                  f"expected {sorted(mapper.expected)})")
 
         # the same messages from the roles that own the keys, right after, arrive
         fusion.put(keys.fused("job1"), _fused("job1", 2))
@@ -110,8 +114,9 @@ def test_a_role_reads_and_asks_only_what_it_owns(secured, login, tmp_path):
         api.declare_subscriber(keys.ALL_JOB_FUSED, lambda s: seen["api"].append(str(s.key_expr)))
         detector.declare_subscriber(keys.ALL_JOB_FUSED, lambda s: seen["detector3d"].append(str(s.key_expr)))
         assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or seen["api"], 10, interval=0.3)
-        time.sleep(SETTLE)
-        assert seen["detector3d"] == []                             # its subscription gets nothing
+        # its subscription gets nothing: a message the router withholds leaves no trace to wait
+        # for, so the subscription is watched for SETTLE seconds
+        assert_stays(lambda: seen["detector3d"] == [], SETTLE, what=lambda: f"no fused frame for the detector: {seen}")
 
         # the API's one wildcard get of every service's metrics reaches the mapper's queryable
         replies = []
