@@ -19,6 +19,7 @@ from fusemap.runtime.bus import payload_bytes, publish, wait_for
 from fusemap.types.classes import CLASS_IDS, CLASS_LIST
 from proto import Control, ErrorReply, FusedDetections, MapSnapshot, keys
 from services.mapper.main import MapperService
+from tests.waiting import assert_stays
 
 C = len(CLASS_LIST)
 REPO = Path(__file__).resolve().parents[2]
@@ -112,14 +113,18 @@ def test_a_killed_mapper_process_names_the_frames_it_lost_and_completes_when_the
         assert snap.frames == 6 and not snap.complete and snap.missing is None   # no end-of-stream seen yet
         _eos(client, job, 10)
         assert wait_for(lambda: _missing(_snapshot(client, job)) == [6, 7, 8, 9], 10), _missing(_snapshot(client, job))
-        time.sleep(1.0)
-        snap = _snapshot(client, job)
-        assert not snap.complete and snap.frames == 6                       # it waits for them (grace 60 s)
+        # it waits for them (grace 60 s): what is tested is that the map does not complete, so it
+        # is watched for a second
+        def waits_for_them() -> bool:
+            snap = _snapshot(client, job)
+            return not snap.complete and snap.frames == 6
+
+        assert_stays(waits_for_them, 1.0, interval=0.1, what="the map waits, incomplete, for the lost frames")
         for seq in range(6, 10):
             publish(client, keys.fused(job), _fused(job, seq))
         assert wait_for(lambda: _snapshot(client, job).complete, 20)
         snap = _snapshot(client, job)
-        assert snap.frames == 10 and _missing(snap) == [] and len(snap.objects) > 0
+        assert snap.frames == 10 and _missing(snap) == [] and len(snap.objects) == 9   # the last frame's chair was seen once
     finally:
         _stop(third)
 
@@ -187,8 +192,9 @@ def test_a_mapper_down_across_the_end_of_stream_completes_on_the_re_published_on
     try:
         snap = _snapshot(client, job)
         assert snap.frames == 8 and not snap.complete and snap.missing is None
-        time.sleep(0.5)
-        assert not _snapshot(client, job).complete                          # nothing re-announced yet
+        # nothing re-announced yet: what is tested is that the map does not complete on its own
+        assert_stays(lambda: not _snapshot(client, job).complete, 0.5, interval=0.1,
+                     what="the map incomplete until the end-of-stream is published again")
 
         def re_published() -> bool:                                         # the runner's loop
             _eos(client, job, 8)
@@ -226,9 +232,12 @@ def test_end_of_stream_skip_received_again_and_a_complete_map_ignoring_it(bus_co
         snap = _snapshot(client, job)
         assert snap.frames == 8 and _missing(snap) == []
         _eos(client, job, 12)                                               # complete: ignored
-        time.sleep(0.5)
-        snap = _snapshot(client, job)
-        assert snap.complete and _missing(snap) == [] and snap.frames == 8
+        # an ignored end-of-stream leaves no trace to wait for: the map is watched and must not change
+        def unchanged() -> bool:
+            snap = _snapshot(client, job)
+            return snap.complete and _missing(snap) == [] and snap.frames == 8
+
+        assert_stays(unchanged, 0.5, interval=0.1, what="the complete map unchanged by a later end-of-stream")
         publish(client, keys.fused(job), _fused(job, 7))                    # too late: not integrated
         assert wait_for(lambda: mapper.metrics.get("late_frames_total") == 1, 10)
         assert _snapshot(client, job).frames == 8
@@ -257,12 +266,14 @@ def test_the_grace_time_completes_without_the_missing_frames_and_names_them_afte
         assert wait_for(lambda: job in mapper.maps and mapper.maps[job].frames == 6, 10)
         t0 = time.monotonic()
         _eos(client, job, 8)
-        time.sleep(1.2)
-        assert not _snapshot(client, job).complete
+        # the grace time is what is tested: the map stays incomplete within it ...
+        assert_stays(lambda: not _snapshot(client, job).complete, 1.2, interval=0.1,
+                     what="the map incomplete within the grace time")
         _eos(client, job, 8)                                                # again: the grace clock restarts
         last = time.monotonic()
-        while time.monotonic() < t0 + grace + 0.5:                          # past the first one's grace
-            time.sleep(0.1)
+        # ... and, the clock restarted, past the first end-of-stream's grace time too
+        assert_stays(lambda: not _snapshot(client, job).complete, t0 + grace + 0.5 - time.monotonic(), interval=0.1,
+                     what="the map incomplete past the first end-of-stream's grace time")
         snap = _snapshot(client, job)
         assert not snap.complete and _missing(snap) == [4, 5]
         assert wait_for(lambda: _snapshot(client, job).complete, 10)
