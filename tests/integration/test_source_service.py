@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import threading
 import time
 
 import numpy as np
@@ -21,21 +20,22 @@ from proto import Control, ErrorReply, FrameError, FrameMessage, FusedDetections
 from services.api.app import create_app
 from services.source.main import SourceService
 from tests.unit.sequence.test_native import write_sequence
+from tests.waiting import assert_stays, wait_until
 
 CAP = 64 * 48 * 10                   # the test services' frames x pixels cap: ten 64x48 frames
 
 
 class Bus:
     """A session on the test router that asks the source service and watches a job's keys: the
-    frames published, the controls, the statuses; ``answer`` sends back a fused message for each
-    frame (as the fusion service does, with no detection) unless ``paused``."""
+    frames published, the controls, the statuses; while ``answer`` is true it sends back a fused
+    message for each frame (as the fusion service does, with no detection)."""
 
     def __init__(self, bus_config):
         self.session = open_session(bus_config)
         self.frames: list[FrameMessage] = []
         self.controls: list[Control] = []
         self.statuses: list[tuple[float, SourceStatus]] = []
-        self.answer, self.paused = True, threading.Event()
+        self.answer = True
         self.subs = [self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame),
                      self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control),
                      self.session.declare_subscriber(keys.ALL_JOB_SOURCE, self._on_status)]
@@ -43,8 +43,6 @@ class Bus:
     def _on_frame(self, sample) -> None:
         msg = FrameMessage.decode(payload_bytes(sample))
         self.frames.append(msg)
-        while self.paused.is_set():
-            time.sleep(0.01)
         if self.answer:
             fused = FusedDetections(msg.job, msg.seq, msg.stamp, "3d", np.zeros((0, 3)), np.zeros((0, 3)),
                                     np.zeros((0, len(CLASS_LIST)), np.float32), np.zeros(0, np.float32), [],
@@ -227,8 +225,10 @@ def test_a_cancel_stops_the_rendering_of_a_scene_within_a_frame(bus_config, tmp_
         took = next(t for t, s in bus.statuses if s.job == "jrender" and s.state == "cancelled") - t0
         print(f"\ncancelled {took:.2f} s after the cancel, {rendered} -> {lines()} of 60 frames rendered")
         assert took < 1.0, took
-        time.sleep(0.5)
-        assert lines() <= rendered + 3 and lines() < 60               # rendering stopped
+        renderer = source.streams["jrender"].thread                   # it renders the scene, then streams
+        renderer.join(timeout=10)
+        assert not renderer.is_alive()                                # rendering stopped ...
+        assert lines() <= rendered + 3 and lines() < 60               # ... within about a frame
         assert not (cache / "sequence.json").exists()                 # the half-written cache is not complete
         assert bus.seqs("jrender") == [] and "start" not in bus.actions("jrender")
     finally:
@@ -243,6 +243,10 @@ def _stream_to_the_end(setup, job: str, **kw) -> list[FrameMessage]:
     assert isinstance(status, SourceStatus), status
     assert wait_for(lambda: "end-of-stream" in setup.bus.actions(job), 20)
     assert wait_for(lambda: setup.source.streams[job].state == "ended", 5)
+    # frames and controls reach the recorder on different keys: the last frames may still be on their way
+    sent = setup.source.streams[job].frames_sent
+    wait_until(lambda: len(setup.bus.seqs(job)) == sent, 10, what=lambda: f"{job}'s {sent} frames recorded: "
+                                                                          f"{setup.bus.seqs(job)}")
     return [f for f in setup.bus.frames if f.job == job]
 
 
@@ -254,16 +258,16 @@ def test_a_resend_publishes_exactly_the_frames_asked_for_and_leaves_the_stream_e
     status = setup.bus.ask(seq_request("jre", seqs=[4, 1]))
     assert isinstance(status, SourceStatus) and status.state == "ended" and status.frames_sent == 6, status
     assert wait_for(lambda: len(setup.bus.seqs("jre")) == 8, 20)
-    time.sleep(0.3)
+    stream = setup.source.streams["jre"]
+    wait_until(lambda: not stream.resends, 5, what="the re-send done")
+    assert setup.bus.metric("frames_resent_total") == 2              # it published two: none is still on its way
     again = [f for f in setup.bus.frames if f.job == "jre"][6:]
     assert [f.seq for f in again] == [1, 4]                           # exactly those, in order, once
     for f in again:
         assert np.array_equal(f.rgb, first[f.seq].rgb) and np.array_equal(f.depth, first[f.seq].depth)
     assert setup.bus.actions("jre") == controls                       # no start, no end-of-stream
-    stream = setup.source.streams["jre"]
-    assert stream.state == "ended" and stream.frames_sent == 6 and not stream.resends
+    assert stream.state == "ended" and stream.frames_sent == 6
     assert wait_for(lambda: [s.state for _, s in setup.bus.statuses if s.job == "jre"][-1] == "ended", 5)
-    assert setup.bus.metric("frames_resent_total") == 2
 
 
 def test_a_resend_waits_for_the_window(setup):
@@ -271,14 +275,16 @@ def test_a_resend_waits_for_the_window(setup):
     setup.bus.answer = False                                          # nothing is fused any more
     assert isinstance(setup.bus.ask(seq_request("jwin", seqs=[0, 2, 3, 5], window=2)), SourceStatus)
     assert wait_for(lambda: len(setup.bus.seqs("jwin")) == 8, 10)
-    time.sleep(0.5)
-    assert setup.bus.seqs("jwin")[6:] == [0, 2]                       # two in flight, no more
+    # two in flight, no more: what is tested is that nothing more is sent while the window is
+    # full, so the recorder is watched for half a second
+    assert_stays(lambda: setup.bus.seqs("jwin")[6:] == [0, 2], 0.5,
+                 what=lambda: f"the re-send held by its window of 2: {setup.bus.seqs('jwin')[6:]}")
     fused = FusedDetections("jwin", 0, 0.0, "3d", np.zeros((0, 3)), np.zeros((0, 3)),
                             np.zeros((0, len(CLASS_LIST)), np.float32), np.zeros(0, np.float32), [])
     publish(setup.bus.session, keys.fused("jwin"), fused.encode())
     assert wait_for(lambda: len(setup.bus.seqs("jwin")) == 9, 10)
-    time.sleep(0.3)
-    assert setup.bus.seqs("jwin")[6:] == [0, 2, 3]
+    assert_stays(lambda: setup.bus.seqs("jwin")[6:] == [0, 2, 3], 0.3,       # one fused, one more sent
+                 what=lambda: f"one more frame for the one fused: {setup.bus.seqs('jwin')[6:]}")
 
 
 def test_a_frame_fusion_could_not_fuse_leaves_the_window(setup):
@@ -325,8 +331,9 @@ def test_seqs_outside_the_source_are_refused_naming_seqs(setup):
     err = setup.bus.ask(seq_request("jout", seqs=[2, 6, 9]))
     assert isinstance(err, ErrorReply) and err.code == "bad_request" and err.field == "seqs", err
     assert "seqs 6, 9 are outside the source's frames (0..5 of 6)" in err.message
-    time.sleep(0.3)
-    assert len(setup.bus.seqs("jout")) == 6
+    # refused before a re-send starts: nothing was or will be published again
+    assert setup.source.streams["jout"].resends == [] and setup.source.metrics.get("frames_resent_total") == 0
+    assert setup.bus.seqs("jout") == list(range(6))
 
 
 def test_an_instance_that_never_streamed_the_job_resends_from_the_source(setup):
