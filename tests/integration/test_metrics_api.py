@@ -6,7 +6,6 @@ histograms of seconds per frame with buckets, sum and count, queue depths and wo
 from __future__ import annotations
 
 import threading
-import time
 
 import httpx
 import pytest
@@ -17,9 +16,9 @@ from prometheus_client.openmetrics.parser import text_string_to_metric_families 
 from prometheus_client.parser import text_string_to_metric_families
 
 from fusemap.runtime.bus import publish, wait_for
-from fusemap.runtime.wire import frame_message
+from fusemap.runtime.wire import frame_from_message, frame_message
 from fusemap.sim.world import World
-from proto import Control, keys
+from proto import Control, FrameMessage, keys
 from services.api.app import create_app
 from services.detector2d.main import Detector2DService
 from services.detector3d.main import Detector3DService
@@ -27,6 +26,7 @@ from services.fusion.main import FusionService
 from services.mapper.main import MapperService
 from services.source.main import SourceService
 from tests.conftest import free_port
+from tests.waiting import wait_until
 
 WEIRD = 'a "quoted" \\ back\\slash\nand a second line'
 
@@ -105,11 +105,14 @@ def test_metrics_from_every_service_are_one_valid_family_each(running, bus, fram
     assert _samples(fams, "fusemap_frames_fused", service="fusion")[0].value == 2
     assert _samples(fams, "fusemap_frames_integrated", service="mapper")[0].value == 2
     assert _samples(fams, "fusemap_odd_labels")[0].labels["why"] == WEIRD
-    # the bytes a worker was asked with and answered: each frame once per branch
+    # the bytes a worker was asked with and answered: each frame once per branch, the answer the
+    # worker gives that frame (the two detector2d workers share one model; their names are as long)
     sent = sum(len(frame_message("m1", f).encode()) for f in frames)
-    for kind in ("detector2d", "detector3d"):
+    asked = [frame_from_message(FrameMessage.decode(frame_message("m1", f).encode())) for f in frames]
+    for kind, worker in (("detector2d", services["d2-1"]), ("detector3d", services["d3-1"])):
         assert sum(s.value for s in _samples(fams, "fusemap_request_bytes", service=kind)) == sent
-        assert sum(s.value for s in _samples(fams, "fusemap_reply_bytes", service=kind)) > 0
+        answered = sum(len(worker.infer("m1", frame)[0]) for frame in asked)
+        assert sum(s.value for s in _samples(fams, "fusemap_reply_bytes", service=kind)) == answered
 
     # seconds per frame: every stage a histogram with cumulative buckets up to +Inf = count, and a sum
     hist = fams["fusemap_frame_stage_seconds"]
@@ -163,11 +166,18 @@ def test_a_reply_that_is_not_prometheus_text_is_left_out_and_counted(running, bu
     rogue = session.declare_queryable(keys.metrics("rogue", "r-1"),
                                       lambda q: q.reply(keys.metrics("rogue", "r-1"), b"# TYPE fusemap_maps counter\nnot { text"))
     try:
-        time.sleep(0.5)
-        first = {f.name: f for f in text_string_to_metric_families(client.get("/metrics").text)}
+        gathered = []
+
+        def rogue_answered() -> bool:                       # its queryable reached through the router
+            gathered.append({f.name: f for f in text_string_to_metric_families(client.get("/metrics").text)})
+            return _samples(gathered[-1], "fusemap_metrics_replies", service="api")[0].value == 7
+
+        wait_until(rogue_answered, 10, interval=0.1, what="a metrics gather with the rogue's reply")
+        first = gathered[-1]
         assert all(s.labels["service"] != "rogue" for f in first.values() for s in f.samples)
+        assert first["fusemap_metrics_problems"].samples[0].value == 1      # counted in the gather it came in
         again = {f.name: f for f in text_string_to_metric_families(client.get("/metrics").text)}
-        assert again["fusemap_metrics_problems"].samples[0].value >= 1
+        assert again["fusemap_metrics_problems"].samples[0].value == 2      # and in each gather after
         assert _samples(again, "fusemap_metrics_replies", service="api")[0].value == 7
     finally:
         rogue.undeclare()
