@@ -1,0 +1,75 @@
+"""What a job may be asked to run (fusemap/jobs/options.py): each source's kind, and each refusal
+of check_request with the field it names and its words, exactly."""
+
+from __future__ import annotations
+
+import pytest
+
+from fusemap.jobs.errors import BadRequest
+from fusemap.jobs.model import SourceKind
+from fusemap.jobs.options import check_request
+
+MODES = "3d, 2d, depthseg+2d, fused, fused+propsel"
+SIZE_HELP = "image size must be WIDTHxHEIGHT with both at least 16, as in 320x240; got "
+
+
+@pytest.mark.parametrize("source,options,kind", [
+    ("office:2", {}, SourceKind.SYNTHETIC),
+    ("miniroom:5", {"seed": 3, "frames": 2000, "size": "1920x1440", "time": "night", "window": 64,
+                    "fusion": {"mode": "fused", "min_score": 0.4}}, SourceKind.SYNTHETIC),
+    ("house:1", {"frames": 1, "size": "16x16", "time": "day", "window": 1}, SourceKind.SYNTHETIC),
+    ("recordings/desk", {"window": 8}, SourceKind.SEQUENCE),
+    ("desk", {}, SourceKind.SEQUENCE),
+    ("live", {"fusion": {"nms_iou": 0.5}}, SourceKind.LIVE),
+])
+def test_an_allowed_request_gives_its_source_kind(source, options, kind):
+    assert check_request(source, "fused", options) is kind
+
+
+@pytest.mark.parametrize("source,mode,options,field,problem", [
+    ("office:2", "4d", {}, "mode", f"'4d' is not one of {MODES}"),
+    ("office:2", "fused", [], "options", "must be an object"),
+    ("", "fused", {}, "source",
+     "must be a scene name (office:2), a sequence path under the data root, or 'live'"),
+    (None, "fused", {}, "source",
+     "must be a scene name (office:2), a sequence path under the data root, or 'live'"),
+    ("garage:2", "fused", {}, "source",
+     "unknown environment 'garage' in scene 'garage:2'; choose from miniroom, house, apartment, office, company"),
+    ("office:9", "fused", {}, "source", "scene 'office:9' needs a variation 1..5, as in 'office:2'"),
+    ("office:2", "fused", {"speed": 2}, "options",
+     "unknown option(s) ['speed']; synthetic sources take ['frames', 'seed', 'size', 'time']"),
+    ("recordings/desk", "fused", {"frames": 10, "seed": 1}, "options",
+     "unknown option(s) ['frames', 'seed']; sequence sources take ['fusion', 'window']"),
+    ("live", "fused", {"time": "day"}, "options",
+     "unknown option(s) ['time']; live sources take ['fusion', 'window']"),
+    ("office:2", "fused", {"window": 0}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
+    ("office:2", "fused", {"window": 65}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
+    ("live", "fused", {"window": True}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
+    ("recordings/desk", "fused", {"window": 4.0}, "options.window",
+     "must be an integer from 1 to 64 (frames in flight)"),
+    ("office:2", "fused", {"fusion": "strict"}, "options.fusion", "must be an object of fusion settings"),
+    ("office:2", "fused", {"fusion": {"mode": "3d"}}, "options.fusion.mode",
+     "when given, must be the job's mode ('fused'), not '3d'"),
+    ("office:2", "fused", {"fusion": {"min_score": 1.5}}, "options.fusion",
+     "fusion option 'min_score' must be a number in [0, 1], got 1.5"),
+    ("live", "fused", {"fusion": {"speed": 1}}, "options.fusion", (
+        "unknown fusion option 'speed'; known: ['downweight', 'min_points', 'min_score', 'mode', 'nms_iou', "
+        "'propsel_iou', 'trim_percentile', 'unconfirmed']")),
+    ("office:2", "fused", {"seed": "1"}, "options.seed", "must be an integer"),
+    ("office:2", "fused", {"seed": 1.0}, "options.seed", "must be an integer"),
+    ("office:2", "fused", {"frames": 0}, "options.frames", "must be an integer from 1 to 2000"),
+    ("office:2", "fused", {"frames": 2001}, "options.frames", "must be an integer from 1 to 2000"),
+    ("office:2", "fused", {"frames": True}, "options.frames", "must be an integer from 1 to 2000"),
+    ("office:2", "fused", {"size": "320by240"}, "options.size", SIZE_HELP + "'320by240'"),
+    ("office:2", "fused", {"size": "8x8"}, "options.size", SIZE_HELP + "'8x8'"),
+    ("office:2", "fused", {"size": "1921x1080"}, "options.size", "at most 1920x1440"),
+    ("office:2", "fused", {"size": "1920x1441"}, "options.size", "at most 1920x1440"),
+    ("office:2", "fused", {"time": "dusk"}, "options.time", "must be 'day' or 'night'"),
+])
+def test_each_refusal_names_its_field_and_the_problem(source, mode, options, field, problem):
+    with pytest.raises(BadRequest) as refused:
+        check_request(source, mode, options)
+    err = refused.value
+    assert (err.field, err.code) == (field, "bad_request")
+    assert err.problem == problem
+    assert str(err) == f"{field}: {err.problem}"
