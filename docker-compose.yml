@@ -177,6 +177,33 @@ services:
       retries: 3
     restart: unless-stopped
 
+  # every job's lifecycle: the API asks it; it opens sources, follows the frames, sees each map through
+  coordinator:
+    build:
+      context: "."
+      dockerfile: "services/coordinator/Dockerfile"
+    command: ["python", "-m", "services.coordinator.main"]
+    environment:
+      FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
+      FUSEMAP_ZENOH_USER: "coordinator"
+      FUSEMAP_ZENOH_PASSWORD_FILE: "/run/secrets/zenoh-password"
+      FUSEMAP_JOBS_STATE_DIR: "/state/coordinator"
+      FUSEMAP_LOG_LEVEL: "WARNING"
+    volumes:
+      - "coordinator-state:/state"
+    secrets:
+      - source: zenoh-coordinator
+        target: zenoh-password
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-m", "fusemap.runtime.health", "coordinator"]
+      interval: "15s"
+      timeout: "10s"
+      retries: 3
+    restart: unless-stopped
+
   api:
     build:
       context: "."
@@ -186,13 +213,10 @@ services:
       FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
       FUSEMAP_ZENOH_USER: "api"
       FUSEMAP_ZENOH_PASSWORD_FILE: "/run/secrets/zenoh-password"
-      FUSEMAP_API_STATE_DIR: "/state/api"
       FUSEMAP_API_PORT: "8000"
       FUSEMAP_LOG_LEVEL: "WARNING"
     ports:
       - "127.0.0.1:8000:8000"
-    volumes:
-      - "api-state:/state"
     secrets:
       - source: zenoh-api
         target: zenoh-password
@@ -209,7 +233,7 @@ services:
 volumes:
   data: {}
   mapper-state: {}
-  api-state: {}
+  coordinator-state: {}
 
 configs:
   zenoh-router:
@@ -229,5 +253,7 @@ secrets:
     file: "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/mapper.password"
   zenoh-source:
     file: "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/source.password"
+  zenoh-coordinator:
+    file: "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/coordinator.password"
   zenoh-api:
     file: "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/api.password"

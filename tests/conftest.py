@@ -68,12 +68,26 @@ def bus(router):
 
 
 @pytest.fixture(autouse=True)
-def api_state_dir(tmp_path_factory, monkeypatch):
-    """Where an API a test starts keeps its jobs (``FUSEMAP_API_STATE_DIR``): a folder of the
-    test's own, never ./state/api; a test may set another."""
-    folder = tmp_path_factory.mktemp("api-state")
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(folder))
+def jobs_state_dir(tmp_path_factory, monkeypatch):
+    """Where a coordinator a test starts keeps its jobs (``FUSEMAP_JOBS_STATE_DIR``): a folder of
+    the test's own, never ./state/coordinator; a test may set another."""
+    folder = tmp_path_factory.mktemp("jobs-state")
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(folder))
     return folder
+
+
+@contextmanager
+def coordinating(bus_config, **options):
+    """A real job coordinator service on the test router for the block (``options``: its
+    settings, ``delivery`` waits and timeouts, :class:`services.coordinator.main.CoordinatorService`);
+    the API's job routes ask it."""
+    from services.coordinator.main import CoordinatorService
+
+    service = CoordinatorService(bus=bus_config, **options)
+    try:
+        yield service
+    finally:
+        service.close()
 
 
 def real_tum_samples() -> list:

@@ -1,18 +1,8 @@
-# The API: one replica, its jobs (an SQLite file) on the PersistentVolumeClaim api-state
-# (compose's api-state volume, mounted on /state), served by the Service api on port 8000.
+# The API: one replica with no state of its own (the coordinator keeps the jobs), served by the
+# Service api on port 8000.
 # It has no token unless FUSEMAP_API_TOKEN is set: keep the Service inside the cluster
 # (ClusterIP) or put FUSEMAP_API_TOKEN in the env (from a Secret) before exposing it.
 # Prometheus scrapes /metrics here: every service's metrics, the dispatch queue included.
-apiVersion: v1
-kind: PersistentVolumeClaim
-metadata:
-  name: api-state
-  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: api}
-spec:
-  accessModes: ["ReadWriteOnce"]
-  resources:
-    requests: {storage: 1Gi}
----
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -41,14 +31,12 @@ spec:
             - {name: FUSEMAP_ZENOH_CONNECT, value: "tcp/router:7447"}
             - {name: FUSEMAP_ZENOH_USER, value: "api"}
             - {name: FUSEMAP_ZENOH_PASSWORD_FILE, value: "/run/secrets/zenoh-password"}
-            - {name: FUSEMAP_API_STATE_DIR, value: "/state/api"}
             - {name: FUSEMAP_API_PORT, value: "8000"}
             - {name: FUSEMAP_LOG_LEVEL, value: "WARNING"}
           ports:
             - {name: http, containerPort: 8000, protocol: TCP}
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
-            - {name: api-state, mountPath: /state}
           securityContext: {allowPrivilegeEscalation: false}
           # the compose health check: GET /jobs answers
           readinessProbe:
@@ -71,8 +59,6 @@ spec:
           secret:
             secretName: fusemap-zenoh
             items: [{key: api.password, path: zenoh-password}]
-        - name: api-state
-          persistentVolumeClaim: {claimName: api-state}
 ---
 apiVersion: v1
 kind: Service

@@ -97,19 +97,6 @@ data:
         "default_permission": "deny",
         "rules": [
           {
-            "id": "api-put",
-            "permission": "allow",
-            "flows": [
-              "ingress"
-            ],
-            "messages": [
-              "put"
-            ],
-            "key_exprs": [
-              "fusemap/jobs/*/control"
-            ]
-          },
-          {
             "id": "api-subscribe",
             "permission": "allow",
             "flows": [
@@ -119,9 +106,6 @@ data:
               "declare_subscriber"
             ],
             "key_exprs": [
-              "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/source",
-              "fusemap/jobs/*/errors",
               "fusemap/jobs/*/map/updates"
             ]
           },
@@ -135,9 +119,6 @@ data:
               "put"
             ],
             "key_exprs": [
-              "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/source",
-              "fusemap/jobs/*/errors",
               "fusemap/jobs/*/map/updates"
             ]
           },
@@ -151,8 +132,7 @@ data:
               "query"
             ],
             "key_exprs": [
-              "fusemap/source/*/open",
-              "fusemap/jobs/*/source",
+              "fusemap/coordinator/jobs",
               "fusemap/jobs/*/map",
               "fusemap/metrics/**",
               "fusemap/supervisor/*"
@@ -168,8 +148,7 @@ data:
               "reply"
             ],
             "key_exprs": [
-              "fusemap/source/*/open",
-              "fusemap/jobs/*/source",
+              "fusemap/coordinator/jobs",
               "fusemap/jobs/*/map",
               "fusemap/metrics/**",
               "fusemap/supervisor/*"
@@ -247,6 +226,151 @@ data:
               "fusemap/alive/*/*",
               "fusemap/workers/*/*",
               "fusemap/supervisor/*"
+            ]
+          },
+          {
+            "id": "coordinator-put",
+            "permission": "allow",
+            "flows": [
+              "ingress"
+            ],
+            "messages": [
+              "put"
+            ],
+            "key_exprs": [
+              "fusemap/jobs/*/control"
+            ]
+          },
+          {
+            "id": "coordinator-subscribe",
+            "permission": "allow",
+            "flows": [
+              "ingress"
+            ],
+            "messages": [
+              "declare_subscriber"
+            ],
+            "key_exprs": [
+              "fusemap/jobs/*/fused",
+              "fusemap/jobs/*/source",
+              "fusemap/jobs/*/errors"
+            ]
+          },
+          {
+            "id": "coordinator-receive",
+            "permission": "allow",
+            "flows": [
+              "egress"
+            ],
+            "messages": [
+              "put"
+            ],
+            "key_exprs": [
+              "fusemap/jobs/*/fused",
+              "fusemap/jobs/*/source",
+              "fusemap/jobs/*/errors"
+            ]
+          },
+          {
+            "id": "coordinator-query",
+            "permission": "allow",
+            "flows": [
+              "ingress"
+            ],
+            "messages": [
+              "query"
+            ],
+            "key_exprs": [
+              "fusemap/source/*/open",
+              "fusemap/jobs/*/source",
+              "fusemap/jobs/*/map"
+            ]
+          },
+          {
+            "id": "coordinator-replies",
+            "permission": "allow",
+            "flows": [
+              "egress"
+            ],
+            "messages": [
+              "reply"
+            ],
+            "key_exprs": [
+              "fusemap/source/*/open",
+              "fusemap/jobs/*/source",
+              "fusemap/jobs/*/map"
+            ]
+          },
+          {
+            "id": "coordinator-answer",
+            "permission": "allow",
+            "flows": [
+              "ingress"
+            ],
+            "messages": [
+              "declare_queryable",
+              "reply"
+            ],
+            "key_exprs": [
+              "fusemap/metrics/coordinator/*",
+              "fusemap/coordinator/jobs"
+            ]
+          },
+          {
+            "id": "coordinator-queries",
+            "permission": "allow",
+            "flows": [
+              "egress"
+            ],
+            "messages": [
+              "query"
+            ],
+            "key_exprs": [
+              "fusemap/metrics/coordinator/*",
+              "fusemap/coordinator/jobs",
+              "fusemap/metrics/**"
+            ]
+          },
+          {
+            "id": "coordinator-token",
+            "permission": "allow",
+            "flows": [
+              "ingress"
+            ],
+            "messages": [
+              "liveliness_token"
+            ],
+            "key_exprs": [
+              "fusemap/alive/coordinator/*"
+            ]
+          },
+          {
+            "id": "coordinator-watch",
+            "permission": "allow",
+            "flows": [
+              "ingress"
+            ],
+            "messages": [
+              "declare_liveliness_subscriber",
+              "liveliness_query"
+            ],
+            "key_exprs": [
+              "fusemap/alive/coordinator/*",
+              "fusemap/alive/*/*"
+            ]
+          },
+          {
+            "id": "coordinator-tokens",
+            "permission": "allow",
+            "flows": [
+              "egress"
+            ],
+            "messages": [
+              "liveliness_token"
+            ],
+            "key_exprs": [
+              "fusemap/alive/coordinator/*",
+              "fusemap/alive/*/*"
             ]
           },
           {
@@ -1018,6 +1142,12 @@ data:
             ]
           },
           {
+            "id": "coordinator",
+            "usernames": [
+              "coordinator"
+            ]
+          },
+          {
             "id": "source",
             "usernames": [
               "source"
@@ -1070,7 +1200,6 @@ data:
           {
             "id": "api",
             "rules": [
-              "api-put",
               "api-subscribe",
               "api-receive",
               "api-query",
@@ -1083,6 +1212,24 @@ data:
             ],
             "subjects": [
               "api"
+            ]
+          },
+          {
+            "id": "coordinator",
+            "rules": [
+              "coordinator-put",
+              "coordinator-subscribe",
+              "coordinator-receive",
+              "coordinator-query",
+              "coordinator-replies",
+              "coordinator-answer",
+              "coordinator-queries",
+              "coordinator-token",
+              "coordinator-watch",
+              "coordinator-tokens"
+            ],
+            "subjects": [
+              "coordinator"
             ]
           },
           {

@@ -2,7 +2,7 @@
 from them (user/password authentication and access control), with the credentials of each role.
 
 Every session authenticates to the router with zenoh's user/password authentication
-(``transport/auth/usrpwd``): the user is a role, one per kind of service (``api``, ``source``,
+(``transport/auth/usrpwd``): the user is a role, one per kind of service (``api``, ``coordinator``, ``source``,
 ``fusion``, ``mapper``, ``detector2d``, ``detector3d``), plus ``bridge`` (a live robot: frames and
 the controls of its jobs), ``supervisor`` (the local stack's supervisor) and ``admin`` (an
 operator's tools: every ``fusemap/**`` key and the router's admin space). The router's access
@@ -42,6 +42,7 @@ docs/security.md says what this protects against and what it does not.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -62,6 +63,7 @@ JOB = f"{P}/jobs/*"
 CONTROL, FRAMES, FUSED, ERRORS = f"{JOB}/control", f"{JOB}/frames", f"{JOB}/fused", f"{JOB}/errors"
 MAP, MAP_UPDATES, SOURCE_STATUS = f"{JOB}/map", f"{JOB}/map/updates", f"{JOB}/source"
 SOURCE_OPEN = f"{P}/source/*/open"
+COORDINATOR_JOBS = keys.COORDINATOR_JOBS
 ALL_METRICS = keys.ALL_METRICS                   # the API's one get that gathers every service's metrics
 SUPERVISORS = f"{P}/supervisor/*"
 
@@ -125,11 +127,15 @@ def _worker_role(kind: str) -> Role:
 
 
 ROLES: dict[str, Role] = {r.name: r for r in (
-    service_role("api", "the API: starts (live jobs), cancels and deletes jobs (controls), opens sources, "
-                        "reads statuses, maps and metrics, watches who is alive",
-                 put=(CONTROL,), subscribe=(FUSED, SOURCE_STATUS, ERRORS, MAP_UPDATES),
-                 query=(SOURCE_OPEN, SOURCE_STATUS, MAP, ALL_METRICS, SUPERVISORS),
+    service_role("api", "the API: asks the coordinator for jobs, reads maps, map updates and metrics, "
+                        "watches who is alive",
+                 subscribe=(MAP_UPDATES,), query=(COORDINATOR_JOBS, MAP, ALL_METRICS, SUPERVISORS),
                  watch=(keys.ALL_ALIVE, keys.ALL_WORKERS, SUPERVISORS)),
+    service_role("coordinator", "the job coordinator: answers the API's job commands, opens sources and asks "
+                                "them to re-send, follows fused frames, frame errors and source statuses, "
+                                "publishes a job's start (live), end-of-stream again, cancel and delete controls",
+                 put=(CONTROL,), subscribe=(FUSED, SOURCE_STATUS, ERRORS),
+                 query=(SOURCE_OPEN, SOURCE_STATUS, MAP), answer=(COORDINATOR_JOBS,), watch=(keys.ALL_ALIVE,)),
     service_role("source", "the source service: streams a job's frames, its start and end-of-stream controls "
                            "and its status; answers open requests and status queries",
                  put=(CONTROL, FRAMES, SOURCE_STATUS), subscribe=(FUSED, CONTROL, ERRORS),
@@ -320,8 +326,6 @@ def password_of(role: str, users_file: str | os.PathLike) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
     ap = argparse.ArgumentParser(prog="python -m fusemap.runtime.access", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
     rc = sub.add_parser("router-config", help="write the router's configuration (deploy/zenoh/router.json5)")

@@ -48,12 +48,13 @@ from fusemap.runtime.metrics import Metrics
 from fusemap.runtime.settings import ApiSettings, load
 from proto import keys
 from services.api.deps import Liveness
+from services.api.coordinator_client import CoordinatorClient
 from services.api.errors import (
-    ApiError, BadRequest, BadSequence, JobConflict, JobNotFound, MapperBusy, MapperDown, MapUnavailable, NoGroundTruth,
-    SourceNotFound, SourceRefused, TooManyJobs, Unauthorised,
+    BadRequest, BadSequence, CoordinatorDown, JobConflict, JobNotFound, MapperBusy, MapperDown, MapUnavailable,
+    NoGroundTruth, RequestError, SourceNotFound, SourceRefused, TooManyJobs, Unauthorised,
 )
+from services.api.maps import MapReader
 from services.api.routes import exports, jobs, maps, system, viewer
-from services.api.runner import JobManager
 from services.api.schemas import BAD_VALUE, error_responses
 
 log = logging.getLogger("fusemap.api")
@@ -64,7 +65,7 @@ DOCS_DIR = Path(__file__).resolve().parent / "static-docs"
 DOCS_ASSETS = "/static-docs"
 
 # The HTTP status of each domain error: the one place the API's errors become statuses.
-STATUS: dict[type[ApiError], int] = {
+STATUS: dict[type[RequestError], int] = {
     BadRequest: 400,
     Unauthorised: 401,
     SourceRefused: 403,
@@ -77,12 +78,13 @@ STATUS: dict[type[ApiError], int] = {
     MapUnavailable: 503,
     MapperDown: 503,
     MapperBusy: 503,
+    CoordinatorDown: 503,
 }
 # Path parameters as the error body names them (a bad job id is "no such job").
 PATH_FIELDS = {"job_id": "job"}
 
 
-def status_of(error: ApiError) -> int:
+def status_of(error: RequestError) -> int:
     """The status of a domain error (of its nearest listed class; 400 for an unlisted one)."""
     return next((STATUS[c] for c in type(error).__mro__ if c in STATUS), 400)
 
@@ -93,7 +95,7 @@ def error_json(status: int, problem: str, field: str = "", headers: dict[str, st
     return JSONResponse({"error": problem, "field": field, **extra}, status_code=status, headers=headers)
 
 
-async def domain_error(_: Request, e: ApiError) -> JSONResponse:
+async def domain_error(_: Request, e: RequestError) -> JSONResponse:
     return error_json(status_of(e), e.problem, e.field, dict(e.headers) if e.headers else None)
 
 
@@ -245,20 +247,19 @@ async def count_requests(request: Request, call_next):
 
 @asynccontextmanager
 async def lifespan(app: FastAPI):
-    """The bus session, the API's liveliness token, the job runner and the liveness tracker."""
+    """The bus session, the API's liveliness token, the coordinator's and the mapper's clients and
+    the liveness tracker."""
     state = app.state
     settings: ApiSettings = state.settings
     state.session = open_session(state.bus or settings.bus())
     token = state.session.liveliness().declare_token(keys.alive("api", state.metrics.instance))
-    state.runner = JobManager(state.session, settings.data_root, window=settings.job_window,
-                              stall_timeout=settings.job_stall_timeout, state_dir=settings.api_state_dir,
-                              max_active_jobs=settings.api_max_active_jobs, retain_jobs=settings.api_retain_jobs,
-                              retain_seconds=settings.api_retain_seconds, **state.runner_options)
+    state.jobs = CoordinatorClient(state.session, timeout=settings.api_coordinator_timeout)
+    state.maps = MapReader(state.session, **state.map_options)
     state.liveness = Liveness.track(state.session)
     try:
         yield
     finally:
-        state.runner.close()
+        state.maps.close()
         state.liveness.close()
         token.undeclare()
         state.session.close()
@@ -310,19 +311,13 @@ def with_common_errors(app: FastAPI) -> dict[str, Any]:
 
 
 def create_app(settings: ApiSettings | None = None, *, bus: BusConfig | None = None,
-               data_root: str | os.PathLike | None = None, token: str | None = None, window: int | None = None,
-               stall_timeout: float | None = None, max_active_jobs: int | None = None,
-               retain_jobs: int | None = None, retain_seconds: float | None = None,
-               runner_options: dict[str, Any] | None = None) -> FastAPI:
+               data_root: str | os.PathLike | None = None, token: str | None = None,
+               map_options: dict[str, Any] | None = None) -> FastAPI:
     """The API app. ``settings`` default to the environment's; the keyword arguments override
-    them (``token`` is ``FUSEMAP_API_TOKEN``, ``window`` and ``stall_timeout`` the job's,
-    ``max_active_jobs``, ``retain_jobs`` and ``retain_seconds`` the ``FUSEMAP_API_*`` caps), ``bus``
-    replaces the settings' bus configuration and ``runner_options`` are more keyword arguments of
-    the :class:`JobManager` (its timeouts: tests)."""
-    overrides = {k: v for k, v in {"data_root": data_root, "api_token": token, "job_window": window,
-                                   "job_stall_timeout": stall_timeout, "api_max_active_jobs": max_active_jobs,
-                                   "api_retain_jobs": retain_jobs, "api_retain_seconds": retain_seconds}.items()
-                 if v is not None}
+    them (``token`` is ``FUSEMAP_API_TOKEN``), ``bus`` replaces the settings' bus configuration and
+    ``map_options`` are keyword arguments of the :class:`~services.api.maps.MapReader` (its
+    timeouts: tests)."""
+    overrides = {k: v for k, v in {"data_root": data_root, "api_token": token}.items() if v is not None}
     if settings is None or overrides:
         base = settings.model_dump(exclude_unset=True) if settings is not None else {}
         settings = load(ApiSettings, **{**base, **overrides})
@@ -338,7 +333,7 @@ def create_app(settings: ApiSettings | None = None, *, bus: BusConfig | None = N
                                 {"name": "maps", "description": "a job's map, its objects and its evaluation"},
                                 {"name": "system", "description": "health and metrics"}])
     app.state.settings, app.state.bus = settings, bus
-    app.state.runner_options = dict(runner_options or {})
+    app.state.map_options = dict(map_options or {})
     app.state.metrics = Metrics("api", settings.instance_id())
     # middlewares, innermost first: BodyLimit (the routes read the body through it), CatchAll
     # answers what the routes raise, count_requests counts every answer (500s too), then CORS
@@ -349,7 +344,7 @@ def create_app(settings: ApiSettings | None = None, *, bus: BusConfig | None = N
     if settings.cors_origins():
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins(), allow_methods=["GET", "POST", "DELETE"],
                            allow_headers=["Authorization", "Content-Type", "Accept"], max_age=600)
-    app.add_exception_handler(ApiError, domain_error)
+    app.add_exception_handler(RequestError, domain_error)
     app.add_exception_handler(RequestValidationError, bad_request)
     app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(Exception, last_resort)

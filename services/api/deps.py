@@ -1,5 +1,5 @@
-"""The dependencies the routes share: settings, the job runner, who is alive, the bus session,
-the metrics, and the bearer-token check for requests that change state.
+"""The dependencies the routes share: settings, the coordinator's and the mapper's clients, who
+is alive, the bus session, the metrics, and the bearer-token check for requests that change state.
 
 Everything lives on ``app.state``, set by :func:`services.api.app.create_app` and its lifespan.
 """
@@ -18,7 +18,8 @@ from fusemap.runtime.metrics import Metrics
 from fusemap.runtime.settings import ApiSettings
 from proto import keys
 from services.api.errors import Unauthorised
-from services.api.runner import JobManager
+from services.api.coordinator_client import CoordinatorClient
+from services.api.maps import MapReader
 
 
 def parse_supervisor(key: str) -> tuple[str, str]:
@@ -63,8 +64,12 @@ def get_settings(request: Request) -> ApiSettings:
     return request.app.state.settings
 
 
-def get_runner(request: Request) -> JobManager:
-    return request.app.state.runner
+def get_jobs(request: Request) -> CoordinatorClient:
+    return request.app.state.jobs
+
+
+def get_maps(request: Request) -> MapReader:
+    return request.app.state.maps
 
 
 def get_liveness(request: Request) -> Liveness:
@@ -81,7 +86,8 @@ def get_metrics(request: Request) -> Metrics:
 
 
 SettingsDep = Annotated[ApiSettings, Depends(get_settings)]
-RunnerDep = Annotated[JobManager, Depends(get_runner)]
+JobsDep = Annotated[CoordinatorClient, Depends(get_jobs)]
+MapsDep = Annotated[MapReader, Depends(get_maps)]
 LivenessDep = Annotated[Liveness, Depends(get_liveness)]
 SessionDep = Annotated[Any, Depends(get_session)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]

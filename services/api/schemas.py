@@ -1,4 +1,8 @@
-"""Request and response models of the API: the JSON it takes and gives, field by field.
+"""Request models of the API, the errors it documents, and how its answers are built.
+
+The response models (the JSON the API answers with) are :mod:`fusemap.api_models`, shared with
+:mod:`fusemap.client`; this module re-exports them and builds them from the runner's jobs and maps
+(:func:`job_summary`, :func:`object_map`, ...).
 
 Field order is the order of the keys in the JSON. Python names that are not the JSON key carry
 it as an alias (``source_kind`` is ``kind``, ``class_`` is ``class``).
@@ -15,7 +19,7 @@ from __future__ import annotations
 
 import enum
 import re
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
@@ -24,31 +28,30 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from fusemap.perception.fusion import MODES
+from fusemap.api_models import (  # noqa: F401  (re-exported: the routes' response models)
+    ErrorBody, Evaluation, FrameCounts, GroundTruthVerdict, Health, JobCancelled, JobCreated, JobDetail, JobList,
+    JobState, JobSummary, MapObjectDetail, MapObjectItem, MapObjectList, Mode, ObjectEvaluation, ObjectMap,
+    ObjectMapEntry, ObjectVerdict, Page, Pose, Provenance, Scores, Sighting, SourceKind, Trajectory,
+    strip_null_defaults,
+)
+from fusemap.perception.fusion import FusionSettings
+from fusemap.perception.modes import MODES
 from fusemap.types.classes import top_labels
-from fusemap.runtime.seq_ranges import RANGES_SHOWN, compact_ranges
-from services.api.runner import JOB_STATES, Job, JobMap, SourceKind
+from fusemap.runtime.seq_ranges import compact_ranges
+
+if TYPE_CHECKING:
+    from fusemap.jobs.model import Job
+    from services.api.maps import JobMap
 
 # The kind of error services.api.app answers 400 (a value not allowed); "_type" and "missing"
 # errors (the JSON's shape) are 422.
 BAD_VALUE = "bad_value"
 
 
-def _strip_null_defaults(schema: dict[str, Any]) -> None:
-    """Optional request fields have no default in the document ("absent" is the default)."""
-    for prop in schema.get("properties", {}).values():
-        if prop.get("default", 0) is None:
-            del prop["default"]
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(populate_by_name=True)
-
-
 class _Request(BaseModel):
     """A request object: unknown keys are refused."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra=_strip_null_defaults)
+    model_config = ConfigDict(extra="forbid", json_schema_extra=strip_null_defaults)
 
 
 def rule(problem: str) -> WrapValidator:
@@ -79,12 +82,7 @@ def json_int(ge: int, le: int, problem: str):
     one out of range is refused with ``problem``."""
     return Annotated[StrictInt, Field(ge=ge, le=le), BeforeValidator(_integral), rule(problem)]
 
-Mode = enum.Enum("Mode", {m: m for m in MODES}, type=str, module=__name__)
-Mode.__doc__ = "A pipeline mode (README: pipeline modes)."
-JobState = enum.Enum("JobState", {s: s for s in JOB_STATES}, type=str, module=__name__)
-JobState.__doc__ = ("Where a job is: queued, running, then for good completed (the map holds every frame the "
-                    "source sent), degraded (the map is complete but lacks some frames, named in the job's "
-                    "error and frames), failed or cancelled.")
+
 MODE_HELP = f"must be one of {', '.join(MODES)}"
 
 
@@ -104,19 +102,6 @@ class TimeOfDay(str, enum.Enum):
 
 
 # -- errors ---------------------------------------------------------------------------------------
-class ErrorBody(_Model):
-    """Every answer that is not a success (4xx, 500, 503): the problem and the request field it
-    is about (``""`` when it is about no one field). A 500 also carries ``id``, the key of the
-    server's log line about it."""
-
-    model_config = ConfigDict(json_schema_extra=_strip_null_defaults)
-
-    error: str = Field(description="what is wrong, for a person")
-    field: str = Field(description="the request field at fault: a body path (options.frames), a query "
-                                   "parameter (region), job, source, authorization, path, method, body, or ''")
-    id: str = Field(None, description="only in a 500: the id the server logged the failure under")
-
-
 ERROR_DESCRIPTIONS = {
     400: "a value in the request is not allowed (out of range, not one of the choices, unknown key)",
     401: "the request changes state and has no valid `Authorization: Bearer <token>`",
@@ -188,7 +173,6 @@ class FusionOptions(_Request):
     def _fusion_accepts_them(self) -> "FusionOptions":
         """Whatever else FusionSettings.from_options refuses is refused with its words (the
         fusion service builds its settings from these options with it)."""
-        from fusemap.perception.fusion import FusionSettings
         try:
             FusionSettings.from_options(self.model_dump(mode="json", exclude_unset=True))
         except ValueError as e:
@@ -279,204 +263,67 @@ class JobRequest(_Request):
         return source
 
 
-# -- jobs -----------------------------------------------------------------------------------------
-class JobCreated(_Model):
-    id: str
-    state: JobState
-    url: str = Field(description="the job's path (under the prefix the request used)")
+# -- building the answers ---------------------------------------------------------------------------
+# The response models are fusemap.api_models (shared with fusemap.client); these build them from
+# the runner's jobs and maps.
+def frame_counts(job: "Job") -> FrameCounts:
+    """A job's frames along the pipeline, as ``GET /jobs/{id}`` gives them."""
+    return FrameCounts(total=job.frames_total, sent=job.frames_sent, fused=job.frames_fused, failed=job.frames_failed,
+                       integrated=job.frames_integrated, resent=job.frames_resent,
+                       missing=len(job.missing_seqs) + job.missing_unknown, failed_seqs=compact_ranges(job.failed_seqs),
+                       missing_seqs=compact_ranges(job.missing_seqs))
 
 
-class JobCancelled(_Model):
-    id: str
-    state: str = Field(description="'cancelling' while a running job stops, else its state",
-                       json_schema_extra={"enum": ["cancelling", *JOB_STATES]})
+def job_summary(job: "Job", model: type[JobSummary] = JobSummary, **extra) -> JobSummary:
+    """A job as the job list gives it (``model`` JobDetail, with its ``extra`` fields, for one job)."""
+    fused = max(job.frames_fused, 1)
+    return model(id=job.id, source=job.source, source_kind=job.source_kind, mode=job.mode, options=job.options,
+                 state=job.state, created=job.created, started=job.started, finished=job.finished,
+                 frames=frame_counts(job),
+                 stage_seconds_per_frame={k: v / fused for k, v in sorted(job.stage_seconds.items())},
+                 late_branches=dict(job.late_branches), error=job.error,
+                 has_ground_truth=job.ground_truth is not None, **extra)
 
 
-class FrameCounts(_Model):
-    """A job's frames along the pipeline. ``sent - fused - failed`` are still in flight (or were
-    lost before fusion); a job that ended ``completed`` has every sent frame integrated."""
-
-    total: int | None = Field(description="frames in the source (null for live until end-of-stream)")
-    sent: int = Field(description="frames the source published (re-sent ones not counted again)")
-    fused: int = Field(description="distinct frames fusion published fused detections for")
-    failed: int = Field(0, description="frames fusion could not fuse (each announced by a FrameError)")
-    integrated: int | None = Field(None, description="frames in the map, as the mapper last said (null until "
-                                                     "the API has asked it)")
-    resent: int = Field(0, description="frames asked again of the source because the map lacked them "
-                                       "(a restarted mapper or router lost them)")
-    missing: int = Field(0, description="frames the map ended without that did not fail in fusion (lost, and "
-                                        "not recovered by the re-sends); with failed, what a degraded job lacks")
-    failed_seqs: str = Field("", description=f"the failed frames' seqs as compact ranges (\"3-5, 9\"), at most "
-                                             f"{RANGES_SHOWN} ranges, the rest counted")
-    missing_seqs: str = Field("", description="the missing frames' seqs, the same way")
-
-    @classmethod
-    def of(cls, job: Job) -> "FrameCounts":
-        return cls(total=job.frames_total, sent=job.frames_sent, fused=job.frames_fused, failed=job.frames_failed,
-                   integrated=job.frames_integrated, resent=job.frames_resent,
-                   missing=len(job.missing_seqs) + job.missing_unknown, failed_seqs=compact_ranges(job.failed_seqs),
-                   missing_seqs=compact_ranges(job.missing_seqs))
+def job_detail(job: "Job", workers: dict[str, int]) -> JobDetail:
+    """One job, with the live workers of each kind."""
+    return job_summary(job, JobDetail, workers=workers)
 
 
-class JobSummary(_Model):
-    id: str
-    source: str
-    source_kind: SourceKind = Field(alias="kind")
-    mode: Mode
-    options: dict[str, Any] = Field(description="the options as given (JobOptions)")
-    state: JobState
-    created: float = Field(description="Unix time, seconds")
-    started: float | None
-    finished: float | None
-    frames: FrameCounts
-    stage_seconds_per_frame: dict[str, float]
-    late_branches: dict[str, int]
-    error: str | None
-    has_ground_truth: bool
-
-    @classmethod
-    def of(cls, job: Job, **extra) -> "JobSummary":
-        fused = max(job.frames_fused, 1)
-        return cls(id=job.id, source=job.source, source_kind=job.source_kind, mode=job.mode, options=job.options,
-                   state=job.state, created=job.created, started=job.started, finished=job.finished,
-                   frames=FrameCounts.of(job),
-                   stage_seconds_per_frame={k: v / fused for k, v in sorted(job.stage_seconds.items())},
-                   late_branches=dict(job.late_branches), error=job.error,
-                   has_ground_truth=job.ground_truth is not None, **extra)
+def page_bounds(total: int, offset: int, limit: int) -> dict[str, Any]:
+    """The :class:`~fusemap.api_models.Page` fields of the page at ``offset`` of a list of ``total``."""
+    end = min(offset + limit, total)
+    return {"total": total, "offset": offset, "limit": limit, "next_offset": end if end < total else None}
 
 
-class JobDetail(JobSummary):
-    workers: dict[str, int] = Field(description="live workers of each kind")
+def object_map(m: "JobMap") -> ObjectMap:
+    """A job's map as BenchBot's ``object_map`` document, with how far it has got."""
+    return ObjectMap(**m.objects.object_map(), complete=m.complete, frames=m.frames, stale=m.stale)
 
 
-class Page(_Model):
-    """Where a page is in the whole list."""
-
-    total: int = Field(description="items in the whole list (after the filters)")
-    offset: int = Field(description="index of this page's first item in the whole list")
-    limit: int = Field(description="most items a page holds")
-    next_offset: int | None = Field(description="the offset of the next page; null on the last page")
-
-    @staticmethod
-    def bounds(total: int, offset: int, limit: int) -> dict[str, Any]:
-        end = min(offset + limit, total)
-        return {"total": total, "offset": offset, "limit": limit, "next_offset": end if end < total else None}
+def map_object_list(m: "JobMap", rows, offset: int = 0, limit: int | None = None) -> MapObjectList:
+    """The objects of ``m`` at the indices ``rows`` (the page ``offset``, ``limit`` of them)."""
+    return MapObjectList.model_validate(map_object_content(m, rows, offset, limit))
 
 
-class JobList(Page):
-    jobs: list[JobSummary] = Field(description="the jobs of this page, oldest first")
-
-
-# -- maps -----------------------------------------------------------------------------------------
-STALE_HELP = ("true when the mapper (alive, but busy) did not answer in time and this is the last map it gave "
-              "for the job; ask again for a fresh one")
-
-class ObjectMapEntry(_Model):
-    label_probs: list[float] = Field(description="a distribution over class_list")
-    centroid: list[float] = Field(description="x, y, z in the map frame, metres")
-    extent: list[float] = Field(description="full dx, dy, dz, metres")
-
-
-class ObjectMap(_Model):
-    """The BenchBot ``object_map`` results document, and how far the map has got."""
-
-    objects: list[ObjectMapEntry]
-    class_list: list[str]
-    complete: bool
-    frames: int
-    stale: bool = Field(False, description=STALE_HELP)
-
-    @classmethod
-    def of(cls, m: JobMap) -> "ObjectMap":
-        return cls(**m.objects.object_map(), complete=m.complete, frames=m.frames, stale=m.stale)
-
-
-class MapObjectItem(_Model):
-    """One object of a job's map."""
-
-    id: int
-    class_: str = Field(alias="class", description="the most probable class other than background")
-    probability: float = Field(description="the probability of that class")
-    centroid: list[float] = Field(description="x, y, z in the map frame, metres")
-    extent: list[float] = Field(description="full dx, dy, dz, metres")
-    observations: int
-    first_seq: int
-    last_seq: int
-    label_probs: list[float] = Field(description="a distribution over the map's class list")
-
-
-MapObject = MapObjectItem
-
-
-class MapObjectList(_Model):
-    """A page of a map's objects (those the filters keep), with how many there are in all."""
-
-    objects: list[MapObjectItem]
-    count: int = Field(description="objects on this page")
-    complete: bool
-    total: int = Field(None, description="objects the filters keep, on every page")
-    offset: int = Field(0, description="index of this page's first object among them")
-    next_offset: int | None = Field(None, description="the offset of the next page; null on the last page")
-    stale: bool = Field(False, description=STALE_HELP)
-
-    @classmethod
-    def of(cls, m: JobMap, rows, offset: int = 0, limit: int | None = None) -> "MapObjectList":
-        """The objects of ``m`` at the indices ``rows`` (the page ``offset``, ``limit`` of them)."""
-        return cls.model_validate(cls.content(m, rows, offset, limit))
-
-    @staticmethod
-    def content(m: JobMap, rows, offset: int = 0, limit: int | None = None) -> dict[str, Any]:
-        """What :meth:`of` holds as JSON-ready builtins, keys in the model's order and by alias:
-        the same document the model gives (``model_dump(by_alias=True)``), made from the map's
-        arrays a column at a time instead of a model per object."""
-        rows = np.asarray(rows if isinstance(rows, np.ndarray) else list(rows), np.int64).reshape(-1)
-        total = len(rows)
-        page = rows[offset:] if limit is None else rows[offset:offset + limit]
-        o = m.objects
-        labels = top_labels(o.probs[page], o.class_list) if len(page) else np.zeros(0, np.int64)
-        names = [o.class_list[k] for k in labels.tolist()]
-        probs = o.probs[page].astype(np.float64)
-        probability = probs[np.arange(len(page)), labels].tolist()
-        objects = [{"id": i, "class": name, "probability": p, "centroid": c, "extent": e, "observations": n,
-                    "first_seq": first, "last_seq": last, "label_probs": dist}
-                   for i, name, p, c, e, n, first, last, dist in zip(
-                       o.ids[page].tolist(), names, probability, o.centroids[page].tolist(), o.extents[page].tolist(),
-                       o.observations[page].tolist(), o.first_seq[page].tolist(), o.last_seq[page].tolist(),
-                       probs.tolist())]
-        end = offset + len(objects)
-        return {"objects": objects, "count": len(objects), "complete": bool(m.complete), "total": total,
-                "offset": offset, "next_offset": end if end < total else None, "stale": bool(m.stale)}
-
-
-class Evaluation(_Model):
-    """OMQ and its parts (BenchBot's names) of the job's map against its ground truth."""
-
-    OMQ: float
-    avg_pairwise: float
-    avg_label: float
-    avg_spatial: float
-    avg_fp_quality: float
-    TP: int
-    FP: int
-    FN: int
-    complete: bool
-    frames: int
-    stale: bool = Field(False, description=STALE_HELP)
-
-
-Scores = Evaluation
-
-
-# -- the system -----------------------------------------------------------------------------------
-class Health(_Model):
-    """Who is alive, by liveliness token (a busy service is present, a dead one is not)."""
-
-    status: Literal["ok", "degraded"]
-    services: dict[str, list[str]] = Field(description="live instances of each service (those holding a liveliness token)")
-    workers: dict[str, int] = Field(description="live workers of each kind")
-    missing: list[str] = Field(description="core services and worker kinds with no live instance")
-    restarts: dict[str, dict[str, int]] | None = Field(
-        None, description="restarts of each process by service, then replica, from the stack supervisor "
-                          "(`fusemap up`), asked for 0.5 s at most; null when no supervisor is alive or "
-                          "none answered in time")
-
+def map_object_content(m: "JobMap", rows, offset: int = 0, limit: int | None = None) -> dict[str, Any]:
+    """What :func:`map_object_list` holds as JSON-ready builtins, keys in the model's order and by
+    alias: the same document the model gives (``model_dump(by_alias=True)``), made from the map's
+    arrays a column at a time instead of a model per object."""
+    rows = np.asarray(rows if isinstance(rows, np.ndarray) else list(rows), np.int64).reshape(-1)
+    total = len(rows)
+    page = rows[offset:] if limit is None else rows[offset:offset + limit]
+    o = m.objects
+    labels = top_labels(o.probs[page], o.class_list) if len(page) else np.zeros(0, np.int64)
+    names = [o.class_list[k] for k in labels.tolist()]
+    probs = o.probs[page].astype(np.float64)
+    probability = probs[np.arange(len(page)), labels].tolist()
+    objects = [{"id": i, "class": name, "probability": p, "centroid": c, "extent": e, "observations": n,
+                "first_seq": first, "last_seq": last, "label_probs": dist}
+               for i, name, p, c, e, n, first, last, dist in zip(
+                   o.ids[page].tolist(), names, probability, o.centroids[page].tolist(), o.extents[page].tolist(),
+                   o.observations[page].tolist(), o.first_seq[page].tolist(), o.last_seq[page].tolist(),
+                   probs.tolist())]
+    end = offset + len(objects)
+    return {"objects": objects, "count": len(objects), "complete": bool(m.complete), "total": total,
+            "offset": offset, "next_offset": end if end < total else None, "stale": bool(m.stale)}

@@ -14,6 +14,7 @@ to drop; it can be held (frames wait) to order what the mapper sees.
 from __future__ import annotations
 
 import queue
+from contextlib import contextmanager
 import threading
 import time
 
@@ -25,16 +26,17 @@ from fusemap.runtime.bus import BusConfig, open_session, payload_bytes, publish,
 from fusemap.types.classes import CLASS_LIST
 from proto import Control, FrameError, FrameMessage, FusedDetections, keys
 from services.api.app import create_app
+from services.coordinator.main import CoordinatorService
 from fusemap.runtime.seq_ranges import compact_ranges, seq_ranges
-from services.api.runner import delivery_verdict
+from fusemap.jobs.delivery import delivery_verdict
 from services.mapper.main import MapperService
 from services.source.main import SourceService
 from tests.conftest import wait_state
 
 TINY = {"source": "miniroom:1", "mode": "3d", "options": {"size": "64x48", "time": "day"}}
 # short waits: end-of-stream again every 0.5 s, a re-send round once the job is quiet for 1 s
-FAST = {"eos_interval": 0.5, "resend_wait": 1.0, "resend_rounds": 2, "map_timeout": 20.0,
-        "map_query_timeout": 2.0, "kept_query_timeout": 0.5}
+FAST = {"eos_interval": 0.5, "resend_wait": 1.0, "resend_rounds": 2, "map_timeout": 20.0}
+MAP_QUERIES = {"query_timeout": 2.0, "kept_timeout": 0.5}          # the API's map reader
 FUSION_ERROR = "ValueError: the 3D branch gave a non-finite cuboid"
 
 
@@ -131,12 +133,25 @@ class Stack:
         self.fusion = StandInFusion(self.bus_config, **kw)
         return self.fusion
 
-    def app(self, runner=None, **kw):
-        return create_app(bus=self.bus_config, data_root=self.data, stall_timeout=kw.pop("stall_timeout", 3.0),
-                          runner_options={**FAST, **(runner or {})}, **kw)
+    def app(self):
+        return create_app(bus=self.bus_config, data_root=self.data, map_options=MAP_QUERIES)
 
-    def api(self, runner=None, **kw) -> TestClient:
-        return TestClient(self.app(runner, **kw))
+    @contextmanager
+    def coordinator(self, delivery=None, stall_timeout: float = 3.0, **settings):
+        """A real coordinator with FAST's waits (and ``delivery``'s), for the block."""
+        service = CoordinatorService(bus=self.bus_config, delivery={**FAST, **(delivery or {})},
+                                     job_stall_timeout=stall_timeout, map_query_timeout=2.0, **settings)
+        try:
+            yield service.coordinator
+        finally:
+            service.close()
+
+    @contextmanager
+    def api(self, delivery=None, **settings):
+        """The API (a TestClient) and a coordinator (``client.coordinator``) for the block."""
+        with self.coordinator(delivery, **settings) as coordinator, TestClient(self.app()) as client:
+            client.coordinator = coordinator
+            yield client
 
     def close(self) -> None:
         if self.fusion is not None:
@@ -180,7 +195,7 @@ def test_a_mapper_restarted_mid_job_gets_the_frames_it_lost_again(stack):
     frames = 30
     fusion.hold_from(8)
     with stack.api() as client:
-        runner = client.app.state.runner
+        runner = client.coordinator
         job = client.post("/jobs", json=job_body(frames)).json()["id"]
         assert wait_for(lambda: integrated(stack.mapper, job) == 8, 30)
         stack.stop_mapper()                                   # saves what it has (0-7), then is gone
@@ -230,8 +245,8 @@ def test_a_source_killed_mid_stream_and_started_again_gets_the_job_delivered(sta
         # resend_wait at its default (3 s, not FAST's 1 s): the restarted source builds the job's
         # world before its first re-sent frame (1.2 s seen on a busy machine), and a second round
         # within that time would send 8-11 twice
-        with stack.api(runner={"source_lost_timeout": 8.0, "resend_wait": 3.0}) as client:
-            runner = client.app.state.runner
+        with stack.api(delivery={"source_lost": 8.0, "resend_wait": 3.0}) as client:
+            runner = client.coordinator
             assert wait_for(lambda: runner._sources.ids("source") == ["src-p"], 60)
             job = client.post("/jobs", json=job_body(12)).json()["id"]
             assert wait_for(lambda: runner.get(job).frames_sent == 8, 60), runner.get(job)
@@ -301,7 +316,7 @@ def test_fusemap_job_reports_a_degraded_job_and_exits_1_naming_the_missing_frame
     from tests.conftest import serving
 
     stack.with_fusion(drop={3})
-    with serving(stack.app(stall_timeout=2.0)) as url:
+    with stack.coordinator(stall_timeout=2.0), serving(stack.app()) as url:
         code = main(["job", "--api", url, "--source", TINY["source"], "--mode", "3d", "--option", "frames=6",
                      "--option", "size=64x48", "--option", "window=4", "--timeout", "120"])
     out, err = capsys.readouterr()
@@ -372,7 +387,7 @@ def test_a_live_job_whose_map_completes_without_a_frame_is_degraded(bus_config, 
 
 # -- the concurrent-jobs cap ---------------------------------------------------------------------------
 def test_jobs_beyond_the_cap_are_refused_with_429(stack, monkeypatch):
-    monkeypatch.setenv("FUSEMAP_API_MAX_ACTIVE_JOBS", "2")    # through the settings
+    monkeypatch.setenv("FUSEMAP_JOBS_MAX_ACTIVE", "2")        # through the settings
     fusion = stack.with_fusion()
     fusion.flowing.clear()                                    # the scene job stays running
     with stack.api() as client:
@@ -380,8 +395,8 @@ def test_jobs_beyond_the_cap_are_refused_with_429(stack, monkeypatch):
         live = client.post("/jobs", json={"source": "live"}).json()["id"]
         r = client.post("/jobs", json={"source": "live"})
         assert r.status_code == 429, r.text
-        assert r.json() == {"field": "jobs", "error": "2 jobs are queued or running, the most this API runs at once "
-                                                      "(FUSEMAP_API_MAX_ACTIVE_JOBS=2); wait for one to end, or cancel one"}
+        assert r.json() == {"field": "jobs", "error": "2 jobs are queued or running, the most this stack runs at once "
+                                                      "(FUSEMAP_JOBS_MAX_ACTIVE=2); wait for one to end, or cancel one"}
         assert r.headers["retry-after"] == "10"
         assert client.post("/jobs", json=job_body(5)).status_code == 429
         assert len(client.get("/jobs").json()["jobs"]) == 2   # the refused ones were never jobs
@@ -396,7 +411,7 @@ def test_jobs_beyond_the_cap_are_refused_with_429(stack, monkeypatch):
 
 # -- retention -----------------------------------------------------------------------------------------
 def test_ended_jobs_beyond_the_retained_count_are_deleted_with_their_maps(stack):
-    with stack.api(retain_jobs=2) as client:
+    with stack.api(jobs_retain=2) as client:
         ids = []
         for _ in range(3):
             ids.append(client.post("/jobs", json={"source": "live"}).json()["id"])
@@ -414,7 +429,7 @@ def test_ended_jobs_beyond_the_retained_count_are_deleted_with_their_maps(stack)
 
 
 def test_ended_jobs_older_than_the_retained_seconds_are_deleted(stack):
-    with stack.api(retain_seconds=1.0) as client:
+    with stack.api(jobs_retain_seconds=1.0) as client:
         old = client.post("/jobs", json={"source": "live"}).json()["id"]
         running = client.post("/jobs", json={"source": "live"}).json()["id"]
         assert wait_for(lambda: old in stack.mapper.maps, 10)
@@ -473,7 +488,7 @@ def test_a_busy_mapper_is_answered_from_the_kept_map_and_503_only_without_one(st
         assert client.get(f"/jobs/{job}/map").json()["stale"] is False
 
         stack.stop_mapper()
-        assert wait_for(lambda: not client.app.state.runner.mapper_alive(), 10)
+        assert wait_for(lambda: not client.app.state.maps.mapper_alive(), 10)
         r = client.get(f"/jobs/{job}/map")
         assert r.status_code == 503 and "retry-after" not in r.headers, r.text
         assert r.json() == {"field": "map",
@@ -492,7 +507,8 @@ def test_under_load_map_queries_to_a_busy_mapper_get_no_false_503(stack, bus):
     from tests.conftest import serving
 
     session = bus()
-    with serving(stack.app(max_active_jobs=4)) as url, httpx.Client(base_url=url, timeout=30) as client:
+    with stack.coordinator(jobs_max_active=4), serving(stack.app()) as url, \
+            httpx.Client(base_url=url, timeout=30) as client:
         jobs = [client.post("/jobs", json={"source": "live"}).json()["id"] for _ in range(4)]
         assert wait_for(lambda: all(j in stack.mapper.maps for j in jobs), 10)
         for job in jobs:
@@ -533,7 +549,7 @@ def test_with_the_real_fusion_a_restarted_mapper_gets_the_lost_frames_replayed(b
         started.append(fusion)
         frames = 14
         with stack.api(stall_timeout=30.0) as client:
-            runner = client.app.state.runner
+            runner = client.coordinator
             job = client.post("/jobs", json=job_body(frames)).json()["id"]
             assert wait_for(lambda: integrated(stack.mapper, job) >= 3, 60)
             stack.stop_mapper()

@@ -11,10 +11,10 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.responses import Response
 
 from fusemap.types import MapObjects, canonical_class
-from services.api.deps import RunnerDep
+from services.api.deps import JobsDep, MapsDep
 from services.api.errors import BadRequest, NoGroundTruth
 from services.api.routes.jobs import JobId
-from services.api.schemas import Evaluation, MapObjectList, ObjectMap, error_responses
+from services.api.schemas import Evaluation, MapObjectList, ObjectMap, error_responses, map_object_content, object_map
 
 router = APIRouter(prefix="/jobs/{job_id}", tags=["maps"])
 MAP_ERRORS = error_responses(404, 503)
@@ -24,12 +24,13 @@ REGION_PATTERN = f"^{_NUMBER}(?:,{_NUMBER}){{5}}$"       # six numbers, comma-se
 
 @router.get("/map", response_model=ObjectMap, operation_id="get_map",
             summary="The map (BenchBot object_map)", responses=MAP_ERRORS)
-def get_map(job_id: JobId, runner: RunnerDep) -> ObjectMap:
+def get_map(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> ObjectMap:
     """The job's map as BenchBot's ``object_map`` results document, with ``complete``, ``frames``
     (how many frames it holds) and ``stale`` (true: the mapper is up but busy, and this is the last
     map it gave). 503 when the mapper has no map for the job, when no mapper is up, or when the
     mapper is busy and no earlier map is kept (with ``Retry-After``)."""
-    return ObjectMap.of(runner.map(job_id))
+    jobs.get(job_id)
+    return object_map(maps.map(job_id))
 
 
 def parse_class(name: str | None) -> str | None:
@@ -106,20 +107,20 @@ def json_body(content) -> bytes:
 @router.get("/map/objects", response_model=MapObjectList, operation_id="list_objects",
             summary="The map's objects, filtered",
             responses=error_responses(400, 404, 503))
-def get_objects(job_id: JobId, runner: RunnerDep, chosen: ObjectFilter,
+def get_objects(job_id: JobId, jobs: JobsDep, maps: MapsDep, chosen: ObjectFilter,
                 offset: Annotated[int, Query(ge=0, le=10**9, description="objects to skip")] = 0,
                 limit: Annotated[int, Query(ge=1, le=10000, description="most objects to return")] = 10000) -> Response:
     """The map's objects, each with its class, the probability of that class, its cuboid, how
     often and from which frame to which it was seen, and its distribution; filtered (``class``,
     ``region``, ``min_probability``, together or alone) and a page at a time."""
-    # The body is the MapObjectList document, written from the map's arrays (MapObjectList.content)
-    # rather than validated model by model, and kept with the map (the runner gives the same
+    # The body is the MapObjectList document, written from the map's arrays (map_object_content)
+    # rather than validated model by model, and kept with the map (the map reader gives the same
     # JobMap while the mapper's snapshot is unchanged) for the next request that asks alike.
-    m = runner.map(job_id)
+    m = maps.map(job_id)
     key = (chosen.key, offset, limit) if isinstance(chosen, Selection) else None
     body = m.bodies.get(key) if key is not None else None
     if body is None:
-        body = json_body(MapObjectList.content(m, chosen(m.objects), offset=offset, limit=limit))
+        body = json_body(map_object_content(m, chosen(m.objects), offset=offset, limit=limit))
         if key is not None:
             if len(m.bodies) >= BODIES_KEPT:
                 m.bodies.clear()
@@ -130,13 +131,13 @@ def get_objects(job_id: JobId, runner: RunnerDep, chosen: ObjectFilter,
 @router.get("/evaluation", response_model=Evaluation, operation_id="get_evaluation",
             summary="OMQ against the ground truth",
             responses=error_responses(404, 409, 503))
-def evaluation(job_id: JobId, runner: RunnerDep) -> Evaluation:
+def evaluation(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> Evaluation:
     """OMQ and its parts of the map against the ground truth of the job's source (409 when it has
     none: a live job, or a sequence recorded without one)."""
     from fusemap.eval import evaluate
-    job = runner.get(job_id)
+    job = jobs.get(job_id)
     if job.ground_truth is None:
         raise NoGroundTruth()
-    m = runner.map(job_id)
+    m = maps.map(job_id)
     scores = evaluate(m.objects.object_map(), job.ground_truth).scores()
     return Evaluation(**scores, complete=m.complete, frames=m.frames, stale=m.stale)

@@ -16,12 +16,11 @@ from fastapi.responses import PlainTextResponse
 from fusemap.runtime.bus import payload_bytes
 from fusemap.runtime.metrics import exposition, merge
 from proto import keys
-from services.api.deps import LivenessDep, MetricsDep, RunnerDep, SessionDep
-from services.api.runner import JOB_STATES
+from services.api.deps import LivenessDep, MetricsDep, SessionDep
 from services.api.schemas import Health
 
 router = APIRouter(tags=["system"])
-CORE_SERVICES = ("fusion", "mapper", "source")
+CORE_SERVICES = ("coordinator", "fusion", "mapper", "source")
 SUPERVISOR_TIMEOUT = 0.5          # seconds /health waits for the supervisors' restart counts
 
 
@@ -67,17 +66,12 @@ def health(liveness: LivenessDep, session: SessionDep, response: Response) -> He
     "description": "Prometheus text (or OpenMetrics, as Accept asks) from every service and the API",
     "content": {"text/plain": {"schema": {"type": "string"}},
                 "application/openmetrics-text": {"schema": {"type": "string"}}}}})
-def get_metrics(request: Request, metrics: MetricsDep, session: SessionDep, runner: RunnerDep, liveness: LivenessDep):
+def get_metrics(request: Request, metrics: MetricsDep, session: SessionDep, liveness: LivenessDep):
     """Every service instance's metrics and the API's own, one family per metric: the Prometheus
     text format, or OpenMetrics when the Accept header asks for ``application/openmetrics-text``."""
     replies = [(str(r.ok.key_expr), payload_bytes(r.ok).decode("utf-8", "replace"))
                for r in session.get(keys.ALL_METRICS, timeout=2.0) if r.ok is not None]
     families = merge(replies)
-    jobs = dict.fromkeys(JOB_STATES, 0)
-    for j in runner.all_jobs():
-        jobs[j.state] = jobs.get(j.state, 0) + 1
-    for state, n in jobs.items():
-        metrics.set("jobs", n, state=state)
     for kind, n in liveness.worker_counts().items():
         metrics.set("workers", n, kind=kind)
     metrics.set("metrics_replies", len(replies))

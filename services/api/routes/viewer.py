@@ -29,10 +29,13 @@ from starlette.concurrency import run_in_threadpool
 
 from fusemap.runtime.bus import payload_bytes
 from fusemap.runtime.wire import map_objects, provenance_of
-from proto import CLASS_LISTS, MapSnapshot, MapUpdate, ProtoError, keys
-from services.api.deps import RunnerDep, SessionDep
+from fusemap.types import CLASS_LIST
+from proto import MapSnapshot, MapUpdate, ProtoError, keys
+from services.api.deps import JobsDep, MapsDep, SessionDep
 from services.api.errors import MapUnavailable, NoGroundTruth
-from services.api.schemas import error_responses
+from fusemap.eval import evaluate
+from fusemap.viz.palette import class_hex
+from services.api.schemas import MapObjectDetail, ObjectEvaluation, Trajectory, error_responses
 
 router = APIRouter(tags=["viewer"])
 
@@ -65,8 +68,7 @@ def index(request: Request) -> HTMLResponse:
 
 def class_colours() -> list[list[str]]:
     """[class, "#rrggbb"] in the class list's order: the palette of FuseMap's pictures and exports."""
-    from fusemap.viz.palette import class_hex
-    return [[name, class_hex(name)] for name in CLASS_LISTS["benchbot"]]
+    return [[name, class_hex(name)] for name in CLASS_LIST]
 
 
 @router.get("/viewer", response_class=HTMLResponse, include_in_schema=False)
@@ -88,6 +90,40 @@ def viewer_file(path: str):
 
 
 # -- the data -----------------------------------------------------------------------------------
+# What the OpenAPI document shows of each answer: its model and an example.
+_POSE = {"seq": 7, "position": [0.52, -1.9, 1.2],
+         "T_map_cam": [[0.0, 0.0, 1.0, 0.52], [-1.0, 0.0, 0.0, -1.9], [0.0, -1.0, 0.0, 1.2], [0.0, 0.0, 0.0, 1.0]]}
+OBJECT_EXAMPLE = {"id": 3, "class": "chair", "probability": 0.81, "centroid": [0.5, -1.25, 0.45],
+                  "extent": [0.5, 0.55, 0.9], "observations": 3, "first_seq": 2, "last_seq": 7,
+                  "label_probs": [0.01, 0.81, 0.18],
+                  "provenance": {"frames": [2, 5, 7], "sightings": [{"seq": 2, "branch": "2d"}, {"seq": 5, "branch": "both"},
+                                                                    {"seq": 7, "branch": "both"}],
+                                 "branch_counts": {"2d": 1, "3d": 0, "both": 2}},
+                  "complete": False, "frames": 8}
+TRAJECTORY_EXAMPLE = {"job": "4f2a9c1e0b7d", "poses": [_POSE], "count": 1, "frames": 8, "complete": False}
+EVALUATION_OBJECTS_EXAMPLE = {
+    "OMQ": 0.53, "avg_pairwise": 0.61, "avg_label": 0.78, "avg_spatial": 0.48, "avg_fp_quality": 0.9,
+    "TP": 1, "FP": 1, "FN": 1,
+    "ground_truth": [{"index": 0, "id": "chair_0", "class": "chair", "centroid": [0.5, -1.2, 0.45],
+                      "extent": [0.55, 0.55, 0.9], "status": "matched", "object_id": 3},
+                     {"index": 1, "id": "cup_0", "class": "cup", "centroid": [1.1, 0.2, 0.8],
+                      "extent": [0.08, 0.08, 0.1], "status": "missed", "object_id": None}],
+    "objects": [{"id": 3, "status": "matched", "gt_index": 0, "pairwise": 0.61, "label": 0.78, "spatial": 0.48},
+                {"id": 9, "status": "false_positive", "cost": 0.1}],
+    "complete": True, "frames": 40}
+EVENTS_EXAMPLE = (
+    "retry: 1000\n\n"
+    "event: snapshot\ndata: {\"objects\":[],\"trajectory\":[],\"frames\":0,\"complete\":false,\"available\":true}\n\n"
+    "event: progress\ndata: {\"id\":\"4f2a9c1e0b7d\",\"state\":\"running\",\"error\":null,"
+    "\"frames\":{\"total\":40,\"sent\":2,\"fused\":1}}\n\n"
+    "event: update\ndata: {\"seq\":0,\"changed\":[...],\"removed\":[],\"pose\":{\"seq\":0,...}}\n\n"
+    "event: end\ndata: {\"state\":\"completed\"}\n\n")
+
+
+def json_answer(model, description: str, example: dict) -> dict:
+    """An OpenAPI 200 answer: JSON of ``model``, with an example."""
+    return {"model": model, "description": description, "content": {"application/json": {"example": example}}}
+
 
 
 def objects_json(objects) -> list[dict]:
@@ -119,39 +155,48 @@ def progress_json(job) -> dict:
             "frames": {"total": job.frames_total, "sent": job.frames_sent, "fused": job.frames_fused}}
 
 
-@router.get("/jobs/{job_id}/map/objects/{object_id}", tags=["viewer"], responses=error_responses(404, 503))
-def get_object(job_id: str, object_id: int, runner: RunnerDep):
+@router.get("/jobs/{job_id}/map/objects/{object_id}", tags=["viewer"], operation_id="get_object",
+            summary="One map object, with its provenance",
+            responses={200: json_answer(MapObjectDetail, "the object, where it came from, and how far the map has got",
+                                        OBJECT_EXAMPLE), **error_responses(404, 503)})
+def get_object(job_id: str, object_id: int, jobs: JobsDep, maps: MapsDep):
     """One map object with ``provenance``: ``frames`` (the latest frames that observed it, at most
     100), ``sightings`` (each with the branch that saw it: ``2d``, ``3d`` or ``both``) and
     ``branch_counts`` over all its observations."""
-    runner.get(job_id)
-    snap = runner.snapshot(job_id, "provenance")
+    jobs.get(job_id)
+    snap = maps.snapshot(job_id, "provenance")
     for o in snap.objects:
         if o.id == object_id:
             return {**objects_json([o])[0], "complete": snap.complete, "frames": snap.frames}
     return JSONResponse({"error": f"no object {object_id} in job {job_id}'s map", "field": "object"}, status_code=404)
 
 
-@router.get("/jobs/{job_id}/trajectory", tags=["viewer"], responses=error_responses(404, 503))
-def get_trajectory(job_id: str, runner: RunnerDep):
+@router.get("/jobs/{job_id}/trajectory", tags=["viewer"], operation_id="get_trajectory",
+            summary="The camera's poses",
+            responses={200: json_answer(Trajectory, "the pose of every frame the mapper integrated with one",
+                                        TRAJECTORY_EXAMPLE), **error_responses(404, 503)})
+def get_trajectory(job_id: str, jobs: JobsDep, maps: MapsDep):
     """The camera pose (``T_map_cam``, and its ``position``) of every frame the mapper integrated
     with one (the latest 5000), by seq."""
-    runner.get(job_id)
-    snap = runner.snapshot(job_id, "trajectory")
+    jobs.get(job_id)
+    snap = maps.snapshot(job_id, "trajectory")
     poses = trajectory_json(snap)
     return {"job": job_id, "poses": poses, "count": len(poses), "frames": snap.frames, "complete": snap.complete}
 
 
-@router.get("/jobs/{job_id}/evaluation/objects", tags=["viewer"], responses=error_responses(404, 409, 503))
-def evaluation_objects(job_id: str, runner: RunnerDep):
+@router.get("/jobs/{job_id}/evaluation/objects", tags=["viewer"], operation_id="get_evaluation_objects",
+            summary="The evaluation object by object",
+            responses={200: json_answer(ObjectEvaluation, "the scores, each ground-truth object matched or missed, "
+                                        "each map object matched, a false positive or in a group",
+                                        EVALUATION_OBJECTS_EXAMPLE), **error_responses(404, 409, 503)})
+def evaluation_objects(job_id: str, jobs: JobsDep, maps: MapsDep):
     """The evaluation object by object: each ground-truth object ``matched`` (with the map object
     it is paired with) or ``missed``; each map object ``matched`` (with its qualities),
     ``false_positive`` (with its cost) or ``group`` (absorbed by a group ground truth)."""
-    from fusemap.eval import evaluate
-    job = runner.get(job_id)
+    job = jobs.get(job_id)
     if job.ground_truth is None:
         raise NoGroundTruth()
-    m = runner.map(job_id)
+    m = maps.map(job_id)
     r = evaluate(m.objects.object_map(), job.ground_truth)
     ids = [int(i) for i in m.objects.ids]
     pair_of_gt = {p.gt_index: p for p in r.pairs}
@@ -181,13 +226,18 @@ def sse(event: str, data) -> str:
     return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
 
 
-@router.get("/jobs/{job_id}/map/events", tags=["viewer"], responses=error_responses(404))
-async def map_events(job_id: str, runner: RunnerDep, session: SessionDep):
+@router.get("/jobs/{job_id}/map/events", tags=["viewer"], operation_id="map_events", response_class=StreamingResponse,
+            summary="The map's live updates (server-sent events)",
+            responses={200: {"description": "server-sent events: snapshot, then update, progress and end",
+                             "content": {"text/event-stream": {"schema": {"type": "string"},
+                                                               "example": EVENTS_EXAMPLE}}},
+                       **error_responses(404)})
+async def map_events(job_id: str, jobs: JobsDep, maps: MapsDep, session: SessionDep):
     """Server-sent events of a job's map, fed by the mapper's ``map/updates``: first ``snapshot``
     (objects with provenance, trajectory), then ``update`` per change (``seq``, ``changed``
     objects, ``removed`` ids, the frame's ``pose``), ``progress`` every second, and ``end`` when the
     job has ended. A stream lasts at most 20 s; the browser's EventSource reconnects by itself."""
-    job = runner.get(job_id)
+    job = jobs.get(job_id)
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue = asyncio.Queue()
     overflow = {"lost": False}
@@ -208,7 +258,7 @@ async def map_events(job_id: str, runner: RunnerDep, session: SessionDep):
 
     async def snapshot_event() -> str:
         try:
-            snap = await run_in_threadpool(runner.snapshot, job_id, "provenance", "trajectory")
+            snap = await run_in_threadpool(maps.snapshot, job_id, "provenance", "trajectory")
         except MapUnavailable:
             return sse("snapshot", {"objects": [], "trajectory": [], "frames": 0, "complete": False, "available": False})
         return sse("snapshot", {"objects": objects_json(snap.objects),
@@ -216,10 +266,11 @@ async def map_events(job_id: str, runner: RunnerDep, session: SessionDep):
                                 "complete": snap.complete, "available": True})
 
     async def stream():
+        current = job
         try:
             yield "retry: 1000\n\n"
             yield await snapshot_event()
-            yield sse("progress", progress_json(job))
+            yield sse("progress", progress_json(current))
             started = last_progress = time.monotonic()
             while True:
                 try:
@@ -241,10 +292,11 @@ async def map_events(job_id: str, runner: RunnerDep, session: SessionDep):
                 now = time.monotonic()
                 if now - last_progress >= PROGRESS_SECONDS:
                     last_progress = now
-                    yield sse("progress", progress_json(job))
-                if job.ended and queue.empty():
-                    yield sse("progress", progress_json(job))
-                    yield sse("end", {"state": job.state})
+                    current = await run_in_threadpool(jobs.get, job_id)   # where the coordinator has it now
+                    yield sse("progress", progress_json(current))
+                if current.ended and queue.empty():
+                    yield sse("progress", progress_json(current))
+                    yield sse("end", {"state": current.state})
                     return
                 if now - started > STREAM_SECONDS:
                     return

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[3]
 ROUTER_JSON5 = REPO / "deploy" / "zenoh" / "router.json5"
 DEV = REPO / "deploy" / "zenoh" / "dev"
 COMPOSE = REPO / "docker-compose.yml"
-SERVICES = ("detector2d", "detector3d", "fusion", "mapper", "source", "api")
+SERVICES = ("detector2d", "detector3d", "fusion", "mapper", "source", "coordinator", "api")
 
 
 def test_the_committed_router_config_is_what_the_roles_generate():
@@ -49,7 +49,7 @@ def test_the_rights_of_each_role():
     # who may publish what the mapper takes in: fused frames only fusion (and admin), controls only
     # the roles that start, end, cancel or delete jobs
     putters = {k: sorted(n for n, r in R.items() if k in r.put) for k in (A.FUSED, A.CONTROL, A.FRAMES, A.MAP_UPDATES)}
-    assert putters == {A.FUSED: ["fusion"], A.CONTROL: ["api", "bridge", "source"], A.FRAMES: ["bridge", "source"],
+    assert putters == {A.FUSED: ["fusion"], A.CONTROL: ["bridge", "coordinator", "source"], A.FRAMES: ["bridge", "source"],
                        A.MAP_UPDATES: ["mapper"]}
     assert "fusemap/**" in R["admin"].put
     for kind in ("detector2d", "detector3d"):

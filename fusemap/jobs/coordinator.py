@@ -1,0 +1,583 @@
+"""The job coordinator: every job's lifecycle on the bus, from creation to its end state.
+
+It answers :class:`proto.JobCommand` s (create, get, list, cancel, delete; the API asks them on
+``fusemap/coordinator/jobs``), keeps the jobs in a :class:`~fusemap.jobs.store.JobStore`, and runs
+each job's :class:`~fusemap.jobs.delivery.Delivery`: it feeds the machine what the bus says (the
+source's status and liveliness, fused messages, FrameErrors, the mapper's snapshots) and carries
+out its actions (the end-of-stream again, re-send requests to the source, source polls, map
+queries, the end state). One ticker thread drives every job; what blocks (a map query, a source
+request) runs on a small pool, at most one of each kind in flight per job.
+
+For a scene or a sequence it asks a live instance of the source service (round robin) with a
+:class:`proto.SourceRequest`; the source's refusal (a path outside its data root, no such
+sequence, a broken one) is the request's error. For ``live`` it publishes the start control
+itself and waits for the mapper. At most ``max_active_jobs`` jobs are queued or running at once;
+ended jobs beyond the newest ``retain_jobs``, or ``retain_seconds`` after they ended, are deleted
+with their maps. A restarted coordinator has every job of its store; one that had not ended comes
+back ``failed`` (:data:`RESTARTED`) and its cancel control is published.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fusemap.jobs import delivery as dv
+from fusemap.jobs.delivery import Delivery, Timing
+from fusemap.jobs.errors import (
+    BadRequest, BadSequence, JobConflict, JobNotFound, SourceNotFound, SourceRefused, TooManyJobs,
+)
+from fusemap.jobs.model import Job, JobState, SourceKind, job_from_record, job_record
+from fusemap.jobs.options import check_request
+from fusemap.jobs.store import JobStore
+from fusemap.runtime.bus import payload_bytes, publish
+from fusemap.runtime.liveness import LivenessTracker
+from fusemap.runtime.logs import log_event
+from fusemap.runtime.seq_ranges import compact_ranges
+from proto import Control, ErrorReply, FrameError, FusedDetections, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys
+
+log = logging.getLogger("fusemap.coordinator")
+
+RESTARTED = "the coordinator restarted while the job was running (its map so far stays with the mapper)"
+NO_SOURCE = "no source service is up to render or read the job's source (is the source service running?)"
+SAVE_INTERVAL = 0.5                             # seconds between saves of a job whose counters move
+TICK = 0.05                                     # seconds between the ticker's rounds
+HOUSEKEEPING = 2.0                              # seconds between retention sweeps and deletion checks
+
+
+@dataclass
+class Entry:
+    """A job the coordinator follows: its record, its delivery, what it has in flight."""
+
+    job: Job
+    delivery: Delivery | None = None            # None once ended (or loaded ended)
+    querying: bool = False                      # a map query is in flight
+    polling: bool = False                       # a source poll is in flight
+    busy: set = field(default_factory=set)    # kinds of blocking work in flight (map, poll, resend-N)
+    pending: list = field(default_factory=list)   # actions that came while the job was being opened
+
+
+def source_error(reply: ErrorReply, source: str) -> Exception:
+    """The request error of the source service's refusal (its ErrorReply code)."""
+    if reply.code == "refused":
+        return SourceRefused(reply.message)
+    if reply.code == "not_found":
+        return SourceNotFound(source)
+    if reply.code == "bad_sequence":
+        return BadSequence(reply.message)
+    if reply.code == "bad_request":
+        return BadRequest(reply.field or "source", reply.message)
+    return RuntimeError(f"the source service could not open the source: {reply.message}")
+
+
+class JobCoordinator:
+    """The jobs: created, followed, cancelled, deleted, kept in a store (``state_dir`` None:
+    in memory only). ``source_wait`` is how long a new job waits for a source service to be seen;
+    ``source_timeout`` how long the source may take to answer. ``timing`` holds the delivery's
+    waits (:class:`~fusemap.jobs.delivery.Timing`); ``map_query_timeout`` bounds each map query."""
+
+    def __init__(self, session, state_dir: str | Path | None = None, window: int = 4, timing: Timing | None = None,
+                 source_wait: float = 5.0, source_timeout: float = 30.0, max_active_jobs: int = 4,
+                 retain_jobs: int = 0, retain_seconds: float = 0.0, map_query_timeout: float = 5.0):
+        self.session = session
+        self.window, self.timing = window, timing or Timing()
+        self.source_wait, self.source_timeout = source_wait, source_timeout
+        self.max_active_jobs, self.retain_jobs, self.retain_seconds = max_active_jobs, retain_jobs, retain_seconds
+        self.map_query_timeout = map_query_timeout
+        self.entries: dict[str, Entry] = {}
+        self._opening: dict[str, Entry] = {}   # jobs whose SourceRequest is under way (not listed yet)
+        self.lock = threading.RLock()
+        self._closing = threading.Event()
+        self._dirty: set[str] = set()
+        self._next_source = 0
+        self.store = JobStore(state_dir) if state_dir is not None else None
+        self.pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator")
+        self._sources = LivenessTracker(session, keys.alive_of("source"), keys.parse_alive)
+        self._mappers = LivenessTracker(session, keys.alive_of("mapper"), keys.parse_alive)
+        self._load()
+        self._subs = [session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused),
+                      session.declare_subscriber(keys.ALL_JOB_SOURCE, self._on_source_status),
+                      session.declare_subscriber(keys.ALL_JOB_ERRORS, self._on_frame_error)]
+        self._ticker = threading.Thread(target=self._tick_loop, name="coordinator-ticker", daemon=True)
+        self._ticker.start()
+
+    # -- the commands -------------------------------------------------------------------------
+    def create(self, source: str, mode: str = "fused+propsel", options: dict | None = None) -> Job:
+        """A new job, checked (BadRequest), counted against the cap (TooManyJobs), its source
+        opened (the source service's refusal raised as its error)."""
+        options = dict(options or {})
+        kind = check_request(source, mode, options)
+        job = Job(id=uuid.uuid4().hex[:12], source=source, source_kind=kind, mode=mode, options=options)
+        entry = Entry(job, Delivery(self.timing, time.monotonic(), live=kind is SourceKind.LIVE))
+        self._reserve(entry)
+        if kind is SourceKind.LIVE:
+            job.state, job.started = JobState.RUNNING, time.time()
+            self._add(entry)
+            self._publish_start(job)
+            return job
+        try:
+            self._open_source(entry)
+        except BaseException:               # refused: it was never a job
+            with self.lock:
+                self._opening.pop(job.id, None)
+            raise
+        if not job.ended:
+            job.state, job.started = JobState.RUNNING, time.time()
+        self._add(entry)
+        return job
+
+    def get(self, job_id: str) -> Job:
+        with self.lock:
+            entry = self.entries.get(job_id)
+        if entry is None:
+            raise JobNotFound(job_id)
+        return entry.job
+
+    def jobs(self, state: JobState | None = None) -> list[Job]:
+        """Every job (in ``state``, when given), oldest first."""
+        with self.lock:
+            jobs = [e.job for e in self.entries.values() if state is None or e.job.state is state]
+        return sorted(jobs, key=lambda j: j.created)
+
+    def cancel(self, job_id: str) -> Job:
+        """Stop a job that has not ended (JobConflict when it has). Returns the job as it is
+        after the cancel: ``cancelled`` at once, its stream told to stop while it streams."""
+        with self.lock:
+            entry = self.entries.get(job_id)
+            if entry is None:
+                raise JobNotFound(job_id)
+            if entry.job.ended or entry.delivery is None:
+                raise JobConflict(job_id, entry.job.state)
+            actions = entry.delivery.cancel(time.monotonic())
+        self._carry_out(entry, actions)
+        return entry.job
+
+    def delete(self, job_id: str) -> Job:
+        """Forget an ended job (JobConflict while it is queued or running: cancel it first) and
+        have the mapper drop its map (a ``delete`` control, sent again until the mapper confirms)."""
+        with self.lock:
+            entry = self.entries.get(job_id)
+            if entry is None:
+                raise JobNotFound(job_id)
+            if not entry.job.ended:
+                raise JobConflict(job_id, entry.job.state)
+            del self.entries[job_id]
+            self._dirty.discard(job_id)
+        if self.store is not None:
+            self.store.delete(job_id)
+        self._publish(keys.control(job_id), Control(job_id, "delete").encode())
+        log_event(log, logging.INFO, "job deleted", job=job_id)
+        return entry.job
+
+    def active_jobs(self) -> int:
+        """Jobs queued or running, and those being opened."""
+        with self.lock:
+            return sum(e.job.state.active for e in self.entries.values()) + len(self._opening)
+
+    # -- creation -----------------------------------------------------------------------------
+    def _reserve(self, entry: Entry) -> None:
+        with self.lock:
+            active = self.active_jobs()
+            if active >= self.max_active_jobs:
+                raise TooManyJobs(active, self.max_active_jobs)
+            self._opening[entry.job.id] = entry
+
+    def _add(self, entry: Entry) -> None:
+        with self.lock:
+            self.entries[entry.job.id] = entry
+            self._opening.pop(entry.job.id, None)
+            if entry.job.ended:
+                entry.delivery = None
+            pending, entry.pending = entry.pending, []
+        self._save(entry.job)
+        self._carry_out(entry, pending)
+
+    def _pick_source(self) -> str | None:
+        """A live source-service instance (round robin), waiting up to ``source_wait`` for one."""
+        deadline = time.monotonic() + self.source_wait
+        while True:
+            ids = self._sources.ids("source")
+            if ids:
+                with self.lock:
+                    self._next_source += 1
+                    return ids[self._next_source % len(ids)]
+            if self._closing.wait(0.05) or time.monotonic() >= deadline:
+                return None
+
+    def _fail_at_once(self, job: Job, error: str) -> None:
+        job.state, job.error, job.finished = JobState.FAILED, error, time.time()
+
+    def _open_source(self, entry: Entry) -> None:
+        """Ask a source service to stream the job. Its refusals raise their errors; a missing
+        or silent source service leaves the job failed with the reason."""
+        job = entry.job
+        instance = self._pick_source()
+        if instance is None:
+            return self._fail_at_once(job, NO_SOURCE)
+        job.source_instance = entry.delivery.source_instance = instance
+        for reply in self._ask_source(instance, self._source_request(job)):
+            if reply.ok is not None:
+                self._apply_status(entry, SourceStatus.decode(payload_bytes(reply.ok)))
+                return
+            try:
+                err = ErrorReply.decode(payload_bytes(reply.err))
+            except (ProtoError, ValueError):
+                continue
+            error = source_error(err, job.source)
+            if isinstance(error, RuntimeError):
+                return self._fail_at_once(job, str(error))
+            raise error
+        self._fail_at_once(job, f"the source service {instance} did not answer")
+
+    def _source_request(self, job: Job, seqs=None) -> SourceRequest:
+        return SourceRequest(job.id, job.source, job.source_kind.value, job.mode, job.options,
+                             window=job.options.get("window", self.window), stall_timeout=self.timing.stall_timeout,
+                             seqs=None if seqs is None else np.asarray(sorted(seqs), np.int64))
+
+    def _ask_source(self, instance: str, request: SourceRequest) -> list:
+        """The replies of one source instance; a get with no reply at all (its token up before
+        its queryable) is asked again, up to ``source_timeout``."""
+        deadline = time.monotonic() + self.source_timeout
+        while True:
+            replies = list(self.session.get(keys.source_open(instance), payload=request.encode(),
+                                            timeout=max(0.1, deadline - time.monotonic())))
+            if (replies or time.monotonic() >= deadline or instance not in self._sources.ids("source")
+                    or self._closing.wait(0.1)):
+                return replies
+
+    # -- what the bus says ----------------------------------------------------------------------
+    def _live_entry(self, job_id: str) -> Entry | None:
+        entry = self.entries.get(job_id) or self._opening.get(job_id)
+        return entry if entry is not None and entry.delivery is not None else None
+
+    def _on_fused(self, sample) -> None:
+        try:
+            msg = FusedDetections.decode(payload_bytes(sample))
+        except (ProtoError, ValueError):
+            return                          # the mapper counts malformed fused messages
+        with self.lock:
+            entry = self._live_entry(msg.job)
+            if entry is None or not entry.delivery.fused(msg.seq, time.monotonic()):
+                return
+            job = entry.job
+            for stage, sec in msg.timings.items():
+                job.stage_seconds[stage] = job.stage_seconds.get(stage, 0.0) + sec
+            for b in msg.late:
+                job.late_branches[b] = job.late_branches.get(b, 0) + 1
+            self._sync(entry)
+
+    def _on_frame_error(self, sample) -> None:
+        try:
+            err = FrameError.decode(payload_bytes(sample))
+            if err.job != keys.parse_job(str(sample.key_expr)):
+                return
+        except (ProtoError, ValueError):
+            return
+        with self.lock:
+            entry = self._live_entry(err.job)
+            if entry is None:
+                return
+            first = entry.delivery.frame_error is None
+            if not entry.delivery.failed(err.seq, f"{err.stage}: {err.error}", time.monotonic()):
+                return
+            self._sync(entry)
+        if first:
+            log_event(log, logging.WARNING, "a frame of the job failed", job=err.job, seq=err.seq, stage=err.stage,
+                      error=err.error)
+
+    def _on_source_status(self, sample) -> None:
+        try:
+            status = SourceStatus.decode(payload_bytes(sample))
+            if status.job != keys.parse_job(str(sample.key_expr)):
+                return
+        except (ProtoError, ValueError):
+            return
+        with self.lock:
+            entry = self._live_entry(status.job)
+        if entry is not None:
+            self._apply_status(entry, status)
+
+    def _apply_status(self, entry: Entry, status: SourceStatus) -> None:
+        """What a SourceStatus says of the job (from the instance streaming it only)."""
+        job = entry.job
+        if job.source_instance and status.instance and status.instance != job.source_instance:
+            return
+        with self.lock:
+            if entry.delivery is None:
+                return
+            if status.ground_truth is not None:
+                job.ground_truth = status.ground_truth
+            actions = entry.delivery.source_status(status.state, status.frames_sent, status.frames_total,
+                                                   status.error, time.monotonic())
+            self._sync(entry)
+        with self.lock:
+            listed = job.id in self.entries
+            if not listed:                  # still being opened: carried out once it is listed
+                entry.pending.extend(actions)
+        if listed:
+            self._carry_out(entry, actions)
+
+    def _sync(self, entry: Entry) -> None:
+        """The job's record from its delivery's counters (called with the lock held)."""
+        job, d = entry.job, entry.delivery
+        job.frames_total, job.frames_sent = d.frames_total, d.frames_sent
+        job.frames_fused, job.failed_seqs, job.frames_failed = len(d.fused_seqs), set(d.failed_seqs), len(d.failed_seqs)
+        job.frame_error, job.frames_integrated, job.frames_resent = d.frame_error, d.frames_integrated, d.frames_resent
+        job.missing_seqs, job.missing_unknown, job.source_state = set(d.missing_seqs), d.missing_unknown, d.source_state
+        if d.source_error and job.error is None and not job.ended:
+            job.error = d.source_error
+        self._dirty.add(job.id)
+
+    # -- the ticker ----------------------------------------------------------------------------
+    def _tick_loop(self) -> None:
+        last_save = last_housekeeping = time.monotonic()
+        while not self._closing.wait(TICK):
+            now = time.monotonic()
+            try:
+                self._tick(now)
+                if now - last_save >= SAVE_INTERVAL:
+                    last_save = now
+                    self._flush()
+                if now - last_housekeeping >= HOUSEKEEPING:
+                    last_housekeeping = now
+                    self.pool.submit(self._housekeeping)
+            except Exception as e:          # one bad round must not stop the coordinator
+                log_event(log, logging.ERROR, "coordinator round failed", error=str(e))
+
+    def _tick(self, now: float) -> None:
+        alive = set(self._sources.ids("source"))
+        with self.lock:
+            entries = [e for e in self.entries.values() if e.delivery is not None]
+            work = []
+            for e in entries:
+                d = e.delivery
+                actions = d.sources(e.job.source_instance in alive, bool(alive), now) if not d.live else []
+                work.append((e, actions + d.tick(now)))
+                self._sync(e)
+        for e, actions in work:
+            self._carry_out(e, actions)
+
+    def _carry_out(self, entry: Entry, actions: list) -> None:
+        job = entry.job
+        for a in actions:
+            if isinstance(a, dv.End):
+                self._end(entry, a.state, a.error)
+            elif isinstance(a, dv.PublishEndOfStream):
+                skip = np.asarray(a.skip, np.int64) if a.skip else None
+                self._publish(keys.control(job.id), Control(job.id, "end-of-stream", frames=a.frames, skip=skip).encode())
+            elif isinstance(a, dv.PublishCancel):
+                self._publish(keys.control(job.id), Control(job.id, "cancel").encode())
+            elif isinstance(a, dv.QueryMap):
+                self._in_flight(entry, "map", self._query_map_for, entry)
+            elif isinstance(a, dv.PollSource):
+                self._in_flight(entry, "poll", self._poll_source, entry)
+            elif isinstance(a, dv.Resend):
+                self._resend(entry, a)
+            elif isinstance(a, dv.GiveUp):
+                log_event(log, logging.WARNING, "frames given up on", job=job.id, seqs=compact_ranges(a.seqs),
+                          rounds=a.rounds)
+            elif isinstance(a, dv.TakeOver):
+                log_event(log, logging.WARNING, "the source lost the job's stream: re-sending what the map lacks",
+                          job=job.id, instance=job.source_instance, sent=a.sent, total=a.total)
+
+    def _in_flight(self, entry: Entry, kind: str, fn, *args) -> None:
+        """Run ``fn`` on the pool unless one of this kind is already in flight for the job."""
+        with self.lock:
+            if kind in entry.busy:
+                return
+            entry.busy.add(kind)
+
+        def run():
+            try:
+                fn(*args)
+            except Exception as e:          # a closed session, a bad reply: the next round asks again
+                log_event(log, logging.WARNING, f"{kind} failed", job=entry.job.id, error=str(e))
+            finally:
+                with self.lock:
+                    entry.busy.discard(kind)
+        try:
+            self.pool.submit(run)
+        except RuntimeError:                # the pool is shut down: closing
+            with self.lock:
+                entry.busy.discard(kind)
+
+    def _query_map_for(self, entry: Entry) -> None:
+        payload, _ = self.query_map(entry.job.id, self.map_query_timeout)
+        if payload is None:
+            return
+        snap = MapSnapshot.decode(payload)
+        missing = None if snap.missing is None else snap.missing.tolist()
+        with self.lock:
+            if entry.delivery is None:
+                return
+            actions = entry.delivery.snapshot(snap.frames, snap.complete, missing, time.monotonic())
+            self._sync(entry)
+        self._carry_out(entry, actions)
+
+    def _poll_source(self, entry: Entry) -> None:
+        for reply in self.session.get(keys.source_status(entry.job.id), timeout=2.0):
+            if reply.ok is not None:
+                try:
+                    self._apply_status(entry, SourceStatus.decode(payload_bytes(reply.ok)))
+                except (ProtoError, ValueError):
+                    pass
+
+    def _resend(self, entry: Entry, a: dv.Resend) -> None:
+        job = entry.job
+        alive = self._sources.ids("source")
+        instance = job.source_instance if job.source_instance in alive else (alive[0] if alive else None)
+        if not a.seqs or instance is None:
+            log_event(log, logging.WARNING, "no source service to re-send frames from", job=job.id,
+                      seqs=compact_ranges(a.seqs or a.unsent), round=a.round)
+            return
+        request = self._source_request(job, a.seqs)
+        log_event(log, logging.INFO, "frames re-sent", job=job.id, seqs=compact_ranges(a.seqs), round=a.round,
+                  instance=instance)
+
+        def ask() -> None:
+            for reply in self.session.get(keys.source_open(instance), payload=request.encode(),
+                                          timeout=min(self.source_timeout, 10.0)):
+                if reply.ok is None:
+                    try:
+                        problem = ErrorReply.decode(payload_bytes(reply.err)).message
+                    except (ProtoError, ValueError):      # zenoh's own (a timeout)
+                        problem = payload_bytes(reply.err).decode("utf-8", "replace")
+                    log_event(log, logging.WARNING, "the source did not take a re-send", job=job.id,
+                              instance=instance, error=problem)
+        self._in_flight(entry, f"resend-{a.round}", ask)
+
+    def _end(self, entry: Entry, state: JobState, error: str | None = None) -> None:
+        job = entry.job
+        with self.lock:
+            if job.ended or self._closing.is_set():
+                return
+            if entry.delivery is not None:
+                self._sync(entry)
+            entry.delivery = None
+            job.state, job.error, job.finished = state, error, time.time()
+        self._save(job)
+        log_event(log, logging.WARNING if state in (JobState.DEGRADED, JobState.FAILED) else logging.INFO,
+                  "job ended", job=job.id, state=state.value, error=error)
+
+    # -- the map -------------------------------------------------------------------------------
+    def query_map(self, job_id: str, timeout: float) -> tuple[bytes | None, bool]:
+        """The mapper's answer to the job's map query: (its encoded MapSnapshot or None, whether
+        a mapper answered at all; an ErrorReply, no map for the job, is an answer)."""
+        answered = False
+        for reply in self.session.get(keys.map_(job_id), timeout=timeout):
+            if reply.ok is not None:
+                return payload_bytes(reply.ok), True
+            try:
+                ErrorReply.decode(payload_bytes(reply.err))
+                answered = True
+            except (ProtoError, ValueError):
+                pass
+        return None, answered
+
+    # -- persistence, retention, deletions ---------------------------------------------------------
+    def _load(self) -> None:
+        """The jobs of the store; one that had not ended comes back failed (the coordinator restarted)."""
+        if self.store is None:
+            return
+        interrupted = []
+        for record in self.store.load():
+            try:
+                job = job_from_record(record)
+            except (KeyError, TypeError, ValueError) as e:
+                log_event(log, logging.ERROR, "could not load job", job=record.get("id"), error=str(e))
+                continue
+            if not job.ended:
+                self._fail_at_once(job, RESTARTED)
+                interrupted.append(job)
+            self.entries[job.id] = Entry(job)
+        for job in interrupted:
+            self._save(job)
+            self._publish(keys.control(job.id), Control(job.id, "cancel").encode())
+            log_event(log, logging.WARNING, "job failed: the coordinator restarted", job=job.id)
+
+    def _save(self, job: Job, final: bool = False) -> None:
+        if self.store is None or (self._closing.is_set() and not final):
+            return
+        with self.lock:
+            entry = self.entries.get(job.id)
+            if entry is None or entry.job is not job:
+                return
+            record = job_record(job)
+            self._dirty.discard(job.id)
+        self.store.put(record)
+
+    def _flush(self, final: bool = False) -> None:
+        with self.lock:
+            dirty = [self.entries[j].job for j in self._dirty if j in self.entries]
+            self._dirty.clear()
+        for job in dirty:
+            self._save(job, final)
+
+    def _housekeeping(self) -> None:
+        try:
+            self._retain()
+            if self.store is not None:
+                self._confirm_deletions()
+        except Exception as e:              # a full disk must not stop the coordinator
+            log_event(log, logging.ERROR, "could not keep the jobs", error=str(e))
+
+    def _retain(self) -> None:
+        """Delete the ended jobs beyond the newest ``retain_jobs`` and those that ended more than
+        ``retain_seconds`` ago (with their maps)."""
+        if not self.retain_jobs and not self.retain_seconds:
+            return
+        ended = sorted((j for j in self.jobs() if j.ended), key=lambda j: (j.finished or j.created, j.created))
+        doomed = {j.id: "more ended jobs than FUSEMAP_JOBS_RETAIN"
+                  for j in (ended[:len(ended) - self.retain_jobs] if self.retain_jobs else [])}
+        if self.retain_seconds:
+            cutoff = time.time() - self.retain_seconds
+            doomed.update({j.id: "ended more than FUSEMAP_JOBS_RETAIN_SECONDS ago" for j in ended
+                           if (j.finished or j.created) < cutoff and j.id not in doomed})
+        for job_id, why in doomed.items():
+            try:
+                self.delete(job_id)
+            except (JobNotFound, JobConflict):
+                continue
+            log_event(log, logging.INFO, "job deleted by retention", job=job_id, reason=why)
+
+    def _confirm_deletions(self) -> None:
+        """Deleted jobs whose map the mapper may still have: the delete control again, until a
+        live mapper answers that it has no map for the job."""
+        pending = self.store.pending_deletions()
+        if not pending or not self._mappers.ids("mapper"):
+            return
+        for job_id in pending:
+            payload, answered = self.query_map(job_id, timeout=2.0)
+            if answered and payload is None:
+                self.store.deletion_done(job_id)
+            else:
+                self._publish(keys.control(job_id), Control(job_id, "delete").encode())
+
+    # -- the bus -------------------------------------------------------------------------------
+    def _publish(self, key: str, payload: bytes) -> None:
+        publish(self.session, key, payload)
+
+    def _publish_start(self, job: Job) -> None:
+        options = {"mode": job.mode, **job.options.get("fusion", {})}
+        self._publish(keys.control(job.id), Control(job.id, "start", options).encode())
+
+    def close(self) -> None:
+        """Stop following the jobs (a job still running comes back failed when the coordinator
+        starts again) and write every job."""
+        self._closing.set()
+        self._ticker.join(timeout=5)
+        for s in self._subs:
+            s.undeclare()
+        self._sources.close()
+        self._mappers.close()
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self._flush(final=True)
+        if self.store is not None:
+            self.store.close()

@@ -1,0 +1,123 @@
+"""The API's side of the mapper: a job's map asked on ``fusemap/jobs/{job}/map``, decoded once
+per change and kept, so a busy mapper is answered from the last map it gave (``stale``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+from dataclasses import dataclass, field
+
+from fusemap.runtime.bus import payload_bytes
+from fusemap.runtime.liveness import LivenessTracker
+from fusemap.runtime.logs import log_event
+from fusemap.runtime.wire import map_objects, map_selector
+from fusemap.types import MapObjects
+from proto import ErrorReply, MapSnapshot, ProtoError, keys
+from services.api.errors import MapperBusy, MapperDown, MapUnavailable
+
+log = logging.getLogger("fusemap.api.maps")
+
+
+@dataclass(frozen=True)
+class JobMap:
+    """A job's map as the mapper holds it now. The same JobMap is handed out while the mapper's
+    snapshot is unchanged, so its arrays are read-only; ``bodies`` is where the routes keep what
+    they made of it (response bodies by their parameters)."""
+
+    objects: MapObjects
+    frames: int
+    complete: bool
+    bodies: dict = field(default_factory=dict, compare=False, repr=False)
+    stale: bool = False            # the mapper did not answer in time: the last map it gave, kept
+
+
+class MapReader:
+    """Maps from the mapper. ``query_timeout`` bounds a query when no map of the job is kept,
+    ``kept_timeout`` when one is (then a busy mapper is answered from it)."""
+
+    MAPS_KEPT = 32                 # jobs whose last decoded map is kept
+
+    def __init__(self, session, query_timeout: float = 5.0, kept_timeout: float = 1.5):
+        self.session, self.query_timeout, self.kept_timeout = session, query_timeout, kept_timeout
+        self.lock = threading.Lock()
+        # job -> the mapper's last snapshot, its JobMap and (once needed) that map marked stale
+        self._maps: dict[str, tuple[bytes, JobMap, JobMap | None]] = {}
+        self._mappers = LivenessTracker(session, keys.alive_of("mapper"), keys.parse_alive)
+
+    def query(self, job_id: str, timeout: float, options: tuple[str, ...] = ()) -> tuple[bytes | None, bool]:
+        """The mapper's answer to the job's map query with selector ``options``: (its encoded
+        MapSnapshot or None, whether a mapper answered at all; an ErrorReply is an answer)."""
+        answered = False
+        for reply in self.session.get(map_selector(job_id, *options), timeout=timeout):
+            if reply.ok is not None:
+                return payload_bytes(reply.ok), True
+            try:                            # the mapper's ErrorReply; zenoh's own "Timeout" is no answer
+                ErrorReply.decode(payload_bytes(reply.err))
+                answered = True
+            except (ProtoError, ValueError):
+                pass
+        return None, answered
+
+    def mapper_alive(self) -> bool:
+        """Whether a mapper instance holds its liveliness token."""
+        return bool(self._mappers.ids("mapper"))
+
+    def _unavailable(self, answered: bool, waited: float) -> MapUnavailable:
+        if answered:
+            return MapUnavailable()
+        return MapperDown() if not self.mapper_alive() else MapperBusy(waited)
+
+    def snapshot(self, job_id: str, *options: str) -> MapSnapshot:
+        """The mapper's snapshot with selector ``options`` (``provenance``, ``trajectory``), asked
+        now (nothing kept: the viewer's detail routes). MapUnavailable when the mapper has no map
+        for the job, MapperDown when no mapper is up, MapperBusy when it did not answer in time."""
+        payload, answered = self.query(job_id, self.query_timeout, options)
+        if payload is None:
+            raise self._unavailable(answered, self.query_timeout)
+        return MapSnapshot.decode(payload)
+
+    def map(self, job_id: str) -> JobMap:
+        """The job's map. The mapper is asked every time; the same snapshot as last time gives
+        the JobMap decoded then. A mapper that is alive but does not answer in time is busy: the
+        kept map is given, marked ``stale`` (MapperBusy when none is kept)."""
+        with self.lock:
+            kept = self._maps.get(job_id)
+        timeout = self.kept_timeout if kept is not None else self.query_timeout
+        payload, answered = self.query(job_id, timeout)
+        if payload is None:
+            if answered or not self.mapper_alive() or kept is None:
+                raise self._unavailable(answered, timeout)
+            return self._stale(job_id, kept)
+        if kept is not None and kept[0] == payload:
+            return kept[1]
+        snap = MapSnapshot.decode(payload)
+        objects = map_objects(snap)
+        for name in ("centroids", "extents", "probs", "scores", "ids", "observations", "first_seq", "last_seq"):
+            getattr(objects, name).setflags(write=False)
+        m = JobMap(objects, snap.frames, snap.complete)
+        with self.lock:
+            self._maps.pop(job_id, None)
+            self._maps[job_id] = (payload, m, None)     # the most recently fetched last
+            while len(self._maps) > self.MAPS_KEPT:
+                del self._maps[next(iter(self._maps))]
+        return m
+
+    def forget(self, job_id: str) -> None:
+        """Drop the kept map of a deleted job."""
+        with self.lock:
+            self._maps.pop(job_id, None)
+
+    def _stale(self, job_id: str, kept: tuple) -> JobMap:
+        """The kept map marked stale (made once per kept map, so its bodies are kept too)."""
+        with self.lock:
+            entry = self._maps.get(job_id, kept)
+            if entry[2] is None:
+                entry = (entry[0], entry[1], dataclasses.replace(entry[1], stale=True, bodies={}))
+                if job_id in self._maps:
+                    self._maps[job_id] = entry
+        log_event(log, logging.DEBUG, "map answered from the kept map: the mapper is busy", job=job_id)
+        return entry[2]
+
+    def close(self) -> None:
+        self._mappers.close()
