@@ -25,7 +25,8 @@ def test_oracle_breakdown_and_json(tmp_path, capsys):
     run = doc["runs"][0]
     assert (run["scene"], run["time"]) == ("miniroom:4", "day")
     scores = run["modes"]["2d"]["result"]
-    assert scores["TP"] > 0
+    # the oracle's masks on three 96x72 frames (deterministic: no model) find 2 of the 20 objects
+    assert (scores["TP"], scores["FP"], scores["FN"]) == (2, 0, 18)
     assert len(run["modes"]["2d"]["breakdown"]["misses"]) == scores["FN"]
     assert len(run["modes"]["2d"]["breakdown"]["false_positives"]) == scores["FP"]
     assert doc["means"]["day"]["2d"]["TP"] == scores["TP"]

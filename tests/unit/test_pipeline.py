@@ -40,8 +40,11 @@ def test_each_branch_runs_once_per_frame_and_each_mode_gets_its_map(frames):
     assert d2.calls == len(frames) and d3.calls == len(frames)
     assert set(results) == {"3d", "2d", "fused+propsel"}
     for mode, res in results.items():
-        assert res.frames == len(frames) and res.map.complete and len(res.map.objects) > 0
+        assert res.frames == len(frames) and res.map.complete
         assert {"mapper", "fusion"} <= set(res.stage_seconds)
+    # what the committed models make of these five frames (the same on every run: the models and
+    # the scene are deterministic); the fused+propsel map is checked object by object below
+    assert {mode: len(res.map.objects) for mode, res in results.items()} == {"3d": 8, "2d": 9, "fused+propsel": 15}
     assert "detector2d" not in results["3d"].stage_seconds and "detector3d" not in results["2d"].stage_seconds
 
     # the same map by hand, with fusion and the mapper as the services call them

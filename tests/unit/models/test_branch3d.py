@@ -91,7 +91,7 @@ def test_full_size_frame(method, branches, test_frame):
     from fusemap.ops.geometry import scale_intrinsics
 
     p = branches[method].predict(big, scale_intrinsics(K, 2, 2), T)
-    assert len(p) >= 1
+    assert len(p) == len(branches[method].predict(depth, K, T))    # as many objects as at 320x240
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -149,5 +149,6 @@ def test_eval_3d_cli_json(capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["frames"] == 5 and set(res["methods"]) == set(METHODS)
     for r in res["methods"].values():
-        assert 0 <= r["all"]["mAP@0.25"] <= 1 and r["ms_per_frame"] > 0
+        assert 0 <= r["all"]["mAP@0.25"] <= 1
+        assert r["ms_per_frame"] > 0                  # a timing: only its sign is certain
         assert set(r) >= {"small", "large", "all"}

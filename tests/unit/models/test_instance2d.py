@@ -51,7 +51,7 @@ def test_output_contract(model, office5_frames):
     r = office5_frames[0]
     det = model.predict(r.rgb, r.depth)
     n = len(det)
-    assert n > 0
+    assert n == 4                                     # what the committed model finds in this frame (every run)
     assert det.masks.shape == (n, 240, 320) and det.masks.dtype == bool
     assert det.boxes.shape == (n, 4) and det.boxes.dtype == np.float32
     assert det.probs.shape == (n, len(CLASS_LIST)) and det.probs.dtype == np.float32
@@ -65,7 +65,7 @@ def test_output_contract(model, office5_frames):
         assert b.tolist() == [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
     # masks do not overlap: each pixel belongs to one instance
     assert det.masks.sum(axis=0).max() <= 1
-    assert det.seconds > 0
+    assert det.seconds > 0                            # a timing: only its sign is certain
 
 
 def test_uint16_depth_and_nan_depth(model, office5_frames):

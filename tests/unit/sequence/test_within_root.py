@@ -106,8 +106,8 @@ def test_tum_list_and_image_links_outside_are_refused(tmp_path):
     root, outside = tmp_path / "data", tmp_path / "outside"
     outside.mkdir()
     seq = root / "rgbd_dataset_freiburg1_xyz"
-    make_tum(seq, n=6)
-    assert len(open_sequence(seq, within=root)) > 0
+    expected = make_tum(seq, n=6)
+    assert len(open_sequence(seq, within=root)) == len(expected) == 5    # the rgb frame without depth is dropped
     rgb_dir = seq / "rgb"
     first = sorted(rgb_dir.iterdir())[0]
     _swap_for_link(first, outside)
