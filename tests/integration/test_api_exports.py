@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import io
 import threading
-import time
 
 import httpx
 import numpy as np
@@ -29,7 +28,9 @@ from fusemap.sim.world import World
 from fusemap.types import CLASS_LIST
 from proto import Control, FrameMessage, FusedDetections, keys
 from tests.conftest import view_of
+from tests.waiting import wait_until
 from services.api.app import create_app
+from services.coordinator.main import CoordinatorService
 from services.mapper.main import MapperService
 
 C = len(CLASS_LIST)
@@ -77,7 +78,8 @@ def api(router, tmp_path):
     bus = BusConfig(mode="client", connect=[router])
     mapper = MapperService(state_dir=tmp_path / "mapper", mapper_grace=10, bus=bus, instance="m1")
     fusion = StandInFusion(bus)
-    app = create_app(bus=bus, data_root=tmp_path / "data", stall_timeout=30.0)
+    coordinator = CoordinatorService(bus=bus, job_stall_timeout=30.0)
+    app = create_app(bus=bus, data_root=tmp_path / "data")
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", lifespan="on"))
     thread = threading.Thread(target=server.run, daemon=True)
@@ -91,6 +93,7 @@ def api(router, tmp_path):
     thread.join(timeout=10)
     session.close()
     fusion.close()
+    coordinator.close()
     mapper.close()
 
 
@@ -98,12 +101,18 @@ def api(router, tmp_path):
 def live_map(api):
     """A live job whose bridge has had three frames fused: the map holds SEEN and the one-off."""
     job = api.post("/jobs", json={"source": "live"}).json()["id"]
-    time.sleep(0.3)                                   # the mapper hears the start control first
+    wait_until(lambda: mapper_heard_the_start(api, job), 15, what=f"the mapper's (empty) map of {job}")
     for seq in range(3):
         publish(api.session, keys.fused(job), fused_for(job, seq, extra=seq == 0))
     assert wait_for(lambda: api.get(f"/jobs/{job}/map").json().get("frames") == 3, 15)   # all three integrated
     assert api.get(f"/jobs/{job}/map/objects").json().get("count") == len(SEEN) + 1
     return job, api.get(f"/jobs/{job}/map/objects").json()["objects"]
+
+
+def mapper_heard_the_start(client: httpx.Client, job: str) -> bool:
+    """The mapper holds the job's map, with no frame yet: it heard the start control (the map
+    exists from then on; before, the API answers that there is none)."""
+    return client.get(f"/jobs/{job}/map").json().get("frames") == 0
 
 
 def names(objects) -> list[str]:
@@ -175,7 +184,14 @@ class Bridge(threading.Thread):
 
         assert wait_for(lambda: bool(self._ids() - self.before), 30)
         (self.job,) = self._ids() - self.before
-        time.sleep(0.5)                                    # the recorder and the mapper are listening
+        wait_until(lambda: mapper_heard_the_start(self.client, self.job), 30, what=f"the mapper's map of {self.job}")
+        # the recorder is listening: a publisher of the job's map updates, whose one subscriber
+        # here is the recorder (declared after its frames and fused ones), sees it matched
+        updates = self.session.declare_publisher(keys.map_updates(self.job))
+        try:
+            wait_until(lambda: updates.matching_status.matching, 30, what="the recorder's subscriptions")
+        finally:
+            updates.undeclare()
         for frame in World.build(SCENE, 0, "day").frames(self.n, 64, 48):
             publish(self.session, keys.frames(self.job), frame_message(self.job, frame).encode())
         publish(self.session, keys.control(self.job), Control(self.job, "end-of-stream", frames=self.n).encode())
