@@ -1,14 +1,16 @@
 """FuseMap's wire contract: key expressions, message types and their msgpack codec.
 
-Every service speaks only this. The package is a leaf: it depends on numpy and msgpack only. Messages are msgpack maps carrying a
-``schema`` version and a ``type``; numpy arrays travel as ``{dtype, shape, data}`` with raw
-bytes. Decoders validate type, shape, dtype and ranges and raise :class:`ProtoError`, which
-names the bad field.
+Every service speaks only this. The package is a leaf: it depends on numpy and msgpack only and
+imports nothing of FuseMap's. Messages are msgpack maps carrying a ``schema`` version and a
+``type``; numpy arrays travel as ``{dtype, shape, data}`` with raw bytes. Decoders validate type,
+shape, dtype and ranges and raise :class:`ProtoError`, which names the bad field. What the
+values mean (the classes a ``class_list`` id names, the branches of a provenance) is the
+vocabulary's, ``fusemap.types``; ``fusemap.runtime.wire`` checks a message against it when it
+converts one.
 """
 
 from proto.codec import SCHEMA_VERSION, ProtoError, decode, encode
 from proto import keys
-from proto.classes import CLASS_LISTS
 from proto.messages import (
     Control, Detection2D, Detections2D, Detections3D, ErrorReply, FrameError, FrameMessage, FusedDetections, MapObject,
     MapSnapshot, MapUpdate, MESSAGE_TYPES, SourceRequest, SourceStatus,
@@ -16,6 +18,6 @@ from proto.messages import (
 
 __all__ = [
     "SCHEMA_VERSION", "ProtoError", "encode", "decode", "keys", "MESSAGE_TYPES",
-    "CLASS_LISTS", "FrameMessage", "Detection2D", "Detections2D", "Detections3D", "FusedDetections", "MapObject", "MapUpdate", "MapSnapshot", "Control", "ErrorReply",
+    "FrameMessage", "Detection2D", "Detections2D", "Detections3D", "FusedDetections", "MapObject", "MapUpdate", "MapSnapshot", "Control", "ErrorReply",
     "SourceRequest", "SourceStatus", "FrameError",
 ]

@@ -1,42 +1,35 @@
-"""Checks of the camera a frame carries: pinhole intrinsics and a rigid pose.
+"""The wire's checks of the camera a message carries: pinhole intrinsics and a rigid pose.
 
-They belong to the wire contract (a Frame with a non-rigid pose is malformed) and are the one
-definition the core library uses too (``fusemap.ops.geometry`` re-exports them).
+A frame whose ``K`` is no pinhole matrix or whose ``T_map_cam`` is not rigid is malformed, and
+its decoder refuses it with a :class:`~proto.codec.ProtoError` naming the field. The library
+checks the cameras it is handed by the same rule (``fusemap.types.checks``); the wire states it
+here in its own words because it imports nothing of FuseMap's, and a test
+(``tests/unit/types/test_checks.py``) holds the two to the same verdicts.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from proto.codec import ProtoError
 
-class GeometryError(ValueError):
-    """An array handed to a geometry function has the wrong shape or is not what it claims."""
-
-
-def as_matrix(name: str, a, shape: tuple[int, int]) -> np.ndarray:
-    """``a`` as a finite float64 matrix of ``shape``; GeometryError naming ``name`` otherwise."""
-    m = np.asarray(a, dtype=np.float64)
-    if m.shape != shape:
-        raise GeometryError(f"{name} must have shape {shape}, got {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise GeometryError(f"{name} has non-finite entries")
-    return m
+POSE_TOLERANCE = 1e-4
 
 
-def check_intrinsics(K) -> np.ndarray:
-    """K as a float64 3x3 pinhole matrix; raises GeometryError when it is not one."""
-    K = as_matrix("K", K, (3, 3))
+def check_intrinsics(K: np.ndarray, field: str = "K") -> np.ndarray:
+    """``K`` (a finite float64 (3, 3) array, as the decoder read it) when it is a pinhole matrix
+    ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with fx, fy > 0; ProtoError naming ``field`` otherwise."""
     if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
-        raise GeometryError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+        raise ProtoError(field, "K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
     return K
 
 
-def check_pose(T, name: str = "T_map_cam", tol: float = 1e-4) -> np.ndarray:
-    """T as a float64 4x4 rigid transform (rotation with det +1, last row 0 0 0 1)."""
-    T = as_matrix(name, T, (4, 4))
+def check_pose(T: np.ndarray, field: str = "T_map_cam", tol: float = POSE_TOLERANCE) -> np.ndarray:
+    """``T`` (a finite float64 (4, 4) array) when it is a rigid transform (last row 0 0 0 1,
+    rotation block orthonormal with det +1 within ``tol``); ProtoError naming ``field`` otherwise."""
     R = T[:3, :3]
     if not np.allclose(T[3], [0, 0, 0, 1], atol=tol):
-        raise GeometryError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+        raise ProtoError(field, f"{field} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     if not np.allclose(R @ R.T, np.eye(3), atol=tol) or abs(np.linalg.det(R) - 1.0) > tol:
-        raise GeometryError(f"{name} is not rigid: its rotation block is not orthonormal with det +1")
+        raise ProtoError(field, f"{field} is not rigid: its rotation block is not orthonormal with det +1")
     return T

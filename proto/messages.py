@@ -4,6 +4,13 @@ Per-object quantities of 3D proposals, fused objects and map objects travel as s
 (``centroids`` (N, 3), ``probs`` (N, C), ...) rather than one map per object: one validation per
 field instead of per object, and no per-object msgpack overhead. 2D instances travel one map
 each because their masks differ in size: each mask is cropped to its box and bit-packed.
+
+A message names its class list by id (``class_list``) and its probability vectors are C wide,
+the same C throughout the message; the decoders check that, and which ids there are and how many
+classes each has is the vocabulary's (``fusemap.types.CLASS_LISTS``), checked by
+``fusemap.runtime.wire`` when it converts a message. Likewise a fused detection's provenance is
+a name and a map object's sightings index B branches (``branch_counts`` is (N, B)); the names
+are ``fusemap.types.PROVENANCE``.
 """
 
 from __future__ import annotations
@@ -15,15 +22,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from proto import keys
-from proto.checks import GeometryError, check_intrinsics, check_pose
-from proto.classes import BENCHBOT, CLASS_LISTS
+from proto.checks import check_intrinsics, check_pose
 from proto.codec import Fields, ProtoError, decode, encode
 
 MAX_SIDE = 8192
 
 
 def _class_list(f: Fields, key: str = "class_list") -> str:
-    return f.str(key, choices=CLASS_LISTS)
+    """The id of the class list the message's probability vectors are over (what it names is
+    checked where the message is converted: ``fusemap.runtime.wire``)."""
+    return f.str(key, check=lambda v: keys.check_id("class list id", v))
 
 
 def _job(f: Fields) -> str:
@@ -62,14 +70,8 @@ class FrameMessage:
         depth = f.array("depth", dtypes=[np.uint16] if unit == "mm" else [np.float32], shape=(h, w))
         K = f.array("K", dtypes=[np.float64], shape=(3, 3), finite=True)
         T = f.array("T_map_cam", dtypes=[np.float64], shape=(4, 4), finite=True)
-        try:
-            check_intrinsics(K)
-        except GeometryError as e:
-            raise ProtoError("K", str(e)) from None
-        try:
-            check_pose(T)
-        except GeometryError as e:
-            raise ProtoError("T_map_cam", str(e)) from None
+        check_intrinsics(K, "K")
+        check_pose(T, "T_map_cam")
         return cls(_job(f), f.int("seq", lo=0), f.float("stamp"), rgb, depth, K, T, _class_list(f))
 
 
@@ -97,11 +99,13 @@ class Detection2D:
     score: float
 
 
-def _probs(f: Fields, key: str, n_classes: int, rows: int | None = None) -> np.ndarray:
-    shape = (n_classes,) if rows is None else (rows, n_classes)
+def _probs(f: Fields, key: str, rows: int | None = None, width: int | None = None) -> np.ndarray:
+    """A probability vector (``rows`` None) or ``rows`` of them, each summing to 1; ``width``
+    the number of classes when an earlier field of the message fixed it."""
+    shape = (width,) if rows is None else (rows, width)
     p = f.array(key, dtypes=[np.float32], shape=shape, finite=True, lo=0.0, hi=1.0 + 1e-4)
     s = p.sum(axis=-1)
-    if p.size and np.any(np.abs(s - 1.0) > 1e-3):
+    if np.size(s) and np.any(np.abs(s - 1.0) > 1e-3):
         raise ProtoError(f"{f.path + '.' if f.path else ''}{key}", "probability rows must sum to 1")
     return p
 
@@ -132,15 +136,16 @@ class Detections2D:
         f = decode(payload, cls.TYPE)
         width, height = f.int("width", 1, MAX_SIDE), f.int("height", 1, MAX_SIDE)
         cl = _class_list(f)
-        n = len(CLASS_LISTS[cl])
-        out = []
+        out, n_classes = [], None
         for d in f.list("instances", max_len=10_000):
             box = d.raw("box", optional=False)
             if (not isinstance(box, list) or len(box) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) for v in box)
                     or not (0 <= box[0] < box[2] <= width and 0 <= box[1] < box[3] <= height)):
                 raise ProtoError(d.path + ".box", f"must be 4 integers x0 < x1 <= {width}, y0 < y1 <= {height}; got {box!r}")
             mask = unpack_mask(d, "mask", (box[3] - box[1], box[2] - box[0]))
-            out.append(Detection2D(tuple(box), mask, _probs(d, "probs", n), d.float("score", 0.0, 1.0)))
+            probs = _probs(d, "probs", width=n_classes)               # every instance over the same classes
+            n_classes = len(probs)
+            out.append(Detection2D(tuple(box), mask, probs, d.float("score", 0.0, 1.0)))
         return cls(_job(f), f.int("seq", lo=0), width, height, out, f.str("model", optional=True, default=""),
                    f.str("worker", optional=True, default=""), f.float("seconds", lo=0.0, optional=True, default=0.0), cl)
 
@@ -153,11 +158,11 @@ class Detections2D:
         return m
 
 
-def _boxes(f: Fields, n_classes: int, with_support: bool = False):
+def _boxes(f: Fields, with_support: bool = False):
     c = f.array("centroids", dtypes=[np.float64], shape=(None, 3), finite=True)
     n = len(c)
     e = f.array("extents", dtypes=[np.float64], shape=(n, 3), finite=True, lo=0.0)
-    p = _probs(f, "probs", n_classes, rows=n)
+    p = _probs(f, "probs", rows=n)
     s = f.array("scores", dtypes=[np.float32], shape=(n,), finite=True, lo=0.0, hi=1.0)
     sup = f.array("support", dtypes=[np.int64], shape=(n,), lo=0) if with_support else None
     return c, e, p, s, sup
@@ -185,7 +190,6 @@ def _points(f: Fields, n: int) -> list | None:
     return [p if len(p) else None for p in np.split(pts, np.cumsum(counts)[:-1])] if n else []
 
 
-SEG_KINDS = 5                       # none, object, floor, wall, ceiling (fusemap.perception.depthseg.KINDS)
 SEG_MAX_STRIDE = 64
 _LABEL_DTYPES = (np.dtype(np.uint8), np.dtype("<u2"), np.dtype("<i4"))
 
@@ -272,13 +276,15 @@ class Detections3D:
     def decode(cls, payload: bytes) -> "Detections3D":
         f = decode(payload, cls.TYPE)
         cl = _class_list(f)
-        c, e, p, s, sup = _boxes(f, len(CLASS_LISTS[cl]), with_support=True)
+        c, e, p, s, sup = _boxes(f, with_support=True)
         msg = cls(_job(f), f.int("seq", lo=0), c, e, p, s, sup, f.str("method", optional=True, default=""),
                   f.str("worker", optional=True, default=""), f.float("seconds", lo=0.0, optional=True, default=0.0), cl,
                   _points(f, len(c)))
         seg = f.map("segmentation", optional=True)
         if seg is not None:
-            kinds = seg.array("kinds", dtypes=[np.int8], shape=(None,), lo=0, hi=SEG_KINDS - 1)
+            # kind 0 is "none", label 0's; what the other kinds are is the depth segmentation's, which
+            # checks them when it rebuilds itself (fusemap.runtime.wire_segmentation)
+            kinds = seg.array("kinds", dtypes=[np.int8], shape=(None,), lo=0)
             if not len(kinds) or kinds[0] != 0:
                 raise ProtoError(seg.path + ".kinds", "must start with kind 0 (none) for label 0")
             msg.seg_kinds = kinds.copy()
@@ -286,9 +292,6 @@ class Detections3D:
             msg.seg_stride = seg.int("stride", lo=1, hi=SEG_MAX_STRIDE)
             msg.seg_floor = seg.float("floor_height", optional=True)
         return msg
-
-
-PROVENANCE = ("2d", "3d", "both")
 
 
 @dataclass
@@ -331,10 +334,10 @@ class FusedDetections:
     def decode(cls, payload: bytes) -> "FusedDetections":
         f = decode(payload, cls.TYPE)
         cl = _class_list(f)
-        c, e, p, s, _ = _boxes(f, len(CLASS_LISTS[cl]))
+        c, e, p, s, _ = _boxes(f)
         prov = f.strs("provenance")
-        if len(prov) != len(c) or any(x not in PROVENANCE for x in prov):
-            raise ProtoError("provenance", f"must be {len(c)} entries of {PROVENANCE}")
+        if len(prov) != len(c):
+            raise ProtoError("provenance", f"must be {len(c)} entries, one branch name per detection")
         late = f.strs("late", optional=True) or []
         tm = f.map("timings", optional=True)
         timings = {k: tm.float(k, lo=0.0) for k in tm.body} if tm is not None else {}
@@ -342,10 +345,7 @@ class FusedDetections:
         view_K = None
         if view_depth is not None:
             view_K = f.array("view_K", dtypes=[np.float64], shape=(3, 3), finite=True)
-            try:
-                check_intrinsics(view_K)
-            except GeometryError as e:
-                raise ProtoError("view_K", str(e)) from None
+            check_intrinsics(view_K, "view_K")
         return cls(_job(f), f.int("seq", lo=0), f.float("stamp"), f.str("mode"), c, e, p, s, prov, late, timings, cl,
                    _optional_pose(f, "T_map_cam"), _points(f, len(c)), view_depth, view_K)
 
@@ -354,10 +354,7 @@ def _optional_pose(f: Fields, key: str) -> np.ndarray | None:
     """An optional rigid 4x4 camera pose (absent in messages from older senders)."""
     T = f.array(key, dtypes=[np.float64], shape=(4, 4), finite=True, optional=True)
     if T is not None:
-        try:
-            check_pose(T)
-        except GeometryError as e:
-            raise ProtoError(key, str(e)) from None
+        check_pose(T, key)
     return T
 
 
@@ -372,8 +369,8 @@ class MapObject:
     last_seq: int
     # where it came from (optional; absent in messages from older mappers):
     sightings: np.ndarray | None = None          # (k, 2) int64: [seq, branch] of the latest observations;
-                                                 # branch indexes PROVENANCE, -1 = unknown
-    branch_counts: np.ndarray | None = None      # (3,) int64 observations per PROVENANCE entry
+                                                 # branch indexes fusemap.types.PROVENANCE, -1 = unknown
+    branch_counts: np.ndarray | None = None      # (B,) int64 observations per branch (B = 3: 2d, 3d, both)
 
 
 class MapObjectRows(Sequence):
@@ -387,7 +384,7 @@ class MapObjectRows(Sequence):
     The arrays are ``ids`` (N,) int64, ``centroids`` / ``extents`` (N, 3) float64, ``probs``
     (N, C) float32, ``observations`` / ``first_seq`` / ``last_seq`` (N,) int64 and, when the
     objects carry provenance, ``sighting_counts`` (N,), ``sightings`` (sum, 2) and
-    ``branch_counts`` (N, len(PROVENANCE)) int64.
+    ``branch_counts`` (N, B) int64 (B branches, :class:`MapObject`).
     """
 
     FIELDS = ("ids", "centroids", "extents", "probs", "observations", "first_seq", "last_seq")
@@ -446,8 +443,7 @@ class MapObjectRows(Sequence):
         body = {"ids": np.asarray(self.ids, np.int64),
                 "centroids": np.asarray(self.centroids, np.float64).reshape(n, 3),
                 "extents": np.asarray(self.extents, np.float64).reshape(n, 3),
-                "probs": np.asarray(self.probs, np.float32).reshape(n, -1) if n
-                else np.zeros((0, len(BENCHBOT)), np.float32),
+                "probs": _stacked(self.probs, n, np.float32),
                 "scores": np.ones(n, np.float32),
                 "observations": np.asarray(self.observations, np.int64),
                 "first_seq": np.asarray(self.first_seq, np.int64),
@@ -455,12 +451,18 @@ class MapObjectRows(Sequence):
         if self.has_provenance:
             body["sighting_counts"] = np.asarray(self.sighting_counts, np.int64)
             body["sightings"] = np.asarray(self.sightings, np.int64).reshape(-1, 2)
-            body["branch_counts"] = np.asarray(self.branch_counts, np.int64).reshape(n, len(PROVENANCE))
+            body["branch_counts"] = _stacked(self.branch_counts, n, np.int64)
         return body
 
 
-def _map_objects(f: Fields, n_classes: int) -> MapObjectRows:
-    c, e, p, s, _ = _boxes(f, n_classes)
+def _stacked(rows, n: int, dtype) -> np.ndarray:
+    """``rows`` as an (n, k) array; with no rows, k is their own width (0 when they have none)."""
+    a = np.asarray(rows, dtype)
+    return a.reshape(n, -1) if n else a.reshape(0, a.shape[-1] if a.ndim == 2 else 0)
+
+
+def _map_objects(f: Fields) -> MapObjectRows:
+    c, e, p, s, _ = _boxes(f)
     n = len(c)
     ids = f.array("ids", dtypes=[np.int64], shape=(n,), lo=0)
     obs = f.array("observations", dtypes=[np.int64], shape=(n,), lo=1)
@@ -471,11 +473,13 @@ def _map_objects(f: Fields, n_classes: int) -> MapObjectRows:
     counts = f.array("sighting_counts", dtypes=[np.int64], shape=(n,), lo=0, optional=True)
     sightings = branch_counts = None
     if counts is not None:
+        branch_counts = f.array("branch_counts", dtypes=[np.int64], shape=(n, None), lo=0)
+        branches = branch_counts.shape[1]
         sightings = f.array("sightings", dtypes=[np.int64], shape=(int(counts.sum()), 2))
         if len(sightings) and (sightings[:, 0].min() < 0 or sightings[:, 1].min() < -1
-                               or sightings[:, 1].max() >= len(PROVENANCE)):
-            raise ProtoError("sightings", f"must be [seq >= 0, branch in -1..{len(PROVENANCE) - 1}] rows")
-        branch_counts = f.array("branch_counts", dtypes=[np.int64], shape=(n, len(PROVENANCE)), lo=0)
+                               or sightings[:, 1].max() >= branches):
+            raise ProtoError("sightings", f"must be [seq >= 0, branch in -1..{branches - 1}] rows "
+                                          f"({branches} branches are counted)")
     return MapObjectRows(ids, c, e, p, obs, first, last, counts, sightings, branch_counts)
 
 
@@ -491,8 +495,7 @@ def _pack_object_list(objects: list[MapObject]) -> dict:
     return {"ids": np.array([o.id for o in objects], np.int64),
             "centroids": np.array([o.centroid for o in objects], np.float64).reshape(-1, 3),
             "extents": np.array([o.extent for o in objects], np.float64).reshape(-1, 3),
-            "probs": np.array([o.probs for o in objects], np.float32).reshape(len(objects), -1) if objects
-            else np.zeros((0, len(BENCHBOT)), np.float32),
+            "probs": _stacked([o.probs for o in objects], len(objects), np.float32),
             "scores": np.ones(len(objects), np.float32),
             "observations": np.array([o.observations for o in objects], np.int64),
             "first_seq": np.array([o.first_seq for o in objects], np.int64),
@@ -501,15 +504,17 @@ def _pack_object_list(objects: list[MapObject]) -> dict:
 
 
 def _pack_provenance(objects: list[MapObject]) -> dict:
-    """The optional provenance fields, when any object carries them (the others' are empty)."""
+    """The optional provenance fields, when any object carries them (the others' are empty: no
+    sightings, zero counts over as many branches as the objects that have counts)."""
     if not any(o.sightings is not None or o.branch_counts is not None for o in objects):
         return {}
     rows = [np.asarray(o.sightings if o.sightings is not None else np.zeros((0, 2)), np.int64).reshape(-1, 2)
             for o in objects]
+    branches = next((len(o.branch_counts) for o in objects if o.branch_counts is not None), 0)
     return {"sighting_counts": np.array([len(r) for r in rows], np.int64),
             "sightings": np.concatenate(rows) if rows else np.zeros((0, 2), np.int64),
-            "branch_counts": np.array([np.zeros(len(PROVENANCE)) if o.branch_counts is None else o.branch_counts
-                                       for o in objects], np.int64).reshape(len(objects), len(PROVENANCE))}
+            "branch_counts": np.array([np.zeros(branches) if o.branch_counts is None else o.branch_counts
+                                       for o in objects], np.int64).reshape(len(objects), branches)}
 
 
 @dataclass
@@ -533,7 +538,7 @@ class MapUpdate:
     def decode(cls, payload: bytes) -> "MapUpdate":
         f = decode(payload, cls.TYPE)
         cl = _class_list(f)
-        objs = _map_objects(f, len(CLASS_LISTS[cl]))
+        objs = _map_objects(f)
         removed = f.array("removed", dtypes=[np.int64], shape=(None,), lo=0)
         return cls(_job(f), f.int("seq", lo=0), objs, [int(x) for x in removed], cl, _optional_pose(f, "T_map_cam"))
 
@@ -578,7 +583,7 @@ class MapSnapshot:
         if poses is not None:
             seqs = f.array("trajectory_seqs", dtypes=[np.int64], shape=(len(poses),), lo=0)
         missing = f.array("missing", dtypes=[np.int64], shape=(None,), lo=0, optional=True)
-        return cls(_job(f), _map_objects(f, len(CLASS_LISTS[cl])), f.int("frames", lo=0), complete, cl, seqs, poses,
+        return cls(_job(f), _map_objects(f), f.int("frames", lo=0), complete, cl, seqs, poses,
                    missing)
 
 

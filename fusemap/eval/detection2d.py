@@ -14,8 +14,10 @@ import time
 
 import numpy as np
 
-from fusemap.types.classes import CLASS_IDS, CLASS_LIST, LARGE_CLASSES, SMALL_CLASSES
 from fusemap.eval.mask_ap import MaskAP, gt_from_frame
+from fusemap.models.instance2d import Instance2DModel
+from fusemap.sim.dataset import sample_frames
+from fusemap.types.classes import CLASS_IDS, CLASS_LIST, LARGE_CLASSES, SMALL_CLASSES
 
 MIN_GT_PIXELS = 20
 SMALL_IDS = sorted(CLASS_IDS[c] for c in SMALL_CLASSES)
@@ -23,8 +25,6 @@ LARGE_IDS = sorted(CLASS_IDS[c] for c in LARGE_CLASSES)
 
 
 def render_eval_frames(split: str, frames_per_scene: int, size=(320, 240), times=("day", "night")) -> list[dict]:
-    from fusemap.sim.dataset import sample_frames
-
     out = []
     for sf in sample_frames(split, frames_per_scene, size, times=times, seeds=(0,)):
         f = sf.frame
@@ -36,8 +36,6 @@ def render_eval_frames(split: str, frames_per_scene: int, size=(320, 240), times
 def evaluate_frames(model, frames: list[dict], center_threshold=None, threads: int = 1,
                     foreground_threshold=None) -> dict:
     """Mask AP and timing of ``model`` (an ``Instance2DModel`` or a path to one) on ``frames``."""
-    from fusemap.models.instance2d import Instance2DModel
-
     if not isinstance(model, Instance2DModel):
         model = Instance2DModel(model, threads=threads, center_threshold=center_threshold,
                                 foreground_threshold=foreground_threshold)

@@ -18,8 +18,10 @@ import time
 
 import numpy as np
 
-from fusemap.types.classes import LARGE_CLASSES, SMALL_CLASSES
 from fusemap.eval import Detection, GroundTruthBox, mean_average_precision
+from fusemap.models.branch3d import Branch3D
+from fusemap.sim.dataset import sample_frames
+from fusemap.types.classes import LARGE_CLASSES, SMALL_CLASSES
 
 MIN_VISIBLE = 100
 
@@ -58,9 +60,6 @@ def evaluate(methods=("segments", "votenet"), split: str = "test", frames_per_sc
              progress=None) -> dict:
     """Scores of each method on the same frames: ``{method: {all|small|large: {...},
     ms_per_frame, frames, detections}}`` plus ``frames`` and ``gt_boxes``."""
-    from fusemap.models.branch3d import Branch3D
-    from fusemap.sim.dataset import sample_frames
-
     branches = {m: Branch3D(m, threads=threads, **(branch_kwargs or {}).get(m, {})) for m in methods}
     dets = {m: [] for m in methods}
     secs = {m: 0.0 for m in methods}

@@ -31,11 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from fusemap.models import pointcls
+from fusemap.models.votenet import VoteNet
+from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose, nms_3d, transform_points, voxel_downsample
+from fusemap.perception.depthseg import NONE, DepthSegmentation, DepthSegParams, segment_depth, work_grid
+from fusemap.perception.rectify import POINT_VOXEL
 from fusemap.types import CLASS_LIST, LARGE_CLASSES, Cuboids, top_labels
 from fusemap.types.units import depth_metres
-from fusemap.perception.depthseg import NONE, DepthSegmentation, DepthSegParams, segment_depth, work_grid
-from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose, nms_3d, transform_points, voxel_downsample
-from fusemap.perception.rectify import POINT_VOXEL
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 METHODS = ("segments", "votenet")
@@ -100,12 +102,8 @@ class Branch3D:
         self.nms_iou, self.min_points, self.amodal = nms_iou, min_points, amodal
         self.model_path = Path(model_path) if model_path is not None else default_model_path(method)
         if method == "segments":
-            from fusemap.models.pointcls import PointClassifier
-
-            self.model = PointClassifier(self.model_path, threads)
+            self.model = pointcls.PointClassifier(self.model_path, threads)
         else:
-            from fusemap.models.votenet import VoteNet
-
             self.model = VoteNet(self.model_path, threads)
         self.default_floor_z = float(default_floor_z)
         self.work_width = work_width
@@ -167,8 +165,6 @@ class Branch3D:
                        pts)
 
     def _segments(self, seg, floor_z, T) -> Cuboids:
-        from fusemap.models import pointcls
-
         labels = seg.object_labels
         counts = seg.counts()
         labels = labels[counts[labels] >= self.min_points]

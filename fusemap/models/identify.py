@@ -15,6 +15,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fusemap.models.branch3d import Branch3D
+from fusemap.models.instance2d import Instance2DModel
+from fusemap.models.maskrcnn import MaskRCNNModel, category_map
 from fusemap.models.onnx_runtime import ModelError, load_session
 from fusemap.types.classes import CLASS_LIST
 
@@ -49,12 +52,9 @@ class Identity:
 
 def _wrapper(kind: str, path: Path):
     if kind == "instance2d":
-        from fusemap.models.instance2d import Instance2DModel
         return Instance2DModel(path)
     if kind == "maskrcnn":
-        from fusemap.models.maskrcnn import MaskRCNNModel
         return MaskRCNNModel(path)
-    from fusemap.models.branch3d import Branch3D
     return Branch3D(method=kind, model_path=path)
 
 
@@ -64,7 +64,6 @@ def _classes(kind: str, model) -> dict:
         return {"count": len(own), "same_as_ours": own == CLASS_LIST,
                 "not_ours": [c for c in own if c not in CLASS_LIST]}
     if kind == "maskrcnn":
-        from fusemap.models.maskrcnn import category_map
         table = category_map(model.categories)
         ours = sorted({CLASS_LIST[int(i)] for i in table if i >= 0})
         named = [c for c in model.categories if c not in ("N/A", "__background__")]

@@ -13,6 +13,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable
 
+import onnxruntime as ort
+
 CPU = "CPUExecutionProvider"
 _default_providers: tuple[str, ...] = (CPU,)
 
@@ -30,8 +32,8 @@ class ProviderError(ValueError):
 
 
 def parse_providers(providers: str | Iterable[str]) -> tuple[str, ...]:
-    """Provider names from a comma-separated string or a sequence, checked for form only (no
-    onnxruntime import: the settings of services without it use this too)."""
+    """Provider names from a comma-separated string or a sequence, checked for form only (whether
+    this onnxruntime has them is :func:`check_providers`)."""
     names = [p.strip() for p in (providers.split(",") if isinstance(providers, str) else providers)]
     names = [p for p in names if p]
     if not names:
@@ -47,8 +49,6 @@ def parse_providers(providers: str | Iterable[str]) -> tuple[str, ...]:
 
 def check_providers(providers: str | Iterable[str]) -> tuple[str, ...]:
     """:func:`parse_providers`, and each one available in the onnxruntime installed."""
-    import onnxruntime as ort
-
     names = parse_providers(providers)
     available = ort.get_available_providers()
     missing = [n for n in names if n not in available]
@@ -80,8 +80,6 @@ def load_session(path, threads: int = 1, inputs: dict[str, int] | None = None,
     refused as the wrong kind of model. Providers that are not available raise
     :class:`ProviderError`, and so does a session that could not take the first one.
     """
-    import onnxruntime as ort
-
     chosen = check_providers(providers if providers is not None else _default_providers)
     p = Path(path)
     if not p.is_file():

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fusemap.models.onnx_runtime import ModelError, load_session
+
 N_POINTS = 256
 N_FEATS = 8
 MIN_SCALE = 0.05
@@ -93,8 +95,6 @@ class PointClassifier:
     INPUTS = {"points": 3, "feats": 2}
 
     def __init__(self, path, threads: int = 1, batch: int = 64):
-        from fusemap.models.onnx_runtime import ModelError, load_session
-
         self.path = path
         self.session = load_session(path, threads, self.INPUTS)
         outs = {o.name for o in self.session.get_outputs()}

@@ -6,23 +6,24 @@
 
 Every 2D model has ``predict(rgb, depth) -> Instances2D``; every 3D method is a
 :class:`fusemap.models.branch3d.Branch3D` with ``predict(depth, K, T_map_cam, rgb) -> Cuboids``.
-Models are imported when loaded, so choosing one never imports the others.
+A model's file is read when it is loaded, so choosing one never opens the others' (importing
+the wrappers loads neither onnxruntime nor scipy: both wait until a model runs or segments).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from fusemap.models.branch3d import Branch3D
+from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel
+from fusemap.models.maskrcnn import MaskRCNNModel
+
 
 def _instance2d(path, threads):
-    from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel
-
     return Instance2DModel(path or DEFAULT_MODEL, threads=threads)
 
 
 def _maskrcnn(path, threads):
-    from fusemap.models.maskrcnn import MaskRCNNModel
-
     if not path:
         raise ValueError("the maskrcnn model needs the path of an ONNX export (FUSEMAP_DETECTOR2D_MODEL_PATH)")
     return MaskRCNNModel(path, threads=threads)
@@ -41,8 +42,6 @@ def load_2d(name: str = "instance2d", path: str | Path | None = None, threads: i
 
 def load_3d(method: str = "segments", path: str | Path | None = None, threads: int = 1):
     """The 3D branch with ``method`` (its model from ``path``, default the committed file)."""
-    from fusemap.models.branch3d import Branch3D
-
     if method not in METHODS_3D:
         raise ValueError(f"3D method must be one of {METHODS_3D}, got {method!r}")
     return Branch3D(method=method, threads=threads, model_path=path)

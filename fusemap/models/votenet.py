@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fusemap.models.onnx_runtime import ModelError, load_session
+
 N_POINTS = 4096
 N_SEEDS = 384
 K1, R1 = 16, 0.12
@@ -109,8 +111,6 @@ class VoteNet:
 
     def __init__(self, path, threads: int = 1, min_objectness: float = 0.5, cluster_frac: float = 0.3,
                  min_votes: int = 2):
-        from fusemap.models.onnx_runtime import ModelError, load_session
-
         self.path = path
         self.session = load_session(path, threads, self.INPUTS)
         outs = {o.name for o in self.session.get_outputs()}

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from proto.checks import GeometryError, check_intrinsics, check_pose
+from fusemap.types.checks import GeometryError, check_intrinsics, check_pose
 
-__all__ = ["GeometryError", "check_intrinsics", "check_pose"]  # re-exported: the one definition is the wire contract's
+__all__ = ["GeometryError", "check_intrinsics", "check_pose"]  # re-exported: the one definition is the vocabulary's
 
 
 def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:

@@ -420,9 +420,9 @@ def _free_regions(free: np.ndarray) -> tuple[np.ndarray, int]:
     """Label (H, W) intp the 4-connected regions of the ``free`` pixels 1..R in raster order of
     their first pixel (0 elsewhere), with scipy.ndimage.label; returns the labels and R.
 
-    scipy is imported here, not with the module: the API service imports this module (through
-    fusion's mode list) but never segments, and its image has no scipy."""
-    from scipy import ndimage
+    scipy is imported here, not with the module: the API service and the job coordinator import
+    this module (through fusion's settings) but never segment, and their images have no scipy."""
+    from scipy import ndimage  # lazy: scipy, not in the api or mapper images
 
     labels = np.zeros(free.shape, np.intp)
     n = ndimage.label(free, output=labels)

@@ -2,9 +2,10 @@
 
 The configuration comes from the ``FUSEMAP_ZENOH_*`` settings (read once, by
 :class:`fusemap.runtime.settings.ServiceSettings`, whose :meth:`~fusemap.runtime.settings.ServiceSettings.bus`
-builds a :class:`BusConfig`): the session mode (``client`` by default), the endpoints to connect
-to (default ``tcp/127.0.0.1:7447``, the local router), to listen on (routers), or a zenoh JSON5
-file that replaces all of these; and the bus credentials (``FUSEMAP_ZENOH_USER`` and the password
+builds a :class:`BusConfig`; this module reads no settings, the settings build on it): the
+session mode (``client`` by default), the endpoints to connect to (default
+``tcp/127.0.0.1:7447``, the local router), to listen on (routers), or a zenoh JSON5 file that
+replaces all of these; and the bus credentials (``FUSEMAP_ZENOH_USER`` and the password
 in ``FUSEMAP_ZENOH_PASSWORD_FILE``: zenoh's user/password authentication, added to a configuration
 file too). The router of ``docker-compose.yml`` authenticates every session and lets each user
 (a role: api, source, fusion, mapper, detector2d, detector3d, bridge, admin) use only its own keys:
@@ -23,6 +24,7 @@ import json
 import time
 from dataclasses import dataclass, field
 
+import zenoh
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -37,8 +39,6 @@ class BusConfig:
     password: str | None = field(default=None, repr=False)
 
     def zenoh_config(self):
-        import zenoh
-
         if self.config_file:
             c = zenoh.Config.from_file(self.config_file)
         else:
@@ -55,16 +55,9 @@ class BusConfig:
         return c
 
 
-def open_session(config: BusConfig | None = None):
-    """A zenoh session per ``config`` (default: the ``FUSEMAP_ZENOH_*`` settings of the
-    environment; a bad value raises :class:`~fusemap.runtime.settings.SettingsError`). Close it
-    when done."""
-    import zenoh
-
-    if config is None:
-        from fusemap.runtime.settings import ServiceSettings, load
-
-        config = load(ServiceSettings).bus()
+def open_session(config: BusConfig):
+    """A zenoh session per ``config`` (a service's: ``settings.bus()``, the ``FUSEMAP_ZENOH_*``
+    settings it read). Close it when done."""
     return zenoh.open(config.zenoh_config())
 
 
@@ -75,8 +68,6 @@ def open_router(listen: list[str], config_file: str | None = None, users_file: s
     control), with its listen endpoints replaced by ``listen`` and, given ``users_file``, its
     user/password dictionary by that file (``user:password`` lines). Without it: a router that
     takes any client and lets it use any key."""
-    import zenoh
-
     if config_file is None:
         return open_session(BusConfig(mode="router", connect=[], listen=list(listen)))
     c = zenoh.Config.from_file(str(config_file))
@@ -91,8 +82,6 @@ def publish(session, key: str, payload: bytes) -> None:
     """Put with congestion control BLOCK: a frame, a result or a control must never be dropped
     because a queue was momentarily full (zenoh's default for puts is DROP). Back-pressure is
     bounded upstream (the job runner's window), so blocking is short."""
-    import zenoh
-
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
 

@@ -13,6 +13,8 @@ from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
+import zenoh
+
 from fusemap.runtime.bus import payload_bytes
 from fusemap.runtime.liveness import track_workers
 from proto import keys
@@ -145,8 +147,6 @@ class Dispatcher:
             self._send(worker, rid, task)
 
     def _send(self, worker: str, rid: int, task: _Task) -> None:
-        import zenoh
-
         state = {"answered": False}
 
         def on_reply(reply) -> None:

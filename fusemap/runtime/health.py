@@ -13,14 +13,14 @@ from __future__ import annotations
 import socket
 import sys
 
+from fusemap.runtime.bus import open_session
+from fusemap.runtime.settings import ServiceSettings, SettingsError, load
+from proto import keys
+
 
 def alive(service: str, settings=None) -> bool:
     """Whether this host's instance of ``service`` holds its liveliness token (``settings``:
     default, the environment's :class:`~fusemap.runtime.settings.ServiceSettings`)."""
-    from fusemap.runtime.bus import open_session
-    from fusemap.runtime.settings import ServiceSettings, load
-    from proto import keys
-
     settings = settings if settings is not None else load(ServiceSettings)
     me = settings.instance or None
     prefix = me or socket.gethostname()
@@ -35,8 +35,6 @@ def alive(service: str, settings=None) -> bool:
 
 
 def main(argv=None) -> int:
-    from fusemap.runtime.settings import SettingsError
-
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
         print("usage: python -m fusemap.runtime.health SERVICE", file=sys.stderr)

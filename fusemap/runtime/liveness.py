@@ -21,6 +21,8 @@ import logging
 import threading
 from typing import Callable, Iterable
 
+import zenoh
+
 from proto import keys
 
 log = logging.getLogger("fusemap.runtime.liveness")
@@ -38,8 +40,6 @@ class LivenessTracker:
 
     def __init__(self, session, selector: str, parse: Callable[[str], tuple[str, str]],
                  on_change: OnChange | None = None):
-        import zenoh
-
         self._put = zenoh.SampleKind.PUT
         self._parse = parse
         self._on_change = on_change

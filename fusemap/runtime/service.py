@@ -22,7 +22,8 @@ from fusemap.runtime.bus import BusConfig, open_session
 from fusemap.runtime.logs import log_event, setup_logging
 from fusemap.runtime.metrics import Metrics
 from fusemap.runtime.settings import ServiceSettings, SettingsError, load
-from proto import keys
+from fusemap.runtime.wire import frame_from_message
+from proto import ErrorReply, FrameMessage, ProtoError, keys
 
 
 class Service:
@@ -129,9 +130,6 @@ class Worker(Service, abc.ABC):
         self.runner.submit(self._answer, query)
 
     def _answer(self, query) -> None:
-        from fusemap.runtime.wire import frame_from_message
-        from proto import ErrorReply, FrameMessage, ProtoError
-
         request = query.payload.to_bytes() if query.payload is not None else b""
         self.metrics.inc("request_bytes_total", len(request))
         try:

@@ -11,15 +11,17 @@ Settings shared by every service (the bus, logs, the instance id) live in
 
 from __future__ import annotations
 
+import argparse
 import os
 import socket
+import sys
 from pathlib import Path
 from typing import Literal, TypeVar
 
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from fusemap.mapping.evidence import MapperSettings
+from fusemap.runtime.access import read_password
 from fusemap.runtime.bus import DEFAULT_ROUTER, BusConfig
 
 PREFIX = "FUSEMAP_"
@@ -80,8 +82,6 @@ class ServiceSettings(_Settings):
             raise SettingsError(f"{user_var}={self.zenoh_user!r}: a bus user has no ':' and no surrounding blanks")
         if self.zenoh_password_file is None:
             raise SettingsError(f"{user_var} is set but {file_var} is not: name the file that holds its password")
-        from fusemap.runtime.access import read_password
-
         try:
             return self.zenoh_user, read_password(self.zenoh_password_file)
         except (OSError, ValueError) as e:
@@ -149,8 +149,10 @@ class FusionServiceSettings(ServiceSettings):
 class MapperServiceSettings(ServiceSettings):
     state_dir: Path = Field(Path("state/mapper"), description="folder where the mapper keeps every job's map")
     mapper_grace: float = Field(30.0, gt=0, description="seconds after end-of-stream before a map completes with the frames it has")
-    mapper_min_existence: float = Field(MapperSettings.min_existence, gt=0, lt=1, description="existence probability an object needs to stay in a completed map (from the frames that saw its place and detected it or not)")
-    mapper_size_prior: bool = Field(MapperSettings.size_prior, description="bound each box by its class's size range in the train split (fusemap/mapping/class_sizes.json): off for objects sized unlike ours")
+    # plain values: the mapper builds its fusemap.mapping.MapperSettings from them (a test keeps these
+    # defaults the map's own)
+    mapper_min_existence: float = Field(0.7, gt=0, lt=1, description="existence probability an object needs to stay in a completed map (from the frames that saw its place and detected it or not)")
+    mapper_size_prior: bool = Field(True, description="bound each box by its class's size range in the train split (fusemap/mapping/class_sizes.json): off for objects sized unlike ours")
     mapper_save_interval: float = Field(1.0, ge=0, description="most seconds between saves of a changing map")
 
 
@@ -254,9 +256,6 @@ def with_table(doc: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     """``python -m fusemap.runtime.settings``: print the table; ``--write FILE``: rewrite the
     block between the markers of FILE (docs/configuration.md)."""
-    import argparse
-    import sys
-
     ap = argparse.ArgumentParser(prog="python -m fusemap.runtime.settings",
                                  description="the FUSEMAP_* settings as a markdown table")
     ap.add_argument("--write", metavar="FILE", help="rewrite the generated block of FILE instead of printing")

@@ -3,20 +3,44 @@
 The one place a message becomes a Frame, Instances2D, Cuboids or MapObjects and back, so the
 services and the API use the vocabulary and only this module knows both sides. Depth travels as
 uint16 millimetres and is metres in memory.
+
+The wire contract checks a message's form (``proto``: fields, dtypes, shapes, ranges, one class
+count throughout a message); what the values mean is the vocabulary's, and this module checks it
+as it converts: the class list a message's ``class_list`` id names (:data:`fusemap.types.CLASS_LISTS`)
+and its number of classes, the provenance names (:data:`fusemap.types.PROVENANCE`). A message that
+fails raises :class:`proto.ProtoError` naming the field, as a decoder would.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from fusemap.types import Camera, Cuboids, DepthView, Frame, Instances2D, MapObjects
+from fusemap.types import CLASS_LISTS, PROVENANCE, Camera, Cuboids, DepthView, Frame, Instances2D, MapObjects
 from fusemap.types.units import depth_to_m, depth_to_units
 from proto import (
-    CLASS_LISTS, Detection2D, Detections2D, Detections3D, FrameMessage, FusedDetections, MapObject, MapSnapshot,
-    MapUpdate,
+    Detection2D, Detections2D, Detections3D, FrameMessage, FusedDetections, MapObject, MapSnapshot, MapUpdate,
+    ProtoError,
 )
 from proto import keys
-from proto.messages import PROVENANCE, MapObjectRows
+from proto.messages import MapObjectRows
+
+
+# -- what a message's values mean ------------------------------------------------------------------
+def class_list_of(msg) -> tuple[str, ...]:
+    """The class list a message's ``class_list`` id names; ProtoError when the vocabulary has none
+    of that id."""
+    try:
+        return CLASS_LISTS[msg.class_list]
+    except KeyError:
+        raise ProtoError("class_list", f"{msg.class_list!r} is not one of {sorted(CLASS_LISTS)}") from None
+
+
+def _over(class_list: tuple[str, ...], msg, field: str, probs) -> None:
+    """ProtoError naming ``field`` unless its probability rows are over ``class_list``'s classes."""
+    p = np.asarray(probs)
+    if p.size and p.shape[-1] != len(class_list):
+        raise ProtoError(field, f"probability vectors over {p.shape[-1]} classes, but class list "
+                                f"{msg.class_list!r} has {len(class_list)}")
 
 
 # -- frames ---------------------------------------------------------------------------------------
@@ -51,8 +75,10 @@ def instances_message(job: str, seq: int, inst: Instances2D, worker: str = "") -
 
 def instances_from_message(msg: Detections2D) -> Instances2D:
     """The instances a message carries, with full-image masks."""
-    class_list = CLASS_LISTS[msg.class_list]
+    class_list = class_list_of(msg)
     n = len(msg.instances)
+    if n:
+        _over(class_list, msg, "instances[0].probs", msg.instances[0].probs)   # one width: the decoder's check
     boxes = np.array([d.box for d in msg.instances], np.float32).reshape(n, 4)
     probs = np.array([d.probs for d in msg.instances], np.float32).reshape(n, len(class_list))
     scores = np.array([d.score for d in msg.instances], np.float32)
@@ -104,10 +130,15 @@ def view_from_message(msg: FusedDetections) -> DepthView | None:
 
 def cuboids_from_message(msg: Detections3D | FusedDetections) -> Cuboids:
     """The cuboids of a 3D branch's reply (provenance ``3d``) or of a fused frame."""
+    class_list = class_list_of(msg)
+    _over(class_list, msg, "probs", msg.probs)
     provenance = getattr(msg, "provenance", None)
-    return Cuboids(msg.centroids, msg.extents, msg.probs, msg.scores,
-                   np.full(len(msg.scores), "3d") if provenance is None else np.array(provenance, "<U4"),
-                   getattr(msg, "support", None), CLASS_LISTS[msg.class_list], getattr(msg, "points", None))
+    if provenance is None:
+        provenance = ["3d"] * len(msg.scores)
+    elif any(p not in PROVENANCE for p in provenance):
+        raise ProtoError("provenance", f"must be {len(msg.scores)} entries of {PROVENANCE}")
+    return Cuboids(msg.centroids, msg.extents, msg.probs, msg.scores, np.array(provenance, "<U4").reshape(-1),
+                   getattr(msg, "support", None), class_list, getattr(msg, "points", None))
 
 
 # -- maps -----------------------------------------------------------------------------------------
@@ -139,6 +170,9 @@ def provenance_of(obj: MapObject) -> dict | None:
     ``both`` or None) and ``branch_counts``."""
     if obj.sightings is None and obj.branch_counts is None:
         return None
+    if obj.branch_counts is not None and len(obj.branch_counts) != len(PROVENANCE):
+        raise ProtoError("branch_counts", f"must count the {len(PROVENANCE)} branches {PROVENANCE}, "
+                                          f"got {len(obj.branch_counts)}")
     rows = np.zeros((0, 2), np.int64) if obj.sightings is None else np.asarray(obj.sightings).reshape(-1, 2)
     counts = np.zeros(len(PROVENANCE), np.int64) if obj.branch_counts is None else obj.branch_counts
     return {"frames": sorted({int(q) for q, _ in rows}),
@@ -149,9 +183,10 @@ def provenance_of(obj: MapObject) -> dict | None:
 def map_objects(msg: MapSnapshot | MapUpdate) -> MapObjects:
     """The map objects of a snapshot (the whole map) or an update (the objects that changed)."""
     items = msg.objects if isinstance(msg, MapSnapshot) else msg.changed
-    class_list = CLASS_LISTS[msg.class_list]
+    class_list = class_list_of(msg)
     n = len(items)
     if isinstance(items, MapObjectRows) and not items.materialised:     # its arrays, copied (writable)
+        _over(class_list, msg, "probs", items.probs)
         return MapObjects(np.array(items.centroids, np.float64).reshape(n, 3),
                           np.array(items.extents, np.float64).reshape(n, 3),
                           np.array(items.probs, np.float32).reshape(n, len(class_list)), np.ones(n, np.float32),
@@ -160,8 +195,11 @@ def map_objects(msg: MapSnapshot | MapUpdate) -> MapObjects:
                           first_seq=np.array(items.first_seq, np.int64), last_seq=np.array(items.last_seq, np.int64))
     col = lambda name, dtype, width=None: np.array([getattr(o, name) for o in items], dtype).reshape(  # noqa: E731
         (n,) if width is None else (n, width))
+    probs = (np.array([o.probs for o in items], np.float32).reshape(n, -1) if n
+             else np.zeros((0, len(class_list)), np.float32))
+    _over(class_list, msg, "probs", probs)
     return MapObjects(col("centroid", np.float64, 3), col("extent", np.float64, 3),
-                      col("probs", np.float32, len(class_list)), np.ones(n, np.float32), None, None, class_list,
+                      probs, np.ones(n, np.float32), None, None, class_list,
                       ids=col("id", np.int64), observations=col("observations", np.int64),
                       first_seq=col("first_seq", np.int64), last_seq=col("last_seq", np.int64))
 

@@ -22,7 +22,7 @@ JPEG_SIGNATURE = b"\xff\xd8\xff"
 
 
 def _open3d():
-    import open3d
+    import open3d  # lazy: open3d, only the source service and the CLI read images; the API must not load it
 
     return open3d
 

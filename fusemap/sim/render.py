@@ -101,7 +101,7 @@ class Renderer:
     def __init__(self, vertices, triangles, tri_instance, tri_material, materials, instance_class,
                  lights: list[Light], ambient: float, night: bool, background_class: int,
                  sensor: DepthSensor = DepthSensor(), wear: float = 0.0):
-        import open3d as o3d
+        import open3d as o3d  # lazy: open3d, only where a scene is rendered (the API imports the scene list)
 
         self._o3d = o3d
         self.scene = o3d.t.geometry.RaycastingScene()

@@ -3,15 +3,25 @@
 The order is BenchBot's, so a probability vector from FuseMap lines up with one from the RVSU
 challenge without reordering. Synonyms are BenchBot's too; they are used to reconcile the class
 lists of results and ground truth and to map other label sets (COCO) onto ours.
+
+Messages name their class list by id (``class_list: "benchbot"``) and carry probability vectors
+indexed by it; :data:`CLASS_LISTS` is what each id means, and :mod:`fusemap.runtime.wire` checks a
+message against it when it converts one. The wire contract (``proto``) holds no class names.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from proto.classes import BENCHBOT
-
-CLASS_LIST: tuple[str, ...] = BENCHBOT
+CLASS_LIST: tuple[str, ...] = (
+    "bottle", "cup", "knife", "bowl", "wine glass", "fork", "spoon", "banana",
+    "apple", "orange", "cake", "potted plant", "mouse", "keyboard", "laptop",
+    "cell phone", "book", "clock", "chair", "table", "couch", "bed", "toilet",
+    "tv", "microwave", "toaster", "refrigerator", "oven", "sink", "person",
+    "background",
+)
+# the class lists a message's ``class_list`` id can name, by that id
+CLASS_LISTS: dict[str, tuple[str, ...]] = {"benchbot": CLASS_LIST}
 BACKGROUND = "background"
 CLASS_IDS: dict[str, int] = {name: i for i, name in enumerate(CLASS_LIST)}
 OBJECT_CLASSES: tuple[str, ...] = CLASS_LIST[:-1]

@@ -26,7 +26,9 @@ import numpy as np
 
 from fusemap.types.classes import CLASS_LIST, top_labels
 
-from proto.messages import PROVENANCE
+# the branches a detection can come from; messages carry these names (fused detections) or their
+# index (a map object's sightings and branch counts, in this order)
+PROVENANCE: tuple[str, ...] = ("2d", "3d", "both")
 
 
 def _rows(name: str, a, dtype, width: int | None, n: int | None) -> np.ndarray:

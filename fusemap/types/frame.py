@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fusemap.types.checks import check_intrinsics, check_pose
 from fusemap.types.units import depth_to_units
-from proto.checks import check_intrinsics, check_pose
 
 
 @dataclass(frozen=True)

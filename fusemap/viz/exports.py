@@ -23,6 +23,10 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
+import trimesh
+from trimesh.exchange.gltf import export_glb
+from trimesh.exchange.ply import export_ply
+from trimesh.visual.material import PBRMaterial
 
 from fusemap.viz.palette import class_rgb
 
@@ -49,8 +53,6 @@ def box_vertices(centroid: Sequence[float], extent: Sequence[float]) -> np.ndarr
 
 
 def _box_mesh(obj: Mapping, alpha: float):
-    import trimesh
-
     rgba = np.append(class_rgb(obj["class"]), int(round(alpha * 255))).astype(np.uint8)
     mesh = trimesh.Trimesh(box_vertices(obj["centroid"], obj["extent"]), _FACES.copy(), process=False,
                            vertex_colors=np.tile(rgba, (8, 1)))
@@ -60,9 +62,6 @@ def _box_mesh(obj: Mapping, alpha: float):
 def map_scene(objects: Iterable[Mapping], points: Mapping[int, np.ndarray] | None = None):
     """A :class:`trimesh.Scene` of the map: a root node ``map`` (z-up to y-up) and one box node
     per object (and a point-cloud node per object with points)."""
-    import trimesh
-    from trimesh.visual.material import PBRMaterial
-
     scene = trimesh.Scene(base_frame="world")
     scene.graph.update(frame_from="world", frame_to=ROOT, matrix=Z_UP_TO_Y_UP)
     for obj in objects:
@@ -85,16 +84,11 @@ def map_scene(objects: Iterable[Mapping], points: Mapping[int, np.ndarray] | Non
 
 def glb_bytes(objects: Iterable[Mapping], points: Mapping[int, np.ndarray] | None = None) -> bytes:
     """The map as glTF binary (see the module's description)."""
-    from trimesh.exchange.gltf import export_glb
-
     return export_glb(map_scene(objects, points))
 
 
 def ply_bytes(objects: Iterable[Mapping]) -> bytes:
     """The map as binary PLY (see the module's description)."""
-    import trimesh
-    from trimesh.exchange.ply import export_ply
-
     objects = list(objects)
     n = len(objects)
     vertices = np.zeros((8 * n, 3), np.float64)

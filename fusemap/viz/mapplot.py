@@ -28,6 +28,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from fusemap.eval import evaluate
 from fusemap.types.classes import CLASS_LIST
 from fusemap.viz.palette import MISSED_HEX, class_hex
 
@@ -63,8 +64,6 @@ def judge(objects: Sequence[Mapping], ground_truth: Mapping | None, class_list: 
     """TP / FP of each map object and the missed ground truth, by OMQ's own assignment."""
     if ground_truth is None:
         return Judged([None] * len(objects))
-    from fusemap.eval import evaluate
-
     r = evaluate(results_document(objects, class_list), dict(ground_truth))
     kinds = [FP] * len(objects)
     for p in r.pairs:
@@ -76,7 +75,7 @@ def judge(objects: Sequence[Mapping], ground_truth: Mapping | None, class_list: 
 
 
 def _rect(ax, centroid, extent, **style):
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Rectangle  # lazy: matplotlib, drawing only (judge() and Judged need none)
 
     (cx, cy), (ex, ey) = centroid[:2], extent[:2]
     ax.add_patch(Rectangle((cx - ex / 2, cy - ey / 2), ex, ey, fill=False, **style))
@@ -111,7 +110,7 @@ def _bounds(objects, gt_objects, room, path) -> tuple[float, float, float, float
 
 
 def _setup_axes(ax, bounds, room, path, subtitle, ylabel: bool):
-    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar  # lazy: matplotlib, drawing only
 
     x0, x1, y0, y1 = bounds
     ax.set_xlim(x0, x1)
@@ -170,7 +169,7 @@ def _draw_map(ax, objects, rows, kind, quality=None):
 
 
 def _legends(fig, x: float, objects, gt_objects, judged: Judged, room: bool, path: bool):
-    from matplotlib.lines import Line2D
+    from matplotlib.lines import Line2D  # lazy: matplotlib, drawing only
 
     n_map = Counter(o["class"] for o in objects)
     n_gt = Counter(o["class"] for o in gt_objects)
@@ -239,7 +238,7 @@ def map_figure(objects: Sequence[Mapping], ground_truth: Mapping | None = None, 
     """The figure (see the module's description) and what was judged; ``room`` is the walls'
     (width, depth) centred on the origin, ``camera_path`` (N, 2) the camera's x, y. ``judged``
     (an evaluation made elsewhere, e.g. the API's, by the same indices) replaces :func:`judge`."""
-    from matplotlib.figure import Figure          # no pyplot: no GUI backend, no global state
+    from matplotlib.figure import Figure  # lazy: matplotlib, drawing only; no pyplot: no GUI backend, no global state
 
     objects = list(objects)
     gt_objects = list(ground_truth["objects"]) if ground_truth is not None else []
@@ -294,7 +293,7 @@ def map_figure(objects: Sequence[Mapping], ground_truth: Mapping | None = None, 
 
 def write_map_png(path: str | Path, objects: Sequence[Mapping], ground_truth: Mapping | None = None, **kwargs) -> Judged:
     """Draw :func:`map_figure` into a PNG at ``path``; what was judged (kinds, missed, scores)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: matplotlib, drawing only
 
     fig, judged = map_figure(objects, ground_truth, **kwargs)
     FigureCanvasAgg(fig)

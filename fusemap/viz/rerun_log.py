@@ -37,7 +37,7 @@ class RerunMissing(RuntimeError):
 
 def _rerun():
     try:
-        import rerun
+        import rerun  # lazy: rerun-sdk, optional (pip install rerun-sdk)
     except ImportError:
         raise RerunMissing("--rerun needs rerun-sdk: pip install rerun-sdk") from None
     return rerun
@@ -127,7 +127,7 @@ def open_recording(path: str | Path, name: str = "fusemap") -> RerunRecording:
 def recording_summary(path: str | Path) -> dict[str, int]:
     """Rows logged per entity path in an ``.rrd`` file, read back with rerun's reader."""
     _rerun()
-    from rerun.chunk import RrdReader
+    from rerun.chunk import RrdReader  # lazy: rerun-sdk, optional
 
     rows: dict[str, int] = {}
     for line in RrdReader(str(path)).stream().collect().summary().splitlines():
@@ -140,7 +140,7 @@ def recording_summary(path: str | Path) -> dict[str, int]:
 def logged_boxes(path: str | Path, entity: str = "world/map") -> dict[int, list[str]]:
     """The labels of the boxes logged at ``entity``, by frame, read back from an ``.rrd`` file."""
     _rerun()
-    from rerun.chunk import RrdReader
+    from rerun.chunk import RrdReader  # lazy: rerun-sdk, optional
 
     out: dict[int, list[str]] = {}
     for chunk in RrdReader(str(path)).stream():

@@ -54,7 +54,8 @@ from fusemap.runtime.seq_ranges import compact_ranges
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import MapperServiceSettings
 from fusemap.runtime.wire import cuboids_from_message, map_object_list, map_query_options, view_from_message
-from proto import CLASS_LISTS, Control, ErrorReply, FusedDetections, MapSnapshot, MapUpdate, ProtoError, keys
+from fusemap.types import CLASS_LIST
+from proto import Control, ErrorReply, FusedDetections, MapSnapshot, MapUpdate, ProtoError, keys
 
 
 class Expectation(NamedTuple):
@@ -147,7 +148,7 @@ class MapperService(Service):
     # -- handlers ----------------------------------------------------------------------------
     def _map(self, job: str) -> ObjectMap:
         if job not in self.maps:
-            self.maps[job] = ObjectMap(job, CLASS_LISTS["benchbot"], self.map_settings)
+            self.maps[job] = ObjectMap(job, CLASS_LIST, self.map_settings)
             self.metrics.set("maps", len(self.maps))
         return self.maps[job]
 
@@ -157,6 +158,7 @@ class MapperService(Service):
             msg = FusedDetections.decode(sample.payload.to_bytes())
             if msg.job != keys.parse_job(key):
                 raise ProtoError("job", f"{msg.job!r} does not match the key's job")
+            detections = cuboids_from_message(msg)         # its class list and provenance, as the map's types
         except (ProtoError, ValueError) as e:
             self.bad_message(key, e)
             return
@@ -171,7 +173,7 @@ class MapperService(Service):
             if m.complete:
                 self.metrics.inc("late_frames_total", help="fused frames of a complete map: ignored")
                 return
-            self._integrate(m, self._order_of(m).push(msg.seq, msg, time.monotonic()))
+            self._integrate(m, self._order_of(m).push(msg.seq, (msg, detections), time.monotonic()))
             self._maybe_finish(msg.job)
 
     def _order_of(self, m: ObjectMap) -> InOrder:
@@ -189,11 +191,12 @@ class MapperService(Service):
         return order
 
     def _integrate(self, m: ObjectMap, due: list) -> None:
-        """Integrate fused frames (as :class:`InOrder` releases them), publish and save."""
-        for _, msg in due:
+        """Integrate fused frames (as :class:`InOrder` releases them: each a fused message and its
+        detections), publish and save."""
+        for _, (msg, detections) in due:
             t0 = time.perf_counter()
             try:
-                change = m.integrate(msg.seq, cuboids_from_message(msg), pose=msg.T_map_cam,
+                change = m.integrate(msg.seq, detections, pose=msg.T_map_cam,
                                      view=view_from_message(msg),
                                      selected=selects_proposals(msg.mode) and "detector2d" not in msg.late)
             except ValueError as e:      # e.g. probabilities over another class list

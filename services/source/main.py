@@ -64,6 +64,10 @@ import numpy as np
 
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
+from fusemap.sequence import OutsideRoot, SequenceError, open_sequence
+from fusemap.sim.generate import GenerationCancelled, generate_sequence, parse_size
+from fusemap.sim.scenes import parse_scene
+from fusemap.sim.world import World
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import SourceServiceSettings
 from fusemap.runtime.wire import frame_message
@@ -176,10 +180,6 @@ def check_synthetic(request: SourceRequest, max_pixels: int | None = None) -> tu
     """The scene name and the synthetic options checked, and the job's size against
     ``max_pixels``; Refused(bad_request) naming the field. Returns the frame count (the scene's
     default when the options name none) and the (width, height); nothing is rendered."""
-    from fusemap.sim.generate import parse_size
-    from fusemap.sim.scenes import parse_scene
-    from fusemap.sim.world import World
-
     try:
         parse_scene(request.source)
     except ValueError as e:
@@ -284,7 +284,6 @@ class SourceService(Service):
 
     def _open_sequence(self, path: Path):
         """The sequence at ``path``, every file of it inside the data root; Refused otherwise."""
-        from fusemap.sequence import OutsideRoot, SequenceError, open_sequence
         try:
             return open_sequence(path, within=self.data_root)
         except OutsideRoot as e:
@@ -299,7 +298,6 @@ class SourceService(Service):
 
     def _describe(self, error: Exception) -> str:
         """An error's message as a client may read it: paths relative to the data root."""
-        from fusemap.sequence import SequenceError
         if isinstance(error, SequenceError):
             return self._relative(error.relative_to(self.data_root))
         return self._relative(str(error))
@@ -322,7 +320,6 @@ class SourceService(Service):
         ``stop`` is asked while waiting for another job rendering the same scene and before each
         frame rendered: Cancelled when it says so (the half-written cache has no
         ``sequence.json``, so it is rendered again next time)."""
-        from fusemap.sim.generate import GenerationCancelled, generate_sequence, parse_size
         o = request.options
         size = parse_size(o.get("size", DEFAULT_SIZE))
         name = (f"{request.source.replace(':', '_')}-s{o.get('seed', 0)}-{size[0]}x{size[1]}"
@@ -350,7 +347,6 @@ class SourceService(Service):
         self._count_streams()
         try:
             if stream.sequence is None:
-                from fusemap.sequence import open_sequence
                 stream.path = self._synthetic(request, lambda: stream.cancel.is_set() or self.stopped.is_set())
                 stream.sequence = open_sequence(stream.path, within=self.data_root)
             seq = stream.sequence
@@ -487,7 +483,6 @@ class SourceService(Service):
             return resend.sequence
         request = resend.request
         if request.kind == "synthetic":
-            from fusemap.sequence import open_sequence
             path = self._synthetic(request, lambda: resend.cancel.is_set() or self.stopped.is_set())
             return open_sequence(path, within=self.data_root)
         return self._open_sequence(self._resolve(request.source))

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from fusemap.mapping import MapperSettings
 from fusemap.runtime import settings as S
 from fusemap.runtime.settings import (
     ApiSettings, FusionServiceSettings, MapperServiceSettings, ServiceSettings, SettingsError, env_name, load,
@@ -62,6 +63,14 @@ def test_a_bad_value_raises_settings_error_naming_the_variable(monkeypatch, cls,
 def test_a_bad_override_is_named_as_its_variable_too():
     with pytest.raises(SettingsError, match=r"^FUSEMAP_MAPPER_MIN_EXISTENCE=0: "):
         load(MapperServiceSettings, mapper_min_existence=0)
+
+
+def test_the_mapper_service_defaults_are_the_maps_own():
+    # the settings hold plain values (they import nothing of the mapping layer); the mapper builds
+    # its MapperSettings from them, so with nothing set it maps exactly as the library does
+    s = load(MapperServiceSettings)
+    assert (s.mapper_min_existence, s.mapper_size_prior) == (MapperSettings().min_existence,
+                                                               MapperSettings().size_prior) == (0.7, True)
 
 
 def test_overrides_beat_the_environment(monkeypatch):

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fusemap.runtime import wire
 from fusemap.runtime.wire_segmentation import segmentation_from_message
-from fusemap.types import CLASS_IDS, CLASS_LIST, Cuboids, Frame, Instances2D, MapObjects
-from proto import Detections2D, Detections3D, FrameMessage, FusedDetections, MapSnapshot
+from fusemap.types import CLASS_IDS, CLASS_LIST, Cuboids, Frame, GeometryError, Instances2D, MapObjects
+from proto import (Detection2D, Detections2D, Detections3D, FrameMessage, FusedDetections, MapObject, MapSnapshot,
+                   ProtoError)
 
 C = len(CLASS_LIST)
 
@@ -157,3 +159,66 @@ def test_map_rows_travel_as_arrays_and_read_as_map_objects():
     assert wire.map_objects(again).observations.tolist() == [8, 2, 3]
     empty = MapSnapshot.decode(MapSnapshot("j", wire.map_object_list(objs[[]]), 0, False).encode())
     assert len(empty.objects) == 0 and len(wire.map_objects(empty)) == 0
+
+
+def _uniform(n, classes=C):
+    return np.full((n, classes), 1.0 / classes, np.float32)
+
+
+def _fused(provenance=("2d", "both"), probs=None, class_list="benchbot"):
+    n = len(provenance)
+    return FusedDetections("j", 3, 0.0, "fused", np.zeros((n, 3)), np.ones((n, 3)),
+                           _uniform(n) if probs is None else probs, np.full(n, 0.5, np.float32), list(provenance),
+                           class_list=class_list)
+
+
+@pytest.mark.parametrize("message, convert, field, words", [
+    (_fused(class_list="coco"), wire.cuboids_from_message, "class_list", "'coco' is not one of ['benchbot']"),
+    (_fused(("2d", "laser")), wire.cuboids_from_message, "provenance", "must be 2 entries of ('2d', '3d', 'both')"),
+    (_fused(probs=_uniform(2, C - 1)), wire.cuboids_from_message, "probs",
+     f"over {C - 1} classes, but class list 'benchbot' has {C}"),
+    (Detections3D("j", 3, np.zeros((1, 3)), np.ones((1, 3)), _uniform(1, 5), np.ones(1, np.float32), np.ones(1)),
+     wire.cuboids_from_message, "probs", f"over 5 classes, but class list 'benchbot' has {C}"),
+    (Detections2D("j", 3, 8, 8, [Detection2D((0, 0, 2, 2), np.ones((2, 2), bool), _uniform(1, 4)[0], 0.5)]),
+     wire.instances_from_message, "instances[0].probs", f"over 4 classes, but class list 'benchbot' has {C}"),
+    (MapSnapshot("j", [MapObject(1, np.zeros(3), np.ones(3), _uniform(1)[0], 1, 0, 0)], class_list="coco"),
+     wire.map_objects, "class_list", "'coco' is not one of ['benchbot']"),
+    (MapSnapshot("j", [MapObject(1, np.zeros(3), np.ones(3), _uniform(1, 3)[0], 1, 0, 0)]),
+     wire.map_objects, "probs", f"over 3 classes, but class list 'benchbot' has {C}"),
+])
+def test_what_a_message_means_is_checked_where_it_is_converted(message, convert, field, words):
+    """The wire contract checks a message's form; the class list its id names, the number of
+    classes that list has and the provenance names are the vocabulary's, and the converter
+    refuses a message against them as a decoder would: ProtoError naming the field."""
+    decoded = type(message).decode(message.encode())           # well-formed: the wire takes it
+    with pytest.raises(ProtoError) as e:
+        convert(decoded)
+    assert e.value.field == field and words in str(e.value)
+
+
+def test_a_map_objects_branch_counts_are_over_the_vocabularys_branches():
+    obj = MapObject(1, np.zeros(3), np.ones(3), _uniform(1)[0], 2, 0, 1,
+                    sightings=np.array([[0, 1], [1, 0]], np.int64), branch_counts=np.array([1, 1], np.int64))
+    back = MapSnapshot.decode(MapSnapshot("j", [obj]).encode())      # two branches counted: well-formed
+    assert back.objects[0].branch_counts.tolist() == [1, 1]
+    with pytest.raises(ProtoError, match="branch_counts: must count the 3 branches"):
+        wire.provenance_of(back.objects[0])
+    obj.branch_counts = np.array([1, 1, 0], np.int64)
+    assert wire.provenance_of(MapSnapshot.decode(MapSnapshot("j", [obj]).encode()).objects[0]) == {
+        "frames": [0, 1], "sightings": [{"seq": 0, "branch": "3d"}, {"seq": 1, "branch": "2d"}],
+        "branch_counts": {"2d": 1, "3d": 1, "both": 0}}
+
+
+def test_segment_kinds_are_checked_by_the_segmentation_the_reply_rebuilds():
+    depth = np.ones((8, 8), np.float32)
+    frame = Frame(0, 0.0, np.zeros((8, 8, 3), np.uint8), depth, np.array([[8.0, 0, 4], [0, 8.0, 4], [0, 0, 1]]),
+                  np.eye(4))
+    labels = np.zeros((8, 8), np.int32)
+    labels[2:4, 2:4], labels[5:7, 5:7] = 1, 2
+    reply = Detections3D("j", 0, np.zeros((0, 3)), np.zeros((0, 3)), _uniform(0), np.zeros(0, np.float32),
+                         np.zeros(0, np.int64), seg_labels=labels, seg_kinds=np.array([0, 1, 7], np.int8))
+    msg = Detections3D.decode(reply.encode())                        # kind 7: the wire does not know kinds
+    with pytest.raises(GeometryError, match="kinds must be a vector starting with 0 of values in 0..4"):
+        segmentation_from_message(msg, frame)
+    msg.seg_kinds = np.array([0, 1, 4], np.int8)
+    assert segmentation_from_message(msg, frame).kinds.tolist() == [0, 1, 4]
