@@ -32,6 +32,7 @@ from fusemap.jobs.delivery import delivery_verdict
 from services.mapper.main import MapperService
 from services.source.main import SourceService
 from tests.conftest import wait_state
+from tests.waiting import assert_stays, wait_until
 
 TINY = {"source": "miniroom:1", "mode": "3d", "options": {"size": "64x48", "time": "day"}}
 # short waits: end-of-stream again every 0.5 s, a re-send round once the job is quiet for 1 s
@@ -62,6 +63,7 @@ class StandInFusion:
         self.flowing = threading.Event()
         self.flowing.set()
         self.until: int | None = None                  # frames from this seq on wait
+        self._moved = threading.Event()                # set by hold_from: a held frame looks again
         self.seen: list[tuple[str, int]] = []
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -83,7 +85,8 @@ class StandInFusion:
             while not self.flowing.wait(0.1) or (self.until is not None and seq >= self.until):
                 if self._stop.is_set():
                     return
-                time.sleep(0.01)
+                self._moved.wait(0.1)                  # until hold_from moves the limit (or a stop is looked for)
+                self._moved.clear()
             if seq in self.drop:
                 continue
             if self.fail_all or seq in self.fail:
@@ -94,6 +97,7 @@ class StandInFusion:
     def hold_from(self, seq: int | None) -> None:
         """Frames from ``seq`` on wait (None: none waits)."""
         self.until = seq
+        self._moved.set()
 
     def times_seen(self, job: str, seq: int) -> int:
         return sum(1 for j, q in self.seen if (j, q) == (job, seq))
@@ -203,7 +207,10 @@ def test_a_mapper_restarted_mid_job_gets_the_frames_it_lost_again(stack):
         assert wait_for(lambda: runner.get(job).frames_fused == 16, 30)
         stack.start_mapper()                                  # the same state folder: the map so far
         assert sorted(stack.mapper.maps[job].seqs) == list(range(8))
-        time.sleep(0.5)                                       # its subscriptions reach the router
+        # its subscriptions reach the router: they are declared before its map queryable, which
+        # answers the API once it is reachable (stale False: not the API's kept copy)
+        wait_until(lambda: client.get(f"/jobs/{job}/map").json().get("stale") is False, 10,
+                   what="the restarted mapper answering through the router")
         fusion.hold_from(None)
         body = wait_state(client, job)
         assert body["state"] == "completed" and body["error"] is None, body
@@ -281,8 +288,9 @@ def test_a_mapper_down_across_end_of_stream_completes_the_map_when_it_is_back(st
         stack.stop_mapper()
         fusion.hold_from(None)
         assert wait_for(lambda: stack.source.streams[job].state == "ended", 30)   # its end-of-stream: nobody heard
-        time.sleep(2.0)                                       # the runner re-publishes it to nobody
-        assert client.get(f"/jobs/{job}").json()["state"] == "running"
+        # the runner re-publishes it to nobody: what is tested is that the job does not end meanwhile
+        assert_stays(lambda: client.get(f"/jobs/{job}").json()["state"] == "running", 2.0, interval=0.1,
+                     what="the job running while no mapper is up")
         stack.start_mapper()
         body = wait_state(client, job, timeout=40)
         assert body["state"] == "completed" and body["error"] is None, body
@@ -418,14 +426,15 @@ def test_ended_jobs_beyond_the_retained_count_are_deleted_with_their_maps(stack)
             assert wait_for(lambda: ids[-1] in stack.mapper.maps, 10)
         for job in ids:
             client.post(f"/jobs/{job}/cancel")
-            time.sleep(0.05)                                  # they end in this order
+            wait_state(client, job, timeout=10)               # they end in this order
         assert wait_for(lambda: client.get(f"/jobs/{ids[0]}").status_code == 404, 10)
         assert [j["id"] for j in client.get("/jobs").json()["jobs"]] == ids[1:]
         assert wait_for(lambda: ids[0] not in stack.mapper.maps, 10)          # the mapper dropped its map
         assert ids[1] in stack.mapper.maps and ids[2] in stack.mapper.maps
         running = client.post("/jobs", json={"source": "live"}).json()["id"]   # running jobs are never deleted
-        time.sleep(2.5)
-        assert {j["id"] for j in client.get("/jobs").json()["jobs"]} == {ids[1], ids[2], running}
+        # what is tested is that retention deletes nothing more: the jobs are watched for 2.5 s
+        assert_stays(lambda: {j["id"] for j in client.get("/jobs").json()["jobs"]} == {ids[1], ids[2], running}, 2.5,
+                     interval=0.1, what="the two retained jobs and the running one kept")
 
 
 def test_ended_jobs_older_than_the_retained_seconds_are_deleted(stack):
@@ -443,19 +452,26 @@ def test_ended_jobs_older_than_the_retained_seconds_are_deleted(stack):
 
 
 # -- failure 8: map queries while the mapper is busy, and with no mapper ---------------------------------
-def hold(lock, seconds: float) -> threading.Thread:
-    """Hold ``lock`` for ``seconds`` on a thread of its own (a mapper busy integrating)."""
-    held = threading.Event()
+def hold(lock):
+    """Hold ``lock`` on a thread of its own (a mapper busy integrating) until the function it
+    returns is called: that lets go and waits for the thread (a test that failed before calling
+    it lets go after 30 s)."""
+    held, done = threading.Event(), threading.Event()
 
     def run():
         with lock:
             held.set()
-            time.sleep(seconds)
+            done.wait(30)
 
     t = threading.Thread(target=run, daemon=True)
     t.start()
     assert held.wait(5)
-    return t
+
+    def release() -> None:
+        done.set()
+        t.join(5)
+
+    return release
 
 
 def test_a_busy_mapper_is_answered_from_the_kept_map_and_503_only_without_one(stack, bus):
@@ -469,7 +485,7 @@ def test_a_busy_mapper_is_answered_from_the_kept_map_and_503_only_without_one(st
         fresh = client.get(f"/jobs/{job}/map").json()
         assert fresh["stale"] is False and client.get(f"/jobs/{job}/map/objects").json()["stale"] is False
 
-        busy = hold(stack.mapper.lock, 6.0)
+        release = hold(stack.mapper.lock)
         t0 = time.monotonic()
         r = client.get(f"/jobs/{job}/map")
         waited = time.monotonic() - t0
@@ -483,7 +499,7 @@ def test_a_busy_mapper_is_answered_from_the_kept_map_and_503_only_without_one(st
         r = client.get(f"/jobs/{job}/trajectory")             # the viewer's detail routes ask afresh: busy, not gone
         assert r.status_code == 503 and r.headers["retry-after"] == "2", r.text
         assert r.json()["error"].startswith("the mapper is up but busy")
-        busy.join()
+        release()
         assert client.get(f"/jobs/{job}/trajectory").json()["frames"] == 3
         assert client.get(f"/jobs/{job}/map").json()["stale"] is False
 
@@ -523,10 +539,11 @@ def test_under_load_map_queries_to_a_busy_mapper_get_no_false_503(stack, bus):
             with ThreadPoolExecutor(8) as pool:
                 return list(pool.map(query, range(48)))
 
-        hold(stack.mapper.lock, 3.0)
+        release = hold(stack.mapper.lock)                     # busy through the whole first burst
         t0 = time.monotonic()
         held = burst()
         seconds = time.monotonic() - t0
+        release()
         free = burst()
     assert [s for s, _ in held] == [200] * 48 and sum(bool(stale) for _, stale in held) >= 8, (held, seconds)
     assert [s for s, _ in free] == [200] * 48 and not any(stale for _, stale in free)
