@@ -7,6 +7,8 @@ DEMO_SCENE ?= office:5
 DEMO_SIZE  ?= 320x240
 DEMO_FRAMES ?= 40
 DEMO_PORT  ?= 8000
+# the stack's router (zenoh) port: another one when 7447 is taken, e.g. DEMO_ROUTER_PORT=17447
+DEMO_ROUTER_PORT ?= 7447
 DEMO_KEEP  ?=
 # the newest job's id, from the API (the demo's viewer URL names it)
 DEMO_LAST_JOB = import json, sys, urllib.request; print(json.load(urllib.request.urlopen(f"http://127.0.0.1:{sys.argv[1]}/jobs", timeout=10))["jobs"][-1]["id"])
@@ -49,7 +51,7 @@ $(VENV)/.installed-train: requirements-train.txt $(VENV)/.installed
 demo: install
 	mkdir -p $(OUT)/demo
 	$(BIN)/fusemap sim preview --scene $(DEMO_SCENE) --time day --out $(OUT)/demo/preview.png
-	$(BIN)/fusemap up --dir $(OUT)/stack --api-port $(DEMO_PORT)
+	$(BIN)/fusemap up --dir $(OUT)/stack --api-port $(DEMO_PORT) --router tcp/127.0.0.1:$(DEMO_ROUTER_PORT)
 	$(BIN)/fusemap job --api http://127.0.0.1:$(DEMO_PORT) --source $(DEMO_SCENE) --option frames=$(DEMO_FRAMES) \
 	    --option size=$(DEMO_SIZE) --option time=day --out $(OUT)/demo; rc=$$?; \
 	    url="http://127.0.0.1:$(DEMO_PORT)/viewer?job=$$($(BIN)/python -c '$(DEMO_LAST_JOB)' $(DEMO_PORT))"; \

@@ -94,7 +94,7 @@ class Processes:
 
     def start_router(self) -> None:
         self.procs["router"] = subprocess.Popen(
-            [sys.executable, "-m", "fusemap.runtime.stack", "router", self.router], env=self.env, cwd=REPO,
+            [sys.executable, "-m", "fusemap.runtime.router", self.router], env=self.env, cwd=REPO,
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
         host, port = self.router.split("/")[1].rsplit(":", 1)
         end = time.monotonic() + 30

@@ -50,7 +50,7 @@ import httpx  # noqa: E402
 
 from machine import describe, rss_mb  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
-from fusemap.runtime.stack import read_state  # noqa: E402
+from fusemap.runtime.process_table import read_state  # noqa: E402
 
 ENDED = ("completed", "degraded", "failed", "cancelled")
 TARGETS = ("detector2d", "detector3d", "mapper", "fusion", "router")

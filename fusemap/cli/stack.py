@@ -1,40 +1,64 @@
 """``fusemap up | down | status | health``: the local stack (``fusemap job``, its client, is :mod:`fusemap.cli.job`).
 
-``fusemap up`` starts the stack's supervisor (:func:`fusemap.runtime.stack.launch`), waits until
-``/health`` is ready and returns; the supervisor stays, restarting what dies per the compose
-``restart`` policies. ``fusemap status`` prints what it records; ``fusemap down`` stops it.
+``fusemap up`` starts the stack's supervisor (:func:`fusemap.runtime.supervisor.launch`) for the
+compose file of the working directory (or ``--file``), waits until ``/health`` is ready and
+returns; the supervisor stays, restarting what dies per the compose ``restart`` policies.
+``fusemap status`` prints what it records; ``fusemap down`` stops it. ``up`` notes the stack's
+folder in ``./.fusemap/last-stack``, so ``status`` and ``down`` run from the same folder find it
+without ``--dir`` (:func:`fusemap.runtime.process_table.default_dir`).
 """
 
 from __future__ import annotations
 
+import json
+import signal
 import socket
 import sys
+from pathlib import Path
+
+from fusemap.runtime import health as health_check
+from fusemap.runtime.compose_plan import compose_path, plan
+from fusemap.runtime.process_table import (DEFAULT_DIR, default_dir, forget_stack, pid_alive, read_state,
+                                           remember_stack, service_of, stop_recorded, supervisor_pid)
+from fusemap.runtime.settings import ClientSettings, load
+from fusemap.runtime.stack import Stack
+from fusemap.runtime.supervisor import launch, wait_up
+
+DIR_HELP = ("the stack's folder (default: the one the last 'fusemap up' run from this folder started, "
+            f"else {DEFAULT_DIR})")
 
 
 def register(sub) -> None:
-    up = sub.add_parser("up", help="start the router and every service of docker-compose.yml as local processes")
-    up.add_argument("--dir", default=".fusemap", help="state folder: logs, volumes, pids (default .fusemap)")
-    up.add_argument("--router", default=None,
-                    help="router endpoint to listen on (default tcp/127.0.0.1:7447)")
-    up.add_argument("--api-port", type=int, default=8000)
+    up = sub.add_parser("up", help="start the router and every service of the compose file as local processes")
+    up.add_argument("--file", "-f", default=None, metavar="COMPOSE_FILE",
+                    help="the compose file to run (default: compose.yaml, compose.yml, docker-compose.yaml or "
+                         "docker-compose.yml in the working directory); its folder is where the processes run")
+    up.add_argument("--dir", default=str(DEFAULT_DIR),
+                    help=f"the stack's folder: logs, volumes, stack.json (default {DEFAULT_DIR})")
+    up.add_argument("--router", default=None, metavar="ENDPOINT",
+                    help="endpoint the stack's router listens on (default FUSEMAP_ROUTER, else tcp/127.0.0.1:7447)")
+    up.add_argument("--api-port", type=int, default=8000, metavar="PORT",
+                    help="port the API listens on, on 127.0.0.1 (default 8000)")
     up.add_argument("--scale", action="append", default=[], metavar="SERVICE=N",
                     help="replicas of a service, e.g. --scale detector2d=3 (default: the compose file's)")
-    up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for /health")
+    up.add_argument("--timeout", type=float, default=180.0, metavar="SECONDS",
+                    help="seconds to wait for /health to show every service before giving up (default 180)")
     up.set_defaults(func=run_up)
 
     down = sub.add_parser("down", help="stop the local stack started by 'fusemap up' (its supervisor first)")
-    down.add_argument("--dir", default=".fusemap")
+    down.add_argument("--dir", default=None, help=DIR_HELP)
     down.set_defaults(func=run_down)
 
     status = sub.add_parser("status", help="the local stack's processes: pid, alive, restarts, last exit code; exit 0 "
                                            "when the supervisor and every process are alive (or ended with 0, "
                                            "not to be restarted)")
-    status.add_argument("--dir", default=".fusemap")
+    status.add_argument("--dir", default=None, help=DIR_HELP)
     status.add_argument("--json", action="store_true", help="print stack.json (alive checked now) as JSON")
     status.set_defaults(func=run_status)
 
     health = sub.add_parser("health", help="exit 0 when this host's instance of a service is alive on the bus")
-    health.add_argument("--service", required=True)
+    health.add_argument("--service", required=True, help="the service: detector2d, detector3d, fusion, mapper, "
+                                                         "source or api")
     health.set_defaults(func=run_health)
 
 
@@ -44,6 +68,7 @@ def _fail(msg: str) -> int:
 
 
 def parse_scale(items: list[str]) -> dict[str, int]:
+    """``--scale SERVICE=N`` values as replicas by service; ValueError for anything else."""
     out = {}
     for item in items:
         name, sep, n = item.partition("=")
@@ -53,27 +78,32 @@ def parse_scale(items: list[str]) -> dict[str, int]:
     return out
 
 
-def run_up(args) -> int:
-    from fusemap.runtime.settings import ClientSettings, load
-    from fusemap.runtime.stack import Stack, launch, plan, stop_recorded, wait_up
+def stack_dir(given: str | None) -> Path:
+    """The stack folder ``status`` and ``down`` act on: ``--dir`` when given, else
+    :func:`~fusemap.runtime.process_table.default_dir` of the working directory."""
+    return Path(given) if given is not None else default_dir()
 
+
+def run_up(args) -> int:
     try:
+        compose_file = compose_path(args.file)
         router = load(ClientSettings).router if args.router is None else args.router
         scale = parse_scale(args.scale)
-        names = {s.service for s in plan(args.dir, router, args.api_port)}
+        names = {s.service for s in plan(args.dir, router, args.api_port, compose_file=compose_file)}
         unknown = set(scale) - names
         if unknown:
             raise ValueError(f"unknown service(s) {sorted(unknown)}; services are {sorted(names)}")
-    except ValueError as e:
+    except ValueError as e:                         # a ComposeError too: no file, bad YAML
         return _fail(str(e))
     host, port = router.rsplit("/", 1)[-1].rsplit(":", 1)
     for p in (int(port), args.api_port):
         with socket.socket() as s:
             if s.connect_ex(("127.0.0.1", p)) == 0:
                 return _fail(f"port {p} is in use (is a stack already up? 'fusemap down' stops it)")
-    stack = Stack(args.dir, router, args.api_port, scale)
+    stack = Stack(args.dir, router, args.api_port, scale, compose_file=compose_file)
     workers = {k: n for k, n in stack.replicas().items() if k.startswith("detector")}
-    supervisor = launch(args.dir, router, args.api_port, scale)
+    supervisor = launch(args.dir, router, args.api_port, scale, compose_file=compose_file)
+    remember_stack(args.dir)                        # `fusemap status` / `down` here find it without --dir
     try:
         health = wait_up(args.dir, supervisor, workers, args.timeout)
     except (RuntimeError, TimeoutError) as e:
@@ -83,25 +113,25 @@ def run_up(args) -> int:
         except Exception:
             supervisor.kill()
         stop_recorded(args.dir)                     # anything left over
+        forget_stack(args.dir)
         return _fail(str(e))
     workers = ", ".join(f"{k} x{n}" for k, n in health["workers"].items())
     print(f"FuseMap is up: {stack.url} (router {router}; {workers}); supervised (pid {supervisor.pid}): "
-          f"'fusemap status' shows it, 'fusemap down' stops it")
+          f"'fusemap status' shows it, 'fusemap down' stops it (from this folder; elsewhere add "
+          f"--dir {stack.root})")
     return 0
 
 
 def run_down(args) -> int:
-    from fusemap.runtime.stack import stop_recorded
-
-    n = stop_recorded(args.dir)
-    print(f"stopped {n} processes" if n else "no stack recorded in " + args.dir)
+    root = stack_dir(args.dir)
+    n = stop_recorded(root)
+    forget_stack(root)
+    print(f"stopped {n} processes" if n else f"no stack recorded in {root}")
     return 0
 
 
 def _exit_text(code) -> str:
     """An exit code as ``status`` prints it: ``-`` (never exited), ``0``, ``3``, ``SIGKILL``."""
-    import signal
-
     if code is None:
         return "-"
     if code < 0:
@@ -115,27 +145,22 @@ def _exit_text(code) -> str:
 def status_rows(state: dict) -> list[dict]:
     """One row per process of a ``stack.json``, alive checked now (a stack without a supervisor
     has pids only: its restarts and exit codes are unknown)."""
-    from fusemap.runtime.stack import ProcessSpec, pid_alive, supervisor_pid
-
     supervised = supervisor_pid(state) is not None
     procs = state.get("processes") or {n: {"pid": pid} for n, pid in state.get("pids", {}).items()}
     rows = []
     for name, p in procs.items():
         alive = pid_alive(p["pid"]) and (p.get("alive", True) or not supervised)
-        rows.append({"process": name, "service": p.get("service") or ProcessSpec(name, [], {}).service,
+        rows.append({"process": name, "service": p.get("service") or service_of(name),
                      "pid": p["pid"], "alive": alive, "restarts": p.get("restarts"),
                      "last_exit": p.get("last_exit"), "policy": p.get("policy"), "state": p.get("state")})
     return rows
 
 
 def run_status(args) -> int:
-    import json
-
-    from fusemap.runtime.stack import read_state, supervisor_pid
-
-    state = read_state(args.dir)
+    root = stack_dir(args.dir)
+    state = read_state(root)
     if state is None:
-        print(f"no stack recorded in {args.dir}")
+        print(f"no stack recorded in {root} ('fusemap up' starts one; --dir names another folder)")
         return 1
     sup = state.get("supervisor") or {}
     sup_alive = supervisor_pid(state) is not None
@@ -144,7 +169,7 @@ def run_status(args) -> int:
         print(json.dumps({**state, "supervisor": {**sup, "alive": sup_alive}, "processes": {
             r["process"]: {k: v for k, v in r.items() if k != "process"} for r in rows}}, indent=1))
     else:
-        print(f"stack {args.dir}: {state.get('url')}, router {state.get('router')}")
+        print(f"stack {root}: {state.get('url')}, router {state.get('router')}")
         if sup:
             print(f"supervisor: pid {sup.get('pid')}, " + ("running" if sup_alive else "NOT RUNNING: nothing is restarted"))
         else:
@@ -159,6 +184,4 @@ def run_status(args) -> int:
 
 
 def run_health(args) -> int:
-    from fusemap.runtime.health import main
-
-    return main([args.service])
+    return health_check.main([args.service])

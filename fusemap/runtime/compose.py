@@ -1,4 +1,5 @@
-"""Reading ``docker-compose.yml`` with PyYAML, for ``fusemap up`` (:mod:`fusemap.runtime.stack`).
+"""Reading ``docker-compose.yml`` with PyYAML, for ``fusemap up`` (:mod:`fusemap.runtime.compose_plan`
+turns what it reads into local processes).
 
 The file can be any valid compose file: plain, single- and double-quoted scalars, flow
 collections (``[a, b]``, ``{}``), block scalars (``|``, ``>``), anchors, aliases and merge keys
@@ -11,6 +12,9 @@ not parse, a key given twice in one mapping (which compose refuses too), and a f
 ``environment`` as a mapping of strings (the list form ``- KEY=value`` included; a ``KEY`` with
 no value is left to the environment the process inherits; ``true`` is ``"true"``) and a string
 ``command`` split like a shell would (``shlex``). Variables (``${VAR}``) are not interpolated.
+
+:func:`find` is where ``fusemap up`` looks when it is given no ``--file``: the working directory,
+under the names ``docker compose`` looks for (:data:`FILE_NAMES`, in its order of preference).
 """
 
 from __future__ import annotations
@@ -21,8 +25,23 @@ from pathlib import Path
 import yaml
 
 
+#: the compose file's names, as ``docker compose`` prefers them
+FILE_NAMES = ("compose.yaml", "compose.yml", "docker-compose.yaml", "docker-compose.yml")
+
+
 class ComposeError(ValueError):
-    pass
+    """A compose file that is missing or cannot be read, with the file (and line) it is about."""
+
+
+def find(folder: str | Path = ".") -> Path:
+    """The compose file in ``folder`` (default: the working directory), absolute: the first of
+    :data:`FILE_NAMES` there; ComposeError when there is none."""
+    where = Path(folder).resolve()
+    for name in FILE_NAMES:
+        if (where / name).is_file():
+            return where / name
+    raise ComposeError(f"no compose file in {where} (looked for {', '.join(FILE_NAMES)}); "
+                       "run where docker-compose.yml is, or name it with --file")
 
 
 class _Loader(yaml.SafeLoader):

@@ -1,10 +1,12 @@
 """The supervisor of ``fusemap up`` with real processes: a small compose file (a real zenoh
 router and Python processes with every restart policy) run by the real supervisor process
-(:func:`fusemap.runtime.stack.launch`). A process killed with SIGKILL is started again within a
+(:func:`fusemap.runtime.supervisor.launch`). A process killed with SIGKILL is started again within a
 few seconds and counted; ``on-failure:2`` gives up after two restarts, 1 s then 2 s apart;
 ``fusemap status`` (the real CLI) and the API's ``/health`` show the restarts; ``/health``
 counts presence by liveliness token (a busy service is present, no query decides it) and stays
-fast when a supervisor does not answer; ``fusemap down`` stops everything and restarts nothing.
+fast when a supervisor does not answer; ``fusemap status`` and ``fusemap down`` run without
+``--dir`` from the folder ``fusemap up`` ran in find the stack it started; ``fusemap down`` stops
+everything and restarts nothing.
 """
 
 from __future__ import annotations
@@ -15,15 +17,21 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
 
 from fusemap.runtime.bus import BusConfig, open_session, wait_for
-from fusemap.runtime.stack import Backoff, RestartPolicy, launch, pid_alive, plan, read_state, stop_recorded
+from fusemap.runtime.compose_plan import RestartPolicy, plan, router_spec
+from fusemap.runtime.process_table import pid_alive, read_state, remember_stack, stop_recorded
+from fusemap.runtime.supervisor import Backoff, launch
 from proto import keys
 from services.api.app import create_app
 from tests.conftest import free_port, serving
+from tests.waiting import assert_stays
+
+REPO = Path(__file__).resolve().parents[2]
 
 COMPOSE = """
 services:
@@ -47,9 +55,10 @@ services:
 """
 
 
-def fusemap(*argv: str) -> subprocess.CompletedProcess:
-    """The real ``fusemap`` command line, as a subprocess."""
-    return subprocess.run([sys.executable, "-m", "fusemap", *argv], capture_output=True, text=True, timeout=120)
+def fusemap(*argv: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """The real ``fusemap`` command line, as a subprocess (run in ``cwd``, default this one)."""
+    return subprocess.run([sys.executable, "-m", "fusemap", *argv], capture_output=True, text=True, timeout=120,
+                          cwd=cwd)
 
 
 def processes(root) -> dict:
@@ -72,6 +81,15 @@ def supervised(tmp_path_factory):
         if sup.poll() is None:
             sup.kill()
         sup.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def here(supervised, tmp_path_factory):
+    """A folder the stack was started from, as ``fusemap up --dir ROOT`` leaves it: a pointer to
+    ``ROOT`` in its ``.fusemap/last-stack``."""
+    folder = tmp_path_factory.mktemp("here")
+    remember_stack(supervised[0], folder)
+    return folder
 
 
 # The policy objects
@@ -102,8 +120,6 @@ def test_the_compose_files_restart_policy_reaches_every_process():
 
 
 def test_secrets_and_the_routers_config_are_files_of_this_host(tmp_path, monkeypatch):
-    from fusemap.runtime.stack import REPO, router_spec
-
     dev = REPO / "deploy" / "zenoh" / "dev"
     monkeypatch.delenv("ZENOH_SECRETS_DIR", raising=False)
     specs = {s.name: s for s in plan(tmp_path, "tcp/127.0.0.1:1", 8123)}
@@ -111,6 +127,7 @@ def test_secrets_and_the_routers_config_are_files_of_this_host(tmp_path, monkeyp
     assert specs["api-1"].env["FUSEMAP_ZENOH_USER"] == "api"
     argv = router_spec("tcp/127.0.0.1:1").argv
     assert argv[-4:] == ["--config", str(REPO / "deploy" / "zenoh" / "router.json5"), "--users", str(dev / "users.txt")]
+    assert argv[1:4] == ["-m", "fusemap.runtime.router", "tcp/127.0.0.1:1"]
     monkeypatch.setenv("ZENOH_SECRETS_DIR", str(tmp_path))          # compose's ${ZENOH_SECRETS_DIR:-...}
     specs = {s.name: s for s in plan(tmp_path, "tcp/127.0.0.1:1", 8123)}
     assert specs["fusion-1"].env["FUSEMAP_ZENOH_PASSWORD_FILE"] == str(tmp_path / "fusion.password")
@@ -156,6 +173,16 @@ def test_a_killed_process_is_restarted_and_status_shows_it(supervised):
     assert doc["supervisor"]["alive"] and doc["processes"]["sleeper-1"]["restarts"] == 1
 
 
+def test_status_without_dir_shows_the_stack_started_from_this_folder(supervised, here, tmp_path):
+    root, router, _ = supervised
+    elsewhere = fusemap("status", cwd=tmp_path)
+    assert (elsewhere.returncode, elsewhere.stdout) == \
+        (1, "no stack recorded in .fusemap ('fusemap up' starts one; --dir names another folder)\n")
+    out = fusemap("status", cwd=here)
+    assert out.stdout.splitlines()[0] == f"stack {root}: {read_state(root)['url']}, router {router}"
+    assert out.stdout == fusemap("status", "--dir", str(root)).stdout and out.returncode == 1
+
+
 def test_health_shows_the_supervisors_restarts(supervised):
     root, router, _ = supervised
     app = create_app(bus=BusConfig(mode="client", connect=[router]), data_root=root / "data")
@@ -196,15 +223,16 @@ def test_health_presence_is_by_liveliness_token_and_a_silent_supervisor_does_not
         other.close()
 
 
-def test_fusemap_down_stops_everything_and_nothing_restarts(supervised):
+def test_fusemap_down_stops_everything_and_nothing_restarts(supervised, here):
     root, _, sup = supervised
     pids = [p["pid"] for p in processes(root).values() if p["alive"]]
     starts = (root / "logs" / "sleeper-2.log").read_text().count("started")
-    out = fusemap("down", "--dir", str(root))
-    assert out.returncode == 0 and out.stdout.startswith("stopped "), out
+    out = fusemap("down", cwd=here)                # no --dir: the stack started from `here`
+    assert out.returncode == 0 and out.stdout == "stopped 6 processes\n", out     # router, 2 sleepers, flaky, oneshot, never
     assert sup.wait(timeout=5) == 0
     assert read_state(root) is None and not any(pid_alive(p) for p in pids)
-    time.sleep(3)
-    assert (root / "logs" / "sleeper-2.log").read_text().count("started") == starts
-    assert not any(pid_alive(p) for p in pids)
+    assert not (here / ".fusemap" / "last-stack").exists()        # the stack is down: the pointer goes
+    # the sleepers' policy restarts them: a supervisor still at work would start one again within 1 s
+    assert_stays(lambda: (root / "logs" / "sleeper-2.log").read_text().count("started") == starts
+                 and not any(pid_alive(p) for p in pids), 3.0, interval=0.1, what="nothing started again")
     assert fusemap("status", "--dir", str(root)).returncode == 1

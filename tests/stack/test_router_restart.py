@@ -17,7 +17,7 @@ import httpx
 import pytest
 
 from fusemap.runtime.bus import wait_for
-from fusemap.runtime.stack import pid_alive, read_state
+from fusemap.runtime.process_table import pid_alive, read_state
 from tests.conftest import free_port
 
 pytestmark = pytest.mark.slow

@@ -20,26 +20,30 @@ import numpy as np
 import pytest
 
 from fusemap.runtime.bus import open_session, payload_bytes, publish, wait_for
-from fusemap.runtime.stack import pid_alive, plan, read_state, stack_bus
+from fusemap.runtime.compose_plan import plan
+from fusemap.runtime.process_table import pid_alive, read_state
+from fusemap.runtime.stack import stack_bus
 from fusemap.runtime.wire import frame_message
 from proto import Control, ErrorReply, FrameMessage, keys
 from tests.conftest import free_port
 
 pytestmark = pytest.mark.slow
 SOURCE = {"source": "office:5", "options": {"frames": 16, "size": "320x240", "time": "day"}}
+COMPOSE_FILE = Path(__file__).resolve().parents[2] / "docker-compose.yml"
 
 
-def fusemap(*argv: str, timeout: float = 120, **env: str) -> subprocess.CompletedProcess:
-    """The real ``fusemap`` command line, as a subprocess."""
+def fusemap(*argv: str, timeout: float = 120, cwd: Path | None = None, **env: str) -> subprocess.CompletedProcess:
+    """The real ``fusemap`` command line, as a subprocess (run in ``cwd``, default this one)."""
     return subprocess.run([sys.executable, "-m", "fusemap", *argv], capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, **env})
+                          timeout=timeout, cwd=cwd, env={**os.environ, **env})
 
 
 class UpStack:
     """The stack ``fusemap up`` started under ``root``: its URL, router and recorded processes."""
 
-    def __init__(self, root: Path, router: str, api_port: int):
+    def __init__(self, root: Path, router: str, api_port: int, here: Path):
         self.root, self.router, self.url = root, router, f"http://127.0.0.1:{api_port}"
+        self.here = here                    # the folder `fusemap up` ran in (not the compose file's)
 
     def process(self, name: str) -> dict:
         """What the supervisor records of one process (pid, alive, restarts, last_exit, ...)."""
@@ -64,9 +68,10 @@ class UpStack:
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     root = tmp_path_factory.mktemp("stack")
-    s = UpStack(root, f"tcp/127.0.0.1:{free_port()}", free_port())
-    up = fusemap("up", "--dir", str(root), "--router", s.router, "--api-port", s.url.rsplit(":", 1)[1],
-                 "--timeout", "180", timeout=240, FUSEMAP_MAPPER_GRACE="20", FUSEMAP_JOB_STALL_TIMEOUT="120")
+    s = UpStack(root, f"tcp/127.0.0.1:{free_port()}", free_port(), tmp_path_factory.mktemp("here"))
+    up = fusemap("up", "--file", str(COMPOSE_FILE), "--dir", str(root), "--router", s.router,
+                 "--api-port", s.url.rsplit(":", 1)[1], "--timeout", "180", timeout=240, cwd=s.here,
+                 FUSEMAP_MAPPER_GRACE="20", FUSEMAP_JOB_STALL_TIMEOUT="120")
     assert up.returncode == 0 and "FuseMap is up" in up.stdout, (up.stdout, up.stderr)
     try:
         yield s
@@ -98,10 +103,11 @@ def run_job(api, body, timeout=600, on_progress=None):
 def test_the_local_stack_runs_the_compose_files_commands():
     specs = plan("/tmp/x", "tcp/127.0.0.1:1", 8123)
     names = [s.name for s in specs]
-    assert names == ["detector2d-1", "detector2d-2", "detector3d-1", "fusion-1", "mapper-1", "source-1", "api-1"]
-    api, source = specs[-1], specs[-2]
+    assert names == ["detector2d-1", "detector2d-2", "detector3d-1", "fusion-1", "mapper-1", "source-1",
+                     "coordinator-1", "api-1"]
+    api, coordinator, source = specs[-1], specs[-2], specs[-3]
     assert api.argv[1:] == ["-m", "services.api.main"] and api.env["FUSEMAP_API_PORT"] == "8123"
-    assert api.env["FUSEMAP_API_STATE_DIR"] == "/tmp/x/volumes/api-state/api"
+    assert coordinator.env["FUSEMAP_JOBS_STATE_DIR"] == "/tmp/x/volumes/coordinator-state/coordinator"
     assert source.argv[1:] == ["-m", "services.source.main"] and source.env["FUSEMAP_DATA_ROOT"] == "/tmp/x/volumes/data"
     assert specs[0].env["FUSEMAP_DETECTOR2D_MODEL"] == "instance2d"
 
@@ -180,7 +186,9 @@ def test_a_mapper_killed_is_restarted_by_the_supervisor_with_every_map(stack, ap
     old = stack.kill("mapper-1")
     assert wait_for(lambda: stack.restarted("mapper-1", old), 8), stack.process("mapper-1")
     assert stack.process("mapper-1")["last_exit"] == -signal.SIGKILL and not pid_alive(old)
-    out = fusemap("status", "--dir", str(stack.root))
+    out = fusemap("status", cwd=stack.here)              # no --dir: the stack `fusemap up` started from here
+    assert out.stdout.startswith(f"stack {stack.root}: {stack.url}, router {stack.router}\n"), out.stdout
+    assert out.stdout == fusemap("status", "--dir", str(stack.root)).stdout
     rows = {line.split()[1]: line.split() for line in out.stdout.splitlines()[3:]}
     assert rows["mapper-1"][2:6] == [str(stack.process("mapper-1")["pid"]), "yes", "1", "SIGKILL"], out.stdout
     assert rows["fusion-1"][3:5] == ["yes", "0"] and rows["router"][3:5] == ["yes", "0"], out.stdout
@@ -260,8 +268,10 @@ def test_jobs_running_at_once_do_not_mix(api):
 def test_fusemap_down_stops_everything_and_nothing_is_restarted(stack):
     state = read_state(stack.root)
     pids = [p["pid"] for p in state["processes"].values()] + [state["supervisor"]["pid"]]
-    out = fusemap("down", "--dir", str(stack.root))
-    assert out.returncode == 0 and out.stdout.startswith("stopped 8 processes"), (out.stdout, out.stderr)
+    assert (stack.here / ".fusemap" / "last-stack").read_text() == f"{stack.root}\n"
+    out = fusemap("down", cwd=stack.here)                # no --dir: the stack `fusemap up` started from here
+    assert out.returncode == 0 and out.stdout.startswith("stopped 9 processes"), (out.stdout, out.stderr)
+    assert not (stack.here / ".fusemap" / "last-stack").exists()
     assert read_state(stack.root) is None and not any(pid_alive(p) for p in pids)
     logs = {f.name: f.stat().st_size for f in (stack.root / "logs").iterdir()}
     time.sleep(3)

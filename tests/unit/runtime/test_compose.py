@@ -10,12 +10,15 @@ from pathlib import Path
 import pytest
 
 from fusemap.runtime import settings as S
-from fusemap.runtime.compose import ComposeError, load, parse
-from fusemap.runtime.stack import COMPOSE_FILE, REPO as ROOT, plan
+from fusemap.runtime.compose import FILE_NAMES, ComposeError, find, load, parse
+from fusemap.runtime.compose_plan import plan
+
+ROOT = Path(__file__).resolve().parents[3]
+COMPOSE_FILE = ROOT / "docker-compose.yml"
 
 SERVICE_SETTINGS = {"detector2d": S.Detector2DSettings, "detector3d": S.Detector3DSettings,
                     "fusion": S.FusionServiceSettings, "mapper": S.MapperServiceSettings,
-                    "source": S.SourceServiceSettings, "api": S.ApiSettings}
+                    "source": S.SourceServiceSettings, "coordinator": S.CoordinatorSettings, "api": S.ApiSettings}
 
 #: services whose own change has not yet moved them to `depends_on: {router: {condition: service_healthy}}`
 NOT_YET_HEALTHY: set[str] = set()
@@ -27,9 +30,10 @@ def compose():
 
 
 def test_the_compose_file_declares_the_router_and_the_services(compose):
-    assert list(compose["services"]) == ["router", "detector2d", "detector3d", "fusion", "mapper", "source", "api"]
+    assert list(compose["services"]) == ["router", "detector2d", "detector3d", "fusion", "mapper", "source",
+                                         "coordinator", "api"]
     assert compose["name"] == "fusemap"
-    assert compose["volumes"] == {"data": {}, "mapper-state": {}, "api-state": {}}
+    assert compose["volumes"] == {"data": {}, "mapper-state": {}, "coordinator-state": {}}
     router = compose["services"]["router"]
     assert router["image"].startswith("eclipse/zenoh:1.") and "--no-multicast-scouting" in router["command"]
     assert router["ports"] == ["127.0.0.1:7447:7447"]
@@ -48,7 +52,8 @@ def test_each_service_runs_its_own_module_with_a_health_check(compose):
     assert compose["services"]["detector3d"]["deploy"] == {"replicas": 1}
     assert compose["services"]["mapper"]["volumes"] == ["mapper-state:/state"]
     assert compose["services"]["source"]["volumes"] == ["data:/data"]
-    assert compose["services"]["api"]["volumes"] == ["api-state:/state"]          # no data: the API reads no sequence
+    assert compose["services"]["coordinator"]["volumes"] == ["coordinator-state:/state"]
+    assert "volumes" not in compose["services"]["api"]          # no state, no data: the API asks the coordinator
 
 
 def test_each_services_environment_is_settings_that_service_reads(compose):
@@ -66,7 +71,7 @@ def test_each_services_environment_is_settings_that_service_reads(compose):
 def test_the_local_stack_keeps_the_environment_and_overrides_only_the_host(compose, tmp_path):
     specs = {s.name: s for s in plan(tmp_path, "tcp/127.0.0.1:17447", 8123, scale={"detector2d": 1},
                                      extra_env={"FUSEMAP_MAPPER_GRACE": "20"})}
-    assert list(specs) == ["detector2d-1", "detector3d-1", "fusion-1", "mapper-1", "source-1", "api-1"]
+    assert list(specs) == ["detector2d-1", "detector3d-1", "fusion-1", "mapper-1", "source-1", "coordinator-1", "api-1"]
     for name, spec in specs.items():
         svc = name.rsplit("-", 1)[0]
         declared = compose["services"][svc]["environment"]
@@ -74,7 +79,7 @@ def test_the_local_stack_keeps_the_environment_and_overrides_only_the_host(compo
         assert spec.env[S.env_name(S.ServiceSettings, "zenoh_connect")] == "tcp/127.0.0.1:17447"
         assert spec.env[S.env_name(S.ServiceSettings, "instance")] == name
         host = {"FUSEMAP_ZENOH_CONNECT", "FUSEMAP_INSTANCE", "FUSEMAP_DATA_ROOT", "FUSEMAP_STATE_DIR",
-                "FUSEMAP_API_STATE_DIR", "FUSEMAP_API_PORT", "FUSEMAP_API_HOST", "FUSEMAP_MAPPER_GRACE",
+                "FUSEMAP_JOBS_STATE_DIR", "FUSEMAP_API_PORT", "FUSEMAP_API_HOST", "FUSEMAP_MAPPER_GRACE",
                 "FUSEMAP_ZENOH_PASSWORD_FILE"}
         assert {k: v for k, v in spec.env.items() if k not in host} == {k: v for k, v in declared.items() if k not in host}
         # the service's password secret (/run/secrets/zenoh-password in its container) is its role's file here
@@ -83,7 +88,8 @@ def test_the_local_stack_keeps_the_environment_and_overrides_only_the_host(compo
         assert Path(spec.env["FUSEMAP_ZENOH_PASSWORD_FILE"]).is_file()
     assert specs["mapper-1"].env["FUSEMAP_STATE_DIR"] == str(tmp_path / "volumes" / "mapper-state" / "mapper")
     assert specs["source-1"].env["FUSEMAP_DATA_ROOT"] == str(tmp_path / "volumes" / "data")
-    assert specs["api-1"].env["FUSEMAP_API_STATE_DIR"] == str(tmp_path / "volumes" / "api-state" / "api")
+    assert specs["coordinator-1"].env["FUSEMAP_JOBS_STATE_DIR"] == \
+        str(tmp_path / "volumes" / "coordinator-state" / "coordinator")
     assert (specs["api-1"].env["FUSEMAP_API_PORT"], specs["api-1"].env["FUSEMAP_API_HOST"]) == ("8123", "127.0.0.1")
     assert specs["mapper-1"].env["FUSEMAP_MAPPER_GRACE"] == "20"
 
@@ -227,3 +233,57 @@ def test_a_missing_file_or_one_without_services_is_refused(tmp_path):
     f.write_text("services:\n  a:\n    environment: 7\n")
     with pytest.raises(ComposeError, match="service 'a': environment is a mapping or a list"):
         load(f)
+
+
+def test_the_compose_file_is_found_in_the_working_directory_as_docker_compose_finds_it(tmp_path, monkeypatch):
+    """``fusemap up`` without ``--file`` runs the compose file of the folder it is run in: the
+    first of compose.yaml, compose.yml, docker-compose.yaml, docker-compose.yml there."""
+    assert find(ROOT) == COMPOSE_FILE
+    with pytest.raises(ComposeError, match=f"^no compose file in {tmp_path} .*name it with --file"):
+        find(tmp_path)
+    for name in reversed(FILE_NAMES):                    # each one added is preferred to those before
+        (tmp_path / name).write_text("services: {}\n")
+        assert find(tmp_path) == tmp_path / name
+    assert find(tmp_path) == tmp_path / "compose.yaml"
+    monkeypatch.chdir(tmp_path)
+    assert find() == tmp_path / "compose.yaml"
+
+
+def test_plan_reads_the_working_directorys_compose_file_when_given_none(tmp_path, monkeypatch):
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "compose.yml").write_text("services:\n  one:\n    command: [python, -m, services.one.main]\n")
+    monkeypatch.chdir(project)
+    [spec] = plan(tmp_path / "stack", "tcp/127.0.0.1:17447", 8123)
+    assert spec.name == "one-1" and spec.argv[1:] == ["-m", "services.one.main"]
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ComposeError, match="no compose file in"):
+        plan(tmp_path / "stack", "tcp/127.0.0.1:17447", 8123)
+
+
+def test_a_path_in_any_mounted_volume_is_that_path_in_the_volumes_folder_here(tmp_path):
+    """Named volumes (short and long syntax) are folders under ``<dir>/volumes/``, a bind mount
+    is its own folder beside the compose file; values outside every mount stay as they are."""
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "compose.yml").write_text("""services:
+  one:
+    command: [python, -m, services.one.main]
+    environment:
+      FUSEMAP_STATE_DIR: /state/one
+      FUSEMAP_DATA_ROOT: /data
+      FUSEMAP_DETECTOR2D_MODEL_PATH: /models/mine.onnx
+      FUSEMAP_OTHER: /statement/x
+      FUSEMAP_LOG_LEVEL: INFO
+    volumes:
+      - "one-state:/state"
+      - {type: volume, source: data, target: /data/}
+      - "./models:/models:ro"
+      - {type: tmpfs, target: /tmp}
+""")
+    [spec] = plan(tmp_path / "stack", "tcp/127.0.0.1:17447", 8123, compose_file=project / "compose.yml")
+    assert {k: v for k, v in spec.env.items() if k not in ("FUSEMAP_ZENOH_CONNECT", "FUSEMAP_INSTANCE")} == {
+        "FUSEMAP_STATE_DIR": str(tmp_path / "stack" / "volumes" / "one-state" / "one"),
+        "FUSEMAP_DATA_ROOT": str(tmp_path / "stack" / "volumes" / "data"),
+        "FUSEMAP_DETECTOR2D_MODEL_PATH": str(project / "models" / "mine.onnx"),
+        "FUSEMAP_OTHER": "/statement/x", "FUSEMAP_LOG_LEVEL": "INFO"}
