@@ -46,10 +46,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import httpx  # noqa: E402
-
 from machine import describe, rss_mb  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
+from fusemap.client import ApiError, ApiUnreachable, Client, ClientError, TooManyJobs, Unavailable  # noqa: E402
 from fusemap.runtime.process_table import read_state  # noqa: E402
 
 ENDED = ("completed", "degraded", "failed", "cancelled")
@@ -239,7 +238,7 @@ class Jobs:
             return self.specs[-1]
 
     def _worker(self) -> None:
-        with httpx.Client(base_url=self.url, timeout=30) as api:
+        with Client(self.url, timeout=30) as api:
             while (job := self._take()) is not None:
                 start = time.monotonic()
                 try:
@@ -253,30 +252,33 @@ class Jobs:
                       f"failed {f.get('failed')}, re-sent {f.get('resent')} in {job.seconds:.0f} s"
                       + (f" — {job.error}" if job.error else ""), flush=True)
 
-    def _request(self, api: httpx.Client, method: str, path: str, **kw) -> httpx.Response:
-        """A request, tried again for up to 60 s while the API does not answer."""
+    def _retrying(self, call, *args):
+        """``call(*args)``, tried again for up to 60 s while the API does not answer."""
         end = time.monotonic() + 60
         while True:
             try:
-                return api.request(method, path, **kw)
-            except httpx.HTTPError:
+                return call(*args)
+            except ApiUnreachable:
                 if time.monotonic() > end:
                     raise
                 time.sleep(1.0)
 
-    def _one(self, api: httpx.Client, job: JobResult) -> None:
+    def _one(self, api: Client, job: JobResult) -> None:
         body = {**self.body, "source": job.source, "options": {**self.body["options"], "seed": job.seed}}
-        while (r := self._request(api, "POST", "/jobs", json=body)).status_code == 429:
-            job.retried_429 += 1
-            time.sleep(min(float(r.headers.get("Retry-After", "1")), 5.0))
-        if r.status_code != 202:
-            job.state, job.error = "refused", f"POST /jobs answered {r.status_code}: {r.text[:300]}"
-            return
-        job.id = r.json()["id"]
+        while True:
+            try:
+                job.id = self._retrying(api.create_job, body["source"], body.get("mode"), body["options"]).id
+                break
+            except TooManyJobs as e:
+                job.retried_429 += 1
+                time.sleep(min(e.retry_after or 1.0, 5.0))
+            except ApiError as e:
+                job.state, job.error = "refused", f"POST /jobs answered {e.status}: {e.error[:300]}"
+                return
         end = time.monotonic() + self.timeout
         while time.monotonic() < end:
-            s = self._request(api, "GET", f"/jobs/{job.id}").json()
-            job.state, job.error, job.frames = s["state"], s.get("error"), s["frames"]
+            s = self._retrying(api.get_job, job.id)
+            job.state, job.error, job.frames = s.state.value, s.error, s.frames.model_dump()
             if job.ended:
                 break
             time.sleep(0.5)
@@ -285,17 +287,20 @@ class Jobs:
             return
         self._map(api, job)
 
-    def _map(self, api: httpx.Client, job: JobResult) -> None:
+    def _map(self, api: Client, job: JobResult) -> None:
         """The job's map: its frames and completeness (a 503 while the mapper is down or busy is
         asked again for up to 60 s; no map at all counts as 0 frames)."""
         end = time.monotonic() + 60
         while True:
-            r = self._request(api, "GET", f"/jobs/{job.id}/map")
-            if r.status_code == 200:
-                m = r.json()
-                job.map_frames, job.map_complete = m["frames"], m["complete"]
+            try:
+                m = self._retrying(api.get_map, job.id)
+                job.map_frames, job.map_complete = m.frames, m.complete
                 return
-            if r.status_code != 503 or time.monotonic() > end:
+            except Unavailable:
+                if time.monotonic() > end:
+                    job.map_frames = None
+                    return
+            except ApiError:
                 job.map_frames = None
                 return
             time.sleep(1.0)
@@ -314,9 +319,9 @@ def start_stack(root: Path, env: dict[str, str]) -> tuple[str, str]:
 def healthy(url: str) -> bool:
     """Whether the API's ``/health`` says ok (every core service and a worker of each kind present)."""
     try:
-        r = httpx.get(url + "/health", timeout=5)
-        return r.status_code == 200 and r.json().get("status") == "ok"
-    except (httpx.HTTPError, ValueError):
+        with Client(url, timeout=5) as api:
+            return api.health().status == "ok"
+    except ClientError:
         return False
 
 

@@ -46,10 +46,11 @@ os.environ.setdefault("FUSEMAP_LOG_LEVEL", "WARNING")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import httpx  # noqa: E402
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
 
 from machine import describe, rss_mb  # noqa: E402
+from fusemap.api_models import JobState  # noqa: E402
+from fusemap.client import Client, JobTimeout  # noqa: E402
 from fusemap.pipeline import Pipeline  # noqa: E402
 from fusemap.runtime.bus import open_session  # noqa: E402
 from fusemap.runtime.stack import Stack, stack_bus  # noqa: E402
@@ -108,10 +109,10 @@ class Tap:
         self.session.close()
 
 
-def scrape(api: httpx.Client) -> dict:
+def scrape(api: Client) -> dict:
     """(service, metric sample name, stage) -> value, summed over the instances, from /metrics."""
     out = defaultdict(float)
-    for fam in text_string_to_metric_families(api.get("/metrics").text):
+    for fam in text_string_to_metric_families(api.metrics()):
         for s in fam.samples:
             if s.name.endswith(("_sum", "_count", "_total")):
                 out[(s.labels.get("service"), s.name, s.labels.get("stage", ""))] += s.value
@@ -130,24 +131,20 @@ def stage_means(before: dict, after: dict) -> dict:
     return out
 
 
-def run_job(api: httpx.Client, tap: Tap, source: str, mode: str, window: int, before: dict | None = None,
+def run_job(api: Client, tap: Tap, source: str, mode: str, window: int, before: dict | None = None,
             procs: dict | None = None) -> dict:
     """One job through the stack: frames/s from the first frame on the bus to the last map update;
     with ``before`` (a scrape) the stages' means and the replies' bytes, with ``procs`` (name ->
     Popen) each process's CPU seconds per frame over the job."""
     cpu0 = {name: cpu_seconds(p.pid) for name, p in (procs or {}).items()}
     busy0, own0, wall0 = busy_seconds(), time.process_time(), time.perf_counter()
-    job = api.post("/jobs", json={"source": source, "mode": mode, "options": {"window": window}}).json()["id"]
-    deadline = time.monotonic() + 600
-    while True:
-        s = api.get(f"/jobs/{job}").json()
-        if s["state"] in ("completed", "degraded", "failed", "cancelled"):
-            break
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"job {job} did not end in time")
-        time.sleep(0.25)        # the times come from the bus; polling the API often would load a core
-    if s["state"] != "completed":
-        raise RuntimeError(f"job {s['state']}: {s.get('error')}")
+    job = api.create_job(source, mode, {"window": window}).id
+    try:            # the times come from the bus; polling the API often would load a core
+        s = api.wait_for_job(job, timeout=600, poll=0.25)
+    except JobTimeout:
+        raise RuntimeError(f"job {job} did not end in time") from None
+    if s.state is not JobState.COMPLETED:
+        raise RuntimeError(f"job {s.state.value}: {s.error}")
     frames, fused, updates = tap.of(job, "frames"), tap.of(job, "fused"), tap.of(job, "map/updates")
     n = len(frames)
     t0 = frames[0][0]
@@ -243,7 +240,7 @@ def main() -> int:
                 print(f"stack with {n} worker(s) of each kind healthy in {time.perf_counter() - t0:.0f} s", flush=True)
                 tap = Tap(router)
                 try:
-                    with httpx.Client(base_url=stack.url, timeout=60) as api:
+                    with Client(stack.url, timeout=60) as api:
                         jobs = [("lo", w) for w in args.windows] + ([("hi", max(args.windows))] if "hi" in paths else [])
                         run_job(api, tap, f"bench/{paths['lo'].name}", args.mode, 4)      # warm up every worker
                         for tag, window in jobs:

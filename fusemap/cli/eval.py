@@ -19,6 +19,9 @@ import argparse
 import json
 import sys
 
+from fusemap.eval.formats import EvalInputError, load_ground_truth, load_results
+from fusemap.eval.omq import align, combine, score_map
+
 __all__ = ["register", "run"]
 
 EXIT_OK = 0
@@ -45,9 +48,6 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Score the files named in ``args``; returns the exit code."""
-    from fusemap.eval.formats import EvalInputError, load_ground_truth, load_results
-    from fusemap.eval.omq import align, combine, score_map
-
     results_paths, gt_paths = list(args.results), list(args.ground_truth)
     if len(results_paths) != len(gt_paths):
         _error(f"{len(results_paths)} --results but {len(gt_paths)} --ground-truth; give one "

@@ -4,7 +4,8 @@ recording (rerun-sdk is optional; without it the option fails before the job is 
 Where the command reaches the bus (the router of ``FUSEMAP_ROUTER``, as ``fusemap up`` starts
 it), it listens to the job as it runs: the frames the runner publishes (camera pose, intrinsics,
 RGB, depth), the fused detections of each frame and the mapper's map updates, each logged at
-its frame's ``seq``. Where it does not, it polls ``/jobs/{id}/map/objects`` while the job runs
+its frame's ``seq``. Where it does not, it polls ``/jobs/{id}/map/objects`` (through
+:class:`fusemap.client.Client`) while the job runs
 and, for a synthetic scene, renders the frames again locally (the scene is deterministic). Either
 way the final map, as the API gives it, is logged one frame after the last, with the ground truth
 and the room when they are known. Entities are listed in :mod:`fusemap.viz.rerun_log`.
@@ -18,7 +19,14 @@ import time
 
 import numpy as np
 
-from proto import keys
+from fusemap.api_models import JobDetail
+from fusemap.client import Client, ClientError
+from fusemap.runtime.bus import BusConfig, open_session, payload_bytes
+from fusemap.runtime.stack import stack_bus
+from fusemap.runtime.wire import cuboids_from_message, frame_from_message, map_objects
+from fusemap.sim.generate import parse_size
+from fusemap.viz.rerun_log import open_recording
+from proto import FrameMessage, FusedDetections, MapUpdate, keys
 
 
 class BusTap:
@@ -29,10 +37,6 @@ class BusTap:
              "map/updates": (keys.ALL_JOB_MAP_UPDATES, keys.map_updates)}
 
     def __init__(self, router: str):
-        from fusemap.runtime.bus import BusConfig, open_session, payload_bytes
-        from fusemap.runtime.stack import stack_bus
-
-        self._payload = payload_bytes
         try:                            # a `fusemap up` router: log in as admin (it listens to every key of the job)
             self.session = open_session(stack_bus(router, "admin"))
         except Exception:               # a router without authentication refuses credentials
@@ -41,7 +45,7 @@ class BusTap:
         self.subscribers = [self.session.declare_subscriber(every, self._on) for every, _ in self.KINDS.values()]
 
     def _on(self, sample) -> None:
-        self.queue.put((str(sample.key_expr), self._payload(sample)))
+        self.queue.put((str(sample.key_expr), payload_bytes(sample)))
 
     def take(self, job_id: str):
         """``(kind, payload)`` of the job's samples received so far (kind: frames, fused, map/updates);
@@ -74,8 +78,6 @@ class JobRecorder:
     without rerun-sdk."""
 
     def __init__(self, path, router: str, name: str = "fusemap job"):
-        from fusemap.viz.rerun_log import open_recording
-
         self.rec = open_recording(path, name)
         self.path = self.rec.path
         self.job_id: str | None = None
@@ -83,6 +85,7 @@ class JobRecorder:
         self.poses: dict[int, object] = {}
         self.counts = {"frames": 0, "detections": 0, "maps": 0}
         self._last_polled = None
+        self.closed = False
         try:
             self.tap: BusTap | None = BusTap(router)
         except Exception as e:  # no router there: poll the API instead
@@ -94,22 +97,22 @@ class JobRecorder:
         self.job_id = job_id
 
     # -- while the job runs ----------------------------------------------------------------------
-    def poll(self, api, job: dict) -> None:
+    def poll(self, api: Client, job: JobDetail) -> None:
         """Log what arrived since the last call (called on every poll of the job)."""
         if self.tap is not None:
             self._drain()
             return
-        status, body = api.request("GET", f"/jobs/{self.job_id}/map/objects")
-        fused = int(job["frames"]["fused"])
-        if status == 200 and fused > 0 and (fused, body.get("count")) != self._last_polled:
-            self._last_polled = (fused, body.get("count"))
-            self.rec.map(fused - 1, body["objects"])
+        try:
+            objects = api.list_objects(self.job_id)
+        except ClientError:                 # no map yet (503), or the API busy: the next poll asks again
+            return
+        fused = job.frames.fused
+        if fused > 0 and (fused, objects.count) != self._last_polled:
+            self._last_polled = (fused, objects.count)
+            self.rec.map(fused - 1, [o.model_dump(mode="json", by_alias=True) for o in objects.objects])
             self.counts["maps"] += 1
 
     def _drain(self) -> None:
-        from fusemap.runtime.wire import cuboids_from_message, frame_from_message, map_objects
-        from proto import FrameMessage, FusedDetections, MapUpdate
-
         for kind, payload in self.tap.take(self.job_id):
             try:
                 if kind == "frames":
@@ -140,7 +143,7 @@ class JobRecorder:
         return np.array([np.asarray(self.poses[k])[:2, 3] for k in sorted(self.poses)], np.float64)
 
     # -- when it has ended -----------------------------------------------------------------------
-    def finish(self, job: dict, objects: list[dict], ground_truth: dict | None = None, world=None,
+    def finish(self, job: JobDetail, objects: list[dict], ground_truth: dict | None = None, world=None,
                options: dict | None = None, settle: float = 0.5) -> None:
         """Log the rest: late samples, frames rendered again (no bus, synthetic scene), the final
         map one frame after the last, the ground truth and the room; then close the file."""
@@ -152,7 +155,7 @@ class JobRecorder:
                 time.sleep(0.05)
         elif world is not None:
             self._render(world, options)
-        total = job["frames"].get("total") or job["frames"]["fused"]
+        total = job.frames.total or job.frames.fused
         last = max([int(total) - 1] + list(self.poses))
         self.rec.map(last + 1, objects)
         self.counts["maps"] += 1
@@ -163,8 +166,6 @@ class JobRecorder:
         self.close()
 
     def _render(self, world, options: dict) -> None:
-        from fusemap.sim.generate import parse_size
-
         width, height = parse_size(str(options.get("size", "320x240")))
         for f in world.frames(options.get("frames"), width, height):
             self.poses[f.seq] = f.T_map_cam
@@ -172,7 +173,10 @@ class JobRecorder:
             self.counts["frames"] += 1
 
     def close(self) -> None:
+        if self.closed:
+            return
         if self.tap is not None:
             self.tap.close()
             self.tap = None
         self.rec.close()
+        self.closed = True

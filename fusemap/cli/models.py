@@ -13,6 +13,8 @@ import argparse
 import json
 import sys
 
+from fusemap.sim.world import World
+
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 
@@ -40,8 +42,7 @@ def _register_identify(subparsers) -> None:
 
 
 def run_identify(args) -> int:
-    from fusemap.models.identify import describe, identify
-    from fusemap.sim.world import World
+    from fusemap.models.identify import describe, identify  # lazy: onnxruntime, only the model commands run one
 
     frame = next(iter(World.build("miniroom:1", 0, "day").frames(1, 320, 240)))
     ident = identify(args.path, frame)
@@ -56,7 +57,8 @@ def _register_eval_2d(subparsers) -> None:
                     "with ground truth) of the 2D instance-segmentation model on frames of the synthetic world "
                     "at 320x240, by day and by night, over all / small / large classes, and ms per frame. "
                     "Ground truth: instance-image regions of at least 20 pixels.")
-    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--split", default="test", choices=("train", "val", "test"),
+                   help="the synthetic world's split to render frames of (default test)")
     p.add_argument("--frames-per-scene", type=int, default=10, metavar="N",
                    help="frames per scene and time of day (default 10)")
     p.add_argument("--model", default=None, metavar="PATH", help="ONNX file (default: the committed model)")
@@ -68,9 +70,9 @@ def _register_eval_2d(subparsers) -> None:
 
 
 def run_eval_2d(args) -> int:
-    from fusemap.eval.detection2d import evaluate_frames, format_results, render_eval_frames
-    from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel
-    from fusemap.models.onnx_runtime import ModelError
+    from fusemap.eval.detection2d import evaluate_frames, format_results, render_eval_frames  # lazy: onnxruntime
+    from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel  # lazy: onnxruntime, eval-2d only
+    from fusemap.models.onnx_runtime import ModelError  # lazy: onnxruntime, only the model commands run one
 
     if args.frames_per_scene < 1:
         print("fusemap models eval-2d: --frames-per-scene must be at least 1", file=sys.stderr)
@@ -102,19 +104,23 @@ def _register_eval_3d(subparsers) -> None:
         description="Per-frame 3D mAP at IoU 0.25 and 0.5 (all, small and large classes) and ms per frame of "
                     "the 3D branch on frames of the synthetic world. Per-frame ground truth: objects with at "
                     "least --min-visible depth pixels (at 320x240, scaled with the image), full cuboids.")
-    p.add_argument("--split", default="test", choices=("train", "val", "test"))
-    p.add_argument("--method", default="all", choices=("segments", "votenet", "all"))
-    p.add_argument("--frames-per-scene", type=int, default=10, metavar="N")
-    p.add_argument("--size", default="320x240", metavar="WxH")
-    p.add_argument("--min-visible", type=int, default=100, metavar="PIXELS")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--split", default="test", choices=("train", "val", "test"),
+                   help="the synthetic world's split to render frames of (default test)")
+    p.add_argument("--method", default="all", choices=("segments", "votenet", "all"),
+                   help="the 3D method: depth segments with the point classifier, VoteNet, or both (default all)")
+    p.add_argument("--frames-per-scene", type=int, default=10, metavar="N",
+                   help="frames per scene and time of day (default 10)")
+    p.add_argument("--size", default="320x240", metavar="WxH", help="frame size rendered (default 320x240)")
+    p.add_argument("--min-visible", type=int, default=100, metavar="PIXELS",
+                   help="depth pixels an object needs at 320x240 to be in a frame's ground truth (default 100)")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
     p.add_argument("--json", action="store_true", help="print the scores as one JSON document")
     p.set_defaults(func=run_eval_3d)
 
 
 def run_eval_3d(args) -> int:
-    from fusemap.eval.detection3d import evaluate, format_table
-    from fusemap.models.onnx_runtime import ModelError
+    from fusemap.eval import detection3d  # lazy: onnxruntime, only the model commands run one
+    from fusemap.models.onnx_runtime import ModelError  # lazy: onnxruntime, only the model commands run one
 
     try:
         w, h = (int(x) for x in args.size.lower().split("x"))
@@ -126,18 +132,14 @@ def run_eval_3d(args) -> int:
         return 2
     methods = ("segments", "votenet") if args.method == "all" else (args.method,)
     try:
-        res = evaluate(methods, args.split, args.frames_per_scene, (w, h), args.threads, args.min_visible,
+        res = detection3d.evaluate(methods, args.split, args.frames_per_scene, (w, h), args.threads, args.min_visible,
                        progress=lambda n: print(f"\r  {n} frames", end="", file=sys.stderr, flush=True))
     except ModelError as e:
         print(f"\nfusemap models eval-3d: {e}", file=sys.stderr)
         return 2
     print(file=sys.stderr)
-    print(json.dumps(res) if args.json else format_table(res))
+    print(json.dumps(res) if args.json else detection3d.format_table(res))
     return 0
-
-
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
 
 
 def _register_export_maskrcnn(subparsers) -> argparse.ArgumentParser:
@@ -188,11 +190,11 @@ def run_export_maskrcnn(args) -> int:
     except ValueError as e:
         return _export_fail(str(e))
     try:
-        import torch  # noqa: F401
-        import torchvision  # noqa: F401
+        import torch  # noqa: F401  # lazy: torch, training only (make install-train)
+        import torchvision  # noqa: F401  # lazy: torchvision, training only (make install-train)
     except ImportError as e:
         return _export_fail(f"torch and torchvision are needed for the export ({e}); run `make install-train`")
-    from training.export_maskrcnn import ExportError, export, read_categories
+    from training.export_maskrcnn import ExportError, export, read_categories  # lazy: torch, training only
 
     try:
         categories = read_categories(args.categories, args.num_classes) if args.categories else None

@@ -19,6 +19,9 @@ import argparse
 import json
 import sys
 
+from fusemap.ops.geometry import intrinsics
+from fusemap.sequence import SequenceError, open_sequence
+
 __all__ = ["register", "run"]
 
 EXIT_OK = 0
@@ -44,9 +47,6 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fusemap.ops.geometry import intrinsics
-    from fusemap.sequence import SequenceError, open_sequence
-
     options = {}
     if args.camera:
         options["camera"] = args.camera

@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from fusemap.sequence import SequenceError
+from fusemap.sequence.images import write_rgb
+from fusemap.sim.generate import generate_sequence, parse_size
+from fusemap.sim.scenes import SPLITS, all_scenes
 from fusemap.sim.sensor import SENSOR_LOOKS
+from fusemap.sim.world import World
+from fusemap.viz.topdown import preview
 
 
 def register(subparsers) -> None:
@@ -14,7 +20,7 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="sim_command", required=True, metavar="SUBCOMMAND")
 
     ls = sub.add_parser("list", help="list scenes with their split, time of day and object count")
-    ls.add_argument("--seed", type=int, default=0)
+    ls.add_argument("--seed", type=int, default=0, help="random seed of the layouts listed (default 0)")
     ls.set_defaults(func=run_list)
 
     gen = sub.add_parser("generate", help="render a scene's trajectory into a sequence folder")
@@ -51,9 +57,6 @@ def _fail(message: str) -> int:
 
 
 def run_list(args) -> int:
-    from fusemap.sim.scenes import SPLITS, all_scenes
-    from fusemap.sim.world import World
-
     split_of = {v: s for s, vs in SPLITS.items() for v in vs}
     print(f"{'scene':14s} {'split':6s} {'time':6s} {'objects':>7s} {'frames':>6s}  room (m)")
     for name in all_scenes():
@@ -64,9 +67,6 @@ def run_list(args) -> int:
 
 
 def run_generate(args) -> int:
-    from fusemap.sequence import SequenceError
-    from fusemap.sim.generate import generate_sequence, parse_size
-
     try:
         size = parse_size(args.size)
         if args.frames is not None and args.frames < 1:
@@ -81,10 +81,6 @@ def run_generate(args) -> int:
 
 
 def run_preview(args) -> int:
-    from fusemap.sequence.images import write_rgb
-    from fusemap.viz.topdown import preview
-    from fusemap.sim.world import World
-
     try:
         world = World.build(args.scene, args.seed, args.time, args.sensor, args.clutter)
         write_rgb(args.out, preview(world))

@@ -10,6 +10,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import Response
 
+from fusemap.eval import evaluate
 from fusemap.types import MapObjects, canonical_class
 from services.api.deps import JobsDep, MapsDep
 from services.api.errors import BadRequest, NoGroundTruth
@@ -134,7 +135,6 @@ def get_objects(job_id: JobId, jobs: JobsDep, maps: MapsDep, chosen: ObjectFilte
 def evaluation(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> Evaluation:
     """OMQ and its parts of the map against the ground truth of the job's source (409 when it has
     none: a live job, or a sequence recorded without one)."""
-    from fusemap.eval import evaluate
     job = jobs.get(job_id)
     if job.ground_truth is None:
         raise NoGroundTruth()

@@ -1,11 +1,11 @@
-"""``fusemap job --out`` and ``--rerun`` on a synthetic scene against a fake API: the picture
+"""``fusemap job --out`` and ``--rerun`` on a synthetic scene against a test API (its answers
+built with the API's own models: tests/unit/cli/api_bodies.py): the picture
 against the scene's ground truth, the PLY and glTF with one box per object of
 ``/map/objects``, and a rerun recording of the map over time (polled from the API when there is
 no bus) with the frames rendered again locally."""
 
 from __future__ import annotations
 
-import io
 import json
 import sys
 import threading
@@ -15,10 +15,14 @@ import numpy as np
 import pytest
 import trimesh
 
+import fusemap.viz.mapplot as mapplot
 from fusemap.cli import main
 from fusemap.eval import evaluate
 from fusemap.sim.world import World
 from fusemap.types import CLASS_LIST
+from fusemap.viz.rerun_log import logged_boxes, recording_summary
+from PIL import Image
+from tests.unit.cli import api_bodies
 
 SCENE, FRAMES = "office:5", 2
 
@@ -48,11 +52,14 @@ def evaluation_objects(results: dict, gt: dict) -> dict:
     by_prop = {p.proposal_index: p for p in r.pairs}
     return {**r.scores(),
             "ground_truth": [{"index": g, "id": o["id"], "class": o["class"], "centroid": o["centroid"],
-                              "extent": o["extent"], "status": "matched" if g in by_gt else "missed"}
+                              "extent": o["extent"], "status": "matched" if g in by_gt else "missed",
+                              "object_id": OBJECTS[by_gt[g].proposal_index]["id"] if g in by_gt else None}
                              for g, o in enumerate(gt["objects"])],
             "objects": [{"id": o["id"], "status": "matched", "gt_index": by_prop[i].gt_index,
-                         "pairwise": by_prop[i].pairwise} if i in by_prop else {"id": o["id"], "status": "false_positive"}
-                        for i, o in enumerate(OBJECTS)]}
+                         "pairwise": by_prop[i].pairwise, "label": by_prop[i].label, "spatial": by_prop[i].spatial}
+                        if i in by_prop else {"id": o["id"], "status": "false_positive", "cost": 0.0}
+                        for i, o in enumerate(OBJECTS)],
+            "complete": True, "frames": FRAMES}
 
 
 @pytest.fixture
@@ -74,29 +81,34 @@ def fake_api():
 
         def do_POST(self):
             seen.append(("POST", self.path))
-            self.rfile.read(int(self.headers["Content-Length"]))
-            self._send(202, {"id": "j1"})
+            body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+            self.server.source = body["source"]
+            self._send(202, api_bodies.created("j1"))
 
         def do_GET(self):
             seen.append(("GET", self.path))
-            if self.path == "/jobs/j1":
+            if self.path == "/v1/jobs/j1":
                 polls[0] += 1
                 fused = min(polls[0], FRAMES)
-                return self._send(200, {"id": "j1", "state": "completed" if polls[0] > 2 else "running",
-                                        "frames": {"fused": fused, "total": FRAMES}, "error": None,
-                                        "stage_seconds_per_frame": {"fuse": 0.1}, "has_ground_truth": True})
-            if self.path == "/jobs/j1/map/objects":
+                return self._send(200, api_bodies.job("j1", "completed" if polls[0] > 2 else "running", fused, FRAMES,
+                                                      source=self.server.source, stage_seconds={"fuse": 0.1}))
+            if self.path == "/v1/jobs/j1/map/objects":
                 rows = OBJECTS if polls[0] > 1 else OBJECTS[:5]
-                return self._send(200, {"objects": rows, "count": len(rows), "complete": polls[0] > 2})
-            if self.path == "/jobs/j1/map":
-                return self._send(200, {"objects": [{k: o[k] for k in ("label_probs", "centroid", "extent")}
-                                                    for o in OBJECTS], "class_list": list(CLASS_LIST)})
-            if self.path == "/jobs/j1/evaluation":
-                return self._send(200, {**evaluate(self.server.results, self.server.gt).scores()})
-            if self.path == "/jobs/j1/evaluation/objects" and self.server.serves_evaluation:
+                return self._send(200, api_bodies.objects(rows, polls[0] > 2))
+            if self.path == "/v1/jobs/j1/map":
+                return self._send(200, api_bodies.object_map(
+                    [{k: o[k] for k in ("label_probs", "centroid", "extent")} for o in OBJECTS], list(CLASS_LIST),
+                    FRAMES))
+            if self.path == "/v1/jobs/j1/evaluation":
+                return self._send(200, api_bodies.evaluation(evaluate(self.server.results, self.server.gt).scores(),
+                                                             FRAMES))
+            if self.path == "/v1/jobs/j1/evaluation/objects" and self.server.serves_evaluation:
                 return self._send(200, evaluation_objects(self.server.results, self.server.gt))
-            if self.path == "/jobs/j1/trajectory" and self.server.serves_evaluation:
-                return self._send(200, {"poses": [{"seq": k, "position": [k, -1.0, 1.1]} for k in range(FRAMES)]})
+            if self.path == "/v1/jobs/j1/trajectory" and self.server.serves_evaluation:
+                eye = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
+                return self._send(200, {"job": "j1", "count": FRAMES, "frames": FRAMES, "complete": True,
+                                        "poses": [{"seq": k, "position": [k, -1.0, 1.1], "T_map_cam": eye}
+                                                  for k in range(FRAMES)]})
             self._send(404, {"error": "no", "field": "path"})
 
     server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
@@ -125,7 +137,6 @@ def test_out_writes_the_picture_and_both_3d_files(fake_api, tmp_path, capsys, mo
     scores = evaluate(fake_api.results, fake_api.gt)
     # one thin book, 2 cm wide, moved 2 cm, no longer overlaps its ground truth
     assert (scores.TP, scores.FP, scores.FN) == (23, 3, 25)
-    from PIL import Image
     w, h = Image.open(out / "map.png").size
     assert w > 1500 and h > 600
     scene = trimesh.load(out / "map.glb")
@@ -136,7 +147,6 @@ def test_out_writes_the_picture_and_both_3d_files(fake_api, tmp_path, capsys, mo
 
 def test_the_picture_is_judged_against_the_scenes_ground_truth(fake_api, tmp_path, capsys, monkeypatch):
     calls = []
-    import fusemap.viz.mapplot as mapplot
     real = mapplot.write_map_png
 
     def spy(path, objects, ground_truth=None, **kw):
@@ -144,7 +154,7 @@ def test_the_picture_is_judged_against_the_scenes_ground_truth(fake_api, tmp_pat
         calls.append((judged, ground_truth, kw))
         return judged
 
-    monkeypatch.setattr(mapplot, "write_map_png", spy)
+    monkeypatch.setattr("fusemap.cli.job.write_map_png", spy)
     assert run(fake_api, "--out", str(tmp_path), monkeypatch=monkeypatch) == 0
     (judged, gt, kw), = calls
     assert len(gt["objects"]) == 48 and kw["scene"] == SCENE and kw["mode"] == "fused+propsel"
@@ -158,9 +168,8 @@ def test_a_recorded_sequence_is_judged_by_the_apis_evaluation_objects(fake_api, 
     and the verdicts from it (any source, not only a synthetic scene) and the trajectory's path."""
     fake_api.serves_evaluation = True
     calls = []
-    import fusemap.viz.mapplot as mapplot
     real = mapplot.write_map_png
-    monkeypatch.setattr(mapplot, "write_map_png", lambda *a, **kw: calls.append((a, kw)) or real(*a, **kw))
+    monkeypatch.setattr("fusemap.cli.job.write_map_png", lambda *a, **kw: calls.append((a, kw)) or real(*a, **kw))
     monkeypatch.setenv("FUSEMAP_ROUTER", "tcp/127.0.0.1:9")
     monkeypatch.setattr("fusemap.cli.job.POLL_SECONDS", 0.01)
     assert main(["job", "--api", fake_api.url, "--source", "seqs/office5", "--out", str(tmp_path)]) == 0
@@ -177,8 +186,6 @@ def test_a_recorded_sequence_is_judged_by_the_apis_evaluation_objects(fake_api, 
 
 def test_rerun_records_the_map_over_time_and_the_frames(fake_api, tmp_path, capsys, monkeypatch):
     pytest.importorskip("rerun")
-    from fusemap.viz.rerun_log import logged_boxes, recording_summary
-
     rrd = tmp_path / "job.rrd"
     assert run(fake_api, "--rerun", str(rrd), monkeypatch=monkeypatch) == 0
     out, err = capsys.readouterr()
