@@ -4,11 +4,14 @@ answers every frame with the scene's own ground-truth objects at the frame's cam
 detectors are tests/stack's).
 
 Each answer is read into the API's response models and checked against the JSON the API sent
-(the models lose nothing), and each error status comes back as its exception."""
+(the models lose nothing), and each error status comes back as its exception; a server that is
+not the API gives UnexpectedAnswer and ServerError, an address with nobody ApiUnreachable."""
 
 from __future__ import annotations
 
 import asyncio
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from types import SimpleNamespace
 
 import httpx
@@ -16,11 +19,11 @@ import numpy as np
 import pytest
 
 from fusemap.api_models import FrameCounts, JobDetail, JobState, MapObjectList
-from fusemap.eval import evaluate
 from fusemap.client import (
-    ApiError, ApiUnreachable, AsyncClient, BadRequest, Client, Conflict, JobTimeout, NotFound, TooManyJobs,
-    Unauthorized, Unavailable,
+    ApiError, ApiUnreachable, AsyncClient, BadRequest, Client, Conflict, Forbidden, JobTimeout, NotFound, ServerError,
+    TooManyJobs, Unauthorized, Unavailable, UnexpectedAnswer,
 )
+from fusemap.eval import evaluate
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes, publish
 from fusemap.sim.world import World
 from fusemap.types import CLASS_LIST
@@ -233,6 +236,9 @@ def test_each_error_status_is_its_exception(api, api_url, done):
     with pytest.raises(BadRequest) as e:
         api.list_objects(done, region="1,2")
     assert (e.value.status, e.value.field) == (400, "region")
+    with pytest.raises(Forbidden) as e:
+        api.create_job("../outside")                                     # a path that leaves the data root
+    assert (e.value.status, e.value.field) == (403, "source")
     with pytest.raises(Conflict) as e:
         api.cancel_job(done)
     assert (e.value.status, e.value.field) == (409, "job") and "completed" in e.value.error
@@ -278,6 +284,37 @@ def test_an_api_that_is_not_there_is_unreachable():
         with pytest.raises(ApiUnreachable) as e:
             nobody.health()
     assert e.value.url == url and e.value.reason.startswith("ConnectError")
+
+
+class NotTheApi(BaseHTTPRequestHandler):
+    """Another server at the address: a web page for /v1/health, a proxy's 502 for anything else."""
+
+    def do_GET(self):
+        page, status = (b"<html>welcome</html>", 200) if self.path == "/v1/health" else (b"Bad Gateway", 502)
+        self.send_response(status)
+        self.send_header("Content-Type", "text/html")
+        self.send_header("Content-Length", str(len(page)))
+        self.end_headers()
+        self.wfile.write(page)
+
+    def log_message(self, *args):
+        pass
+
+
+def test_a_server_that_is_not_the_api_gives_unexpected_answers_and_server_errors():
+    server = ThreadingHTTPServer(("127.0.0.1", 0), NotTheApi)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with Client(f"http://127.0.0.1:{server.server_port}") as other:
+            with pytest.raises(UnexpectedAnswer) as e:
+                other.health()
+            assert e.value.status == 200 and e.value.body == "<html>welcome</html>"
+            with pytest.raises(ServerError) as e:
+                other.get_job("j1")
+            assert (e.value.status, e.value.error, e.value.field, e.value.retry_after) == (502, "Bad Gateway", "", None)
+    finally:
+        server.shutdown()
+        server.server_close()
 
 
 def test_the_async_client(api_url, raw):
