@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,8 @@ from fusemap.runtime.process_table import pid_alive, read_state
 from fusemap.runtime.stack import stack_bus
 from fusemap.runtime.wire import frame_message
 from proto import Control, ErrorReply, FrameMessage, keys
-from tests.conftest import free_port
+from tests.conftest import JOB_ENDED, free_port
+from tests.waiting import assert_stays, wait_until
 
 pytestmark = pytest.mark.slow
 SOURCE = {"source": "office:5", "options": {"frames": 16, "size": "320x240", "time": "day"}}
@@ -89,15 +89,15 @@ def run_job(api, body, timeout=600, on_progress=None):
     r = api.post("/jobs", json=body)
     assert r.status_code == 202, r.text
     job = r.json()["id"]
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        state = api.get(f"/jobs/{job}").json()
+    last = {}
+
+    def ended():
+        last["state"] = api.get(f"/jobs/{job}").json()
         if on_progress:
-            on_progress(state)
-        if state["state"] in ("completed", "degraded", "failed", "cancelled"):
-            return job, state
-        time.sleep(0.3)
-    raise AssertionError(f"job {job} did not finish: {state}")
+            on_progress(last["state"])
+        return last["state"] if last["state"]["state"] in JOB_ENDED else None
+
+    return job, wait_until(ended, timeout, interval=0.3, what=lambda: f"job {job} finished ({last['state']})")
 
 
 def test_the_local_stack_runs_the_compose_files_commands():
@@ -242,8 +242,9 @@ def test_a_live_job_maps_the_frames_a_robot_bridge_publishes(stack, api):
         for f in world.frames(10, 320, 240):
             publish(bridge, keys.frames(job), frame_message(job, f).encode())   # BLOCK, as a bridge must
             n += 1
-            time.sleep(0.15)
-        assert wait_for(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 60)
+            # the bridge's pace: the next frame once this one is fused (each frame mapped in turn)
+            wait_until(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 60, interval=0.1,
+                       what=lambda: f"live frame {n - 1} fused: {api.get(f'/jobs/{job}').json()['frames']}")
         publish(bridge, keys.control(job), Control(job, "end-of-stream", frames=n).encode())
         assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "completed", 60)
     finally:
@@ -274,6 +275,7 @@ def test_fusemap_down_stops_everything_and_nothing_is_restarted(stack):
     assert not (stack.here / ".fusemap" / "last-stack").exists()
     assert read_state(stack.root) is None and not any(pid_alive(p) for p in pids)
     logs = {f.name: f.stat().st_size for f in (stack.root / "logs").iterdir()}
-    time.sleep(3)
-    assert {f.name: f.stat().st_size for f in (stack.root / "logs").iterdir()} == logs     # nothing started again
+    # nothing started again: a restart would write to the logs, so they are watched for 3 s
+    assert_stays(lambda: {f.name: f.stat().st_size for f in (stack.root / "logs").iterdir()} == logs, 3,
+                 interval=0.2, what="the logs unchanged after fusemap down")
     assert fusemap("status", "--dir", str(stack.root)).returncode == 1
