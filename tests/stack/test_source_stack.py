@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import shutil
 import signal
-import time
 from pathlib import Path
 
 import httpx
@@ -18,7 +17,7 @@ from fusemap.mapping.store import MapStore
 
 from fusemap.runtime.bus import wait_for
 from services.api.runner import RESTARTED
-from tests.conftest import real_tum_samples
+from tests.conftest import real_tum_samples, wait_state
 from tests.stack.conftest import started_stack
 
 pytestmark = pytest.mark.slow
@@ -41,13 +40,7 @@ def run(api, body, timeout=300):
     r = api.post("/jobs", json=body)
     assert r.status_code == 202, r.text
     job = r.json()["id"]
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        state = api.get(f"/jobs/{job}").json()
-        if state["state"] in ("completed", "degraded", "failed", "cancelled"):
-            return job, state
-        time.sleep(0.3)
-    raise AssertionError(f"job {job} did not finish: {state}")
+    return job, wait_state(api, job, timeout=timeout)
 
 
 def loaded_libraries(pid: int) -> str:

@@ -25,6 +25,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import wait_state
+from tests.waiting import wait_until
+
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome")
 SIZE = (1400, 900)
 
@@ -130,18 +133,15 @@ class Browser:
         return r["result"].get("value")
 
     def wait(self, expression: str, timeout: float = 60.0, every: float = 0.25):
-        """Wait until ``expression`` is truthy in the page; its value."""
-        end = time.monotonic() + timeout
-        value = None
-        while time.monotonic() < end:
+        """Wait until ``expression`` is truthy in the page; its value (AssertionError naming the
+        expression and its last value after ``timeout`` seconds)."""
+        def value():
             try:
-                value = self.js(expression)
-            except RuntimeError:
-                value = None
-            if value:
-                return value
-            time.sleep(every)
-        raise TimeoutError(f"{expression!r} still {value!r} after {timeout:.0f} s")
+                return self.js(expression)
+            except RuntimeError:                 # the page is not there yet
+                return None
+
+        return wait_until(value, timeout, interval=every, what=repr(expression))
 
     def screenshot(self, path) -> bytes:
         png = base64.b64decode(self.call("Page.captureScreenshot", session=True, format="png")["data"])
@@ -176,6 +176,9 @@ class Browser:
 
 
 # the share of the viewport's pixels that are not the scene's background: the boxes were drawn
+# resolves once the page has drawn two more animation frames: its render loop has drawn what it holds
+NEXT_FRAMES = "new Promise(done => requestAnimationFrame(() => requestAnimationFrame(() => done(true))))"
+
 PAINTED = """(() => {
   const c = document.querySelector('#viewport canvas');
   const w = 320, h = Math.round(320 * c.height / c.width);
@@ -217,12 +220,7 @@ def job(api):
     r = api.post("/jobs", json=SOURCE)
     assert r.status_code == 202, r.text
     job = r.json()["id"]
-    end = time.monotonic() + 600
-    while time.monotonic() < end:
-        state = api.get(f"/jobs/{job}").json()
-        if state["state"] in ("completed", "degraded", "failed", "cancelled"):
-            break
-        time.sleep(0.3)
+    state = wait_state(api, job, timeout=600)
     assert state["state"] == "completed", state
     return job
 
@@ -371,7 +369,7 @@ def main(argv: list[str]) -> int:
     try:
         b.goto(url)
         b.wait("window.fusemapViewer && fusemapViewer.ready && fusemapViewer.settled", 120)
-        time.sleep(1.0)
+        b.js(NEXT_FRAMES)                                # the settled view drawn
         b.screenshot(out)
         print(f"{out}: {b.js('fusemapViewer.drawn')} objects drawn")
     finally:
