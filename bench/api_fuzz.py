@@ -143,11 +143,12 @@ def _tiny_scenes(workdir: Path):
             shutil.copytree(template, out)
         return out
 
-    generate.generate_sequence = copy
+    import services.source.main as source_main      # it holds its own name for the function
+    generate.generate_sequence = source_main.generate_sequence = copy
     try:
         yield
     finally:
-        generate.generate_sequence = real
+        generate.generate_sequence = source_main.generate_sequence = real
 
 
 @contextlib.contextmanager
@@ -158,8 +159,11 @@ def serve(workdir: Path):
 
     from fusemap.runtime.bus import BusConfig, open_router, open_session, publish, wait_for
     from proto import keys
+    from fusemap.runtime.settings import ApiSettings, load
     from services.api.app import create_app
+    from services.coordinator.main import CoordinatorService
     from services.mapper.main import MapperService
+    from services.source.main import SourceService
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     stack = contextlib.ExitStack()
@@ -171,22 +175,16 @@ def serve(workdir: Path):
         stack.enter_context(_tiny_scenes(workdir))
         mapper = MapperService(state_dir=workdir / "mapper", mapper_grace=3, bus=bus, instance="fuzz-mapper")
         stack.callback(mapper.close)
-        try:
-            from services.source.main import SourceService
-        except ImportError:                       # a tree whose API renders and reads the sources itself
-            SourceService = None
-        if SourceService is not None:
-            source = SourceService(bus=bus, data_root=workdir / "data", instance="fuzz-source")
-            stack.callback(source.close)
+        source = SourceService(bus=bus, data_root=workdir / "data", instance="fuzz-source")
+        stack.callback(source.close)
         fusion = StandInFusion(bus)
         stack.callback(fusion.close)
-        from fusemap.runtime.settings import ApiSettings, load
         # the harness's own six jobs (four live ones stay running) and the fuzzer's: past the
         # default cap of 4 active jobs; beyond 64 a fuzzed POST /jobs gets the documented 429
-        wanted = {"api_state_dir": workdir / "api", "api_cors_origins": "http://viewer.example",
-                  "api_max_active_jobs": 64}
-        settings = load(ApiSettings, data_root=workdir / "data", api_token=TOKEN, job_stall_timeout=3.0,
-                        **{k: v for k, v in wanted.items() if k in ApiSettings.model_fields})
+        coordinator = CoordinatorService(bus=bus, jobs_state_dir=workdir / "jobs", jobs_max_active=64,
+                                         job_stall_timeout=3.0, instance="fuzz-coordinator")
+        stack.callback(coordinator.close)
+        settings = load(ApiSettings, data_root=workdir / "data", api_token=TOKEN, api_cors_origins="http://viewer.example")
         app = create_app(settings, bus=bus)
         port = free_port()
         server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="critical", lifespan="on"))
@@ -231,10 +229,7 @@ def run(max_examples: int = 25, seed: int = 1, checks: str = "all", keep: Path |
     report = workdir / "schemathesis.json"
     try:
         with serve(workdir) as (base, read_ids, write_ids):
-            from services.api.runner import JobManager
             skipped = dict(EXCLUDED_OPERATIONS)
-            if not hasattr(JobManager, "delete"):
-                skipped["delete_job"] = "JobManager.delete is not in services/api/runner.py yet"
             exclude = [a for name in skipped for a in ("--exclude-operation-id", name)]
             command = [sys.executable, "-m", "schemathesis.cli", "run", f"{base}/openapi.json",
                        "--max-examples", str(max_examples), "--seed", str(seed), "--workers", "1",

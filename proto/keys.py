@@ -98,6 +98,8 @@ def supervisor(instance: str) -> str:
     return f"{PREFIX}/supervisor/{check_id('instance id', instance)}"
 
 
+# the job coordinator's queryable: JobCommand in, JobReply or ErrorReply out (one coordinator a stack)
+COORDINATOR_JOBS = f"{PREFIX}/coordinator/jobs"
 ALL_ALIVE = f"{PREFIX}/alive/*/*"
 ALL_WORKERS = f"{PREFIX}/workers/*/*"
 ALL_METRICS = f"{PREFIX}/metrics/**"

@@ -721,5 +721,57 @@ class FrameError:
         return cls(_job(f), f.int("seq", lo=0), f.str("stage"), f.str("error"))
 
 
+JOB_COMMANDS = ("create", "get", "list", "cancel", "delete")
+
+
+@dataclass
+class JobCommand:
+    """A request to the job coordinator (a query on ``fusemap/coordinator/jobs``): create a job
+    (``source``, ``mode``, ``options``), get, cancel or delete one (``job``), or list them all
+    (``state``: only those in it). Answered with a :class:`JobReply` or an :class:`ErrorReply`
+    whose ``code`` names the refusal."""
+
+    action: str                                        # one of JOB_COMMANDS
+    job: str = ""                                      # get, cancel, delete
+    source: str = ""                                   # create
+    mode: str = ""                                     # create
+    options: dict = field(default_factory=dict)        # create: the job's options (JSON values)
+    state: str = ""                                    # list: only the jobs in this state ("": all)
+    TYPE = "job_command"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "action": self.action, "job": self.job, "source": self.source,
+                       "mode": self.mode, "options": self.options, "state": self.state})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "JobCommand":
+        f = decode(payload, cls.TYPE)
+        action = f.str("action", choices=JOB_COMMANDS)
+        job = f.str("job", optional=True, default="")
+        if action in ("get", "cancel", "delete"):
+            job = _job(f)
+        opts = f.map("options", optional=True)
+        return cls(action, job, f.str("source", optional=True, default=""), f.str("mode", optional=True, default=""),
+                   dict(opts.body) if opts else {}, f.str("state", optional=True, default=""))
+
+
+@dataclass
+class JobReply:
+    """The coordinator's answer to a :class:`JobCommand`: the jobs it is about, each a JSON
+    object of the job's record (docs/architecture.md, "Jobs"); one for every command but
+    ``list``, which gives every job (without their ground truths), oldest first."""
+
+    jobs: list                                         # of dicts: the jobs' records
+    TYPE = "job_reply"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "jobs": list(self.jobs)})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "JobReply":
+        f = decode(payload, cls.TYPE)
+        return cls([dict(j.body) for j in f.list("jobs", max_len=1_000_000)])
+
+
 MESSAGE_TYPES = {m.TYPE: m for m in (FrameMessage, Detections2D, Detections3D, FusedDetections, MapUpdate, MapSnapshot,
-                                     Control, ErrorReply, SourceRequest, SourceStatus, FrameError)}
+                                     Control, ErrorReply, SourceRequest, SourceStatus, FrameError, JobCommand, JobReply)}

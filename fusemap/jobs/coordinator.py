@@ -6,7 +6,7 @@ each job's :class:`~fusemap.jobs.delivery.Delivery`: it feeds the machine what t
 source's status and liveliness, fused messages, FrameErrors, the mapper's snapshots) and carries
 out its actions (the end-of-stream again, re-send requests to the source, source polls, map
 queries, the end state). One ticker thread drives every job; what blocks (a map query, a source
-request) runs on a small pool, at most one of each kind in flight per job.
+request) runs on small pools, one per kind of work, at most one of each kind in flight per job.
 
 For a scene or a sequence it asks a live instance of the source service (round robin) with a
 :class:`proto.SourceRequest`; the source's refusal (a path outside its data root, no such
@@ -95,10 +95,15 @@ class JobCoordinator:
         self._opening: dict[str, Entry] = {}   # jobs whose SourceRequest is under way (not listed yet)
         self.lock = threading.RLock()
         self._closing = threading.Event()
+        self._housekeeping_busy = threading.Event()
         self._dirty: set[str] = set()
         self._next_source = 0
         self.store = JobStore(state_dir) if state_dir is not None else None
-        self.pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator")
+        # what blocks, each kind on its own pool so that none starves another: map queries; source
+        # polls and re-send requests; retention and deletion checks
+        self.map_pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator-maps")
+        self.source_pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator-sources")
+        self.housekeeper = ThreadPoolExecutor(1, thread_name_prefix="coordinator-housekeeping")
         self._sources = LivenessTracker(session, keys.alive_of("source"), keys.parse_alive)
         self._mappers = LivenessTracker(session, keys.alive_of("mapper"), keys.parse_alive)
         self._load()
@@ -347,7 +352,9 @@ class JobCoordinator:
                     self._flush()
                 if now - last_housekeeping >= HOUSEKEEPING:
                     last_housekeeping = now
-                    self.pool.submit(self._housekeeping)
+                    if not self._housekeeping_busy.is_set():
+                        self._housekeeping_busy.set()
+                        self.housekeeper.submit(self._housekeeping)
             except Exception as e:          # one bad round must not stop the coordinator
                 log_event(log, logging.ERROR, "coordinator round failed", error=str(e))
 
@@ -375,9 +382,9 @@ class JobCoordinator:
             elif isinstance(a, dv.PublishCancel):
                 self._publish(keys.control(job.id), Control(job.id, "cancel").encode())
             elif isinstance(a, dv.QueryMap):
-                self._in_flight(entry, "map", self._query_map_for, entry)
+                self._in_flight(self.map_pool, entry, "map", self._query_map_for, entry)
             elif isinstance(a, dv.PollSource):
-                self._in_flight(entry, "poll", self._poll_source, entry)
+                self._in_flight(self.source_pool, entry, "poll", self._poll_source, entry)
             elif isinstance(a, dv.Resend):
                 self._resend(entry, a)
             elif isinstance(a, dv.GiveUp):
@@ -387,8 +394,8 @@ class JobCoordinator:
                 log_event(log, logging.WARNING, "the source lost the job's stream: re-sending what the map lacks",
                           job=job.id, instance=job.source_instance, sent=a.sent, total=a.total)
 
-    def _in_flight(self, entry: Entry, kind: str, fn, *args) -> None:
-        """Run ``fn`` on the pool unless one of this kind is already in flight for the job."""
+    def _in_flight(self, pool: ThreadPoolExecutor, entry: Entry, kind: str, fn, *args) -> None:
+        """Run ``fn`` on ``pool`` unless one of this kind is already in flight for the job."""
         with self.lock:
             if kind in entry.busy:
                 return
@@ -403,7 +410,7 @@ class JobCoordinator:
                 with self.lock:
                     entry.busy.discard(kind)
         try:
-            self.pool.submit(run)
+            pool.submit(run)
         except RuntimeError:                # the pool is shut down: closing
             with self.lock:
                 entry.busy.discard(kind)
@@ -422,12 +429,25 @@ class JobCoordinator:
         self._carry_out(entry, actions)
 
     def _poll_source(self, entry: Entry) -> None:
+        """Ask the source services for the job's status: a status is applied; when none comes
+        and an instance answered that it has no stream of the job, the delivery hears so."""
+        heard = unaware = False
         for reply in self.session.get(keys.source_status(entry.job.id), timeout=2.0):
             if reply.ok is not None:
                 try:
                     self._apply_status(entry, SourceStatus.decode(payload_bytes(reply.ok)))
+                    heard = True
                 except (ProtoError, ValueError):
                     pass
+                continue
+            try:
+                unaware |= ErrorReply.decode(payload_bytes(reply.err)).code == "not_found"
+            except (ProtoError, ValueError):                # zenoh's own: a timeout
+                pass
+        if unaware and not heard:
+            with self.lock:
+                if entry.delivery is not None:
+                    entry.delivery.source_unaware(time.monotonic())
 
     def _resend(self, entry: Entry, a: dv.Resend) -> None:
         job = entry.job
@@ -451,7 +471,7 @@ class JobCoordinator:
                         problem = payload_bytes(reply.err).decode("utf-8", "replace")
                     log_event(log, logging.WARNING, "the source did not take a re-send", job=job.id,
                               instance=instance, error=problem)
-        self._in_flight(entry, f"resend-{a.round}", ask)
+        self._in_flight(self.source_pool, entry, f"resend-{a.round}", ask)
 
     def _end(self, entry: Entry, state: JobState, error: str | None = None) -> None:
         job = entry.job
@@ -527,6 +547,8 @@ class JobCoordinator:
                 self._confirm_deletions()
         except Exception as e:              # a full disk must not stop the coordinator
             log_event(log, logging.ERROR, "could not keep the jobs", error=str(e))
+        finally:
+            self._housekeeping_busy.clear()
 
     def _retain(self) -> None:
         """Delete the ended jobs beyond the newest ``retain_jobs`` and those that ended more than
@@ -577,7 +599,8 @@ class JobCoordinator:
             s.undeclare()
         self._sources.close()
         self._mappers.close()
-        self.pool.shutdown(wait=False, cancel_futures=True)
+        for pool in (self.map_pool, self.source_pool, self.housekeeper):
+            pool.shutdown(wait=False, cancel_futures=True)
         self._flush(final=True)
         if self.store is not None:
             self.store.close()

@@ -12,8 +12,10 @@ The phases of a scene's or a sequence's job:
 ``STREAMING``
     the source publishes the frames. It ends the stream (``DRAINING``), fails or is cancelled
     (the job ends so), or goes away: its liveliness gone for ``source_lost`` seconds fails the
-    job; an instance that is up but has said nothing of the job for as long lost its stream (it
-    restarted), and the delivery takes over every frame of the source (``MAPPING``).
+    job; an instance that is up but has said nothing of the job for as long, and answers a poll
+    that it has no such stream, lost its stream (it restarted): the delivery takes over every
+    frame of the source (``MAPPING``). A poll that gets no answer at all (a busy source) is no
+    reason to take over.
 ``DRAINING``
     after the source's end-of-stream: until every frame sent is fused or failed, or nothing was
     heard of the job for ``min(stall_timeout, resend_wait)`` seconds (a frame lost before fusion,
@@ -22,7 +24,8 @@ The phases of a scene's or a sequence's job:
     the end-of-stream again every ``eos_interval`` seconds with the seqs that will never come as
     ``skip``; the map queried; when the mapper names ``missing`` seqs that did not fail in fusion
     and the job has been quiet for ``resend_wait`` seconds, a re-send round, at most
-    ``resend_rounds`` of them, then those seqs are given up (skipped); the complete map decides
+    ``resend_rounds`` of them, then those seqs are given up (skipped); the map asked every
+    ``map_poll`` seconds; the complete map decides
     the end state (:func:`delivery_verdict`); no progress (no fused message, no frame integrated)
     for ``map_timeout`` seconds fails the job.
 ``LIVE``
@@ -55,6 +58,7 @@ class Timing:
     source_lost: float = 15.0         # STREAMING: a source gone (or silent) this long
     source_poll: float = 2.0          # STREAMING: the source's status asked this often
     live_poll: float = 0.5            # LIVE: the map asked this often
+    map_poll: float = 0.2             # MAPPING: the map asked this often
 
 
 class Phase(str, enum.Enum):
@@ -148,6 +152,7 @@ class Delivery:
     any_source_alive: bool = True                # some source instance does (a re-send can go there)
     lost_since: float | None = None
     last_poll: float = 0.0
+    unaware_at: float | None = None             # when a source poll was last answered "no such stream"
     # what fusion and the mapper said
     fused_seqs: set = field(default_factory=set)
     failed_seqs: set = field(default_factory=set)
@@ -190,6 +195,12 @@ class Delivery:
         if self.phase is Phase.CANCELLING:
             return self._cancelling(now)
         return self._streaming(now) if self.phase is Phase.STREAMING else []
+
+    def source_unaware(self, now: float) -> list:
+        """A poll of the job's status answered by the source service, but with no stream of the
+        job (every instance that answered said it has none)."""
+        self.unaware_at = now
+        return []
 
     def sources(self, own_alive: bool, any_alive: bool, now: float) -> list:
         """Which source instances hold their liveliness token (the job's own, any)."""
@@ -278,7 +289,8 @@ class Delivery:
         if now - self.last_poll <= t.source_poll:
             return []
         self.last_poll = now
-        if self.lost_since is None and now - self.source_heard > t.source_lost:
+        unaware = self.unaware_at is not None and self.unaware_at > self.source_heard
+        if self.lost_since is None and unaware and now - self.source_heard > t.source_lost:
             return self._take_over(now)          # up, but it no longer knows the job: it restarted
         return [PollSource()]
 
@@ -306,7 +318,7 @@ class Delivery:
     def _enter_mapping(self, now: float) -> list:
         self.phase = Phase.MAPPING
         self.last_round = self.progress = now
-        self.last_eos = None
+        self.last_eos = self.last_query = None
         return self._mapping(now)
 
     def _mapping(self, now: float) -> list:
@@ -318,7 +330,10 @@ class Delivery:
             return out + self._end(JobState.FAILED, (
                 f"the mapper did not complete the map in time: no progress for {self.timing.map_timeout:g} s "
                 f"({self.frames_integrated or 0} of {self.frames_sent} frames integrated; is the mapper up?)"))
-        return out + [QueryMap()]
+        if self.last_query is None or now - self.last_query >= self.timing.map_poll:
+            self.last_query = now
+            out.append(QueryMap())
+        return out
 
     def _eos(self, now: float) -> PublishEndOfStream:
         self.last_eos = now

@@ -164,6 +164,19 @@ class SourceServiceSettings(ServiceSettings):
                                        "frames of 640x480)")
 
 
+class CoordinatorSettings(ServiceSettings):
+    jobs_state_dir: Path = Field(Path("state/coordinator"), description="folder where the coordinator keeps the "
+                                                                        "jobs (an SQLite file)")
+    job_window: int = Field(4, ge=1, le=64, description="frames a job has sent but not yet seen fused (back-pressure)")
+    job_stall_timeout: float = Field(120.0, gt=0, description="seconds without a fused frame before a job fails")
+    jobs_max_active: int = Field(4, ge=1, le=1024, description="jobs queued or running at once; a new job beyond "
+                                                               "them is refused (HTTP 429)")
+    jobs_retain: int = Field(0, ge=0, description="ended jobs kept (their records and maps); the oldest beyond "
+                                                  "this are deleted (0: keep all)")
+    jobs_retain_seconds: float = Field(0.0, ge=0, description="seconds an ended job is kept after it ended, then "
+                                                              "deleted with its map (0: forever)")
+
+
 class _ApiToken(_Settings):
     api_token: str | None = Field(
         None, description="the API's bearer token: when set, requests that change state need "
@@ -174,16 +187,9 @@ class ApiSettings(ServiceSettings, _ApiToken):
     api_host: str = Field("0.0.0.0", description="address the API listens on")
     api_port: int = Field(8000, ge=1, le=65535, description="port the API listens on")
     data_root: Path = Field(Path("data"), description="folder of recorded sequences and the synthetic-scene cache")
-    api_state_dir: Path = Field(Path("state/api"), description="folder where the API keeps its jobs (an SQLite file)")
-    job_window: int = Field(4, ge=1, le=64, description="frames a job has sent but not yet seen fused (back-pressure)")
-    job_stall_timeout: float = Field(120.0, gt=0, description="seconds without a fused frame before a job fails")
     api_max_body_bytes: int = Field(1_048_576, ge=1024, description="largest request body the API reads, bytes (413 beyond)")
-    api_max_active_jobs: int = Field(4, ge=1, le=1024, description="jobs queued or running at once; a new job beyond "
-                                                                   "them is refused with 429")
-    api_retain_jobs: int = Field(0, ge=0, description="ended jobs kept (their records and maps); the oldest beyond "
-                                                      "this are deleted (0: keep all)")
-    api_retain_seconds: float = Field(0.0, ge=0, description="seconds an ended job is kept after it ended, then "
-                                                             "deleted with its map (0: forever)")
+    api_coordinator_timeout: float = Field(40.0, gt=0, description="seconds the API waits for the job coordinator's "
+                                                                   "answer (a new job's source is opened meanwhile)")
     api_cors_origins: str = Field("", description="comma-separated origins browsers may call the API from "
                                                   "(`*` for any; default none)")
 
@@ -201,7 +207,8 @@ class ClientSettings(_ApiToken):
 
 SERVICE_SETTINGS: dict[str, type[_Settings]] = {
     "all services": ServiceSettings, "both detectors": DetectorSettings, "detector2d": Detector2DSettings, "detector3d": Detector3DSettings,
-    "fusion": FusionServiceSettings, "mapper": MapperServiceSettings, "source": SourceServiceSettings, "api": ApiSettings,
+    "fusion": FusionServiceSettings, "mapper": MapperServiceSettings, "source": SourceServiceSettings, "coordinator": CoordinatorSettings,
+    "api": ApiSettings,
     "fusemap command": ClientSettings,
 }
 

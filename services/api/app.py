@@ -10,7 +10,7 @@ Every answer that is not a success is an :class:`~services.api.schemas.ErrorBody
 ``{"error": ..., "field": ...}``: the domain errors of the job runner (:data:`STATUS` gives each
 its status), a request that fails its model (422 for the JSON's shape, 400 for a value not
 allowed), an unknown route (404) or method (405), a body over ``FUSEMAP_API_MAX_BODY_BYTES``
-(413), a new job beyond ``FUSEMAP_API_MAX_ACTIVE_JOBS`` queued or running (429, with
+(413), a new job beyond ``FUSEMAP_JOBS_MAX_ACTIVE`` queued or running (429, with
 ``Retry-After``), and any failure inside the API (500, with the ``id`` it is logged under; never a
 bare 500). A map query answers 503 only when no mapper is up, or when the mapper is busy and no
 earlier map of the job is kept (then with ``Retry-After``). With ``FUSEMAP_API_TOKEN`` set,
@@ -40,7 +40,9 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi import HTTPException as FastAPIHTTPException
+from fastapi.openapi.utils import get_openapi
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from fusemap.runtime.bus import BusConfig, open_session
 from fusemap.runtime.logs import log_event
@@ -152,7 +154,6 @@ ROUTE_METHODS = ("DELETE", "GET", "PATCH", "POST", "PUT")
 def allowed_methods(request: Request) -> list[str]:
     """Every method some route takes at the request's path (Starlette's 405 names only the first
     route's): each method is tried against the app's routes."""
-    from starlette.routing import Match
     routes = request.app.router.routes
     return [m for m in ROUTE_METHODS
             if any(r.matches({**request.scope, "method": m})[0] is Match.FULL for r in routes)]
@@ -287,7 +288,6 @@ def with_common_errors(app: FastAPI) -> dict[str, Any]:
     operation documents what any route may answer: 404 with a path parameter (no such job), 400
     with a query (a value not allowed), 413 with a body (too large), 500."""
     if app.openapi_schema is None:
-        from fastapi.openapi.utils import get_openapi
         doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
                           tags=app.openapi_tags, separate_input_output_schemas=app.separate_input_output_schemas)
         for item in doc.get("paths", {}).values():

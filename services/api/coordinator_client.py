@@ -8,10 +8,19 @@ same words); no answer at all is :class:`~fusemap.jobs.errors.CoordinatorDown` (
 
 from __future__ import annotations
 
-from fusemap.jobs.errors import CoordinatorDown, error_of_reply
+from fusemap.jobs.errors import CoordinatorDown, JobNotFound, error_of_reply
 from fusemap.jobs.model import Job, JobState, job_from_record
 from fusemap.runtime.bus import payload_bytes
 from proto import ErrorReply, JobCommand, JobReply, ProtoError, keys
+
+
+def known_id(job_id: str) -> str:
+    """``job_id`` when it can name a job (one key chunk, :func:`proto.keys.check_id`); anything
+    else names no job (JobNotFound), whatever route it came by."""
+    try:
+        return keys.check_id("job id", job_id)
+    except ValueError:
+        raise JobNotFound(job_id) from None
 
 
 class CoordinatorClient:
@@ -43,15 +52,15 @@ class CoordinatorClient:
         return self.ask(JobCommand("create", source=source, mode=mode, options=options))[0]
 
     def get(self, job_id: str) -> Job:
-        return self.ask(JobCommand("get", job_id), timeout=min(self.timeout, 5.0))[0]
+        return self.ask(JobCommand("get", known_id(job_id)), timeout=min(self.timeout, 5.0))[0]
 
     def jobs(self, state: JobState | None = None) -> list[Job]:
         """Every job (in ``state``), oldest first, without their ground truths."""
         return self.ask(JobCommand("list", state=state.value if state else ""), timeout=min(self.timeout, 10.0))
 
     def cancel(self, job_id: str) -> Job:
-        return self.ask(JobCommand("cancel", job_id), timeout=min(self.timeout, 5.0))[0]
+        return self.ask(JobCommand("cancel", known_id(job_id)), timeout=min(self.timeout, 5.0))[0]
 
     def delete(self, job_id: str) -> Job:
-        return self.ask(JobCommand("delete", job_id), timeout=min(self.timeout, 5.0))[0]
+        return self.ask(JobCommand("delete", known_id(job_id)), timeout=min(self.timeout, 5.0))[0]
 

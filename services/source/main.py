@@ -606,6 +606,8 @@ class SourceService(Service):
             else:
                 stream = self._stream_of(str(query.key_expr))
                 streams = [stream] if stream is not None else []
+                if stream is None:          # this instance streams no such job (it may have restarted)
+                    query.reply_err(ErrorReply(f"no stream of job {parts[2]!r} here", "job", "not_found").encode())
         for s in streams:
             query.reply(keys.source_status(s.job), self._status(s).encode())
 

@@ -4,8 +4,9 @@ bearer scheme, only the ``/v1`` paths), the old paths still answering, strict re
 pagination, the request-size limit, the catch-all 500, CORS, and ``/docs`` from the package's
 own files. Each defect of the API issue has its test here (marked "defect").
 
-Most requests go straight to the ASGI app with a stand-in job runner (no bus); the tests of the
-real runner (DELETE, a chunked body) serve the app with uvicorn on a real router.
+Most requests go straight to the ASGI app with stand-ins for the coordinator and the mapper (no
+bus); the tests of the real coordinator (DELETE, a chunked body) serve the app with uvicorn on a
+real router.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ from fusemap.types import CLASS_LIST
 from proto import MapObject, MapSnapshot
 from services.api.app import create_app
 from services.api.errors import JobNotFound
-from services.api.runner import Job, JobManager, JobMap, SourceKind
-from tests.conftest import serving
+from fusemap.jobs.model import Job, JobState, SourceKind
+from services.api.maps import JobMap
+from tests.conftest import coordinating, serving
 
 C = len(CLASS_LIST)
 CHAIR, TABLE = CLASS_LIST.index("chair"), CLASS_LIST.index("table")
@@ -47,35 +49,41 @@ def a_map() -> JobMap:
     return JobMap(map_objects(snap), snap.frames, snap.complete)
 
 
-class StandInRunner:
-    """The job runner's public methods over a few jobs made up here (no bus)."""
+class StandInJobs:
+    """The coordinator client's methods over a few jobs made up here (no bus): the HTTP layer's
+    contract (paging, filters, bodies) is what these tests check; the served tests at the end and
+    tests/integration/test_runner_*.py run the real coordinator."""
 
     def __init__(self, n_jobs: int = 5):
-        self.jobs = {f"job{i}": Job(id=f"job{i}", source="office:5", source_kind=SourceKind.SYNTHETIC, mode="2d",
-                                    options={"frames": 4}, state="completed" if i % 2 else "running",
-                                    created=1000.0 + i) for i in range(n_jobs)}
+        self.records = {f"job{i}": Job(id=f"job{i}", source="office:5", source_kind=SourceKind.SYNTHETIC, mode="2d",
+                                       options={"frames": 4},
+                                       state=JobState.COMPLETED if i % 2 else JobState.RUNNING,
+                                       created=1000.0 + i) for i in range(n_jobs)}
         self.created: list[tuple] = []
 
     def get(self, job_id):
-        if job_id not in self.jobs:
+        if job_id not in self.records:
             raise JobNotFound(job_id)
-        return self.jobs[job_id]
+        return self.records[job_id]
 
-    def all_jobs(self):
-        return sorted(self.jobs.values(), key=lambda j: j.created)
-
-    def map(self, job_id):
-        self.get(job_id)
-        return a_map()
+    def jobs(self, state=None):
+        return sorted((j for j in self.records.values() if state is None or j.state == state), key=lambda j: j.created)
 
     def create(self, source, mode="fused+propsel", options=None):
         self.created.append((source, mode, options))
         job = Job(id="new1", source=source, source_kind=SourceKind.LIVE, mode=mode, options=options or {})
-        self.jobs[job.id] = job
+        self.records[job.id] = job
         return job
 
     def cancel(self, job_id):
         return self.get(job_id)
+
+
+class StandInMaps:
+    """One map for every job (no mapper)."""
+
+    def map(self, job_id):
+        return a_map()
 
 
 class Liveness:
@@ -84,7 +92,7 @@ class Liveness:
 
 
 class Client:
-    """Requests straight to the ASGI app (no server, no lifespan: the runner is a stand-in)."""
+    """Requests straight to the ASGI app (no server, no lifespan: the coordinator and the mapper are stand-ins)."""
 
     def __init__(self, app):
         self.app = app
@@ -106,7 +114,7 @@ class Client:
 def make_client(tmp_path, **settings) -> Client:
     from fusemap.runtime.settings import ApiSettings, load
     app = create_app(load(ApiSettings, data_root=tmp_path / "data", api_token=TOKEN, **settings))
-    app.state.runner, app.state.liveness = StandInRunner(), Liveness()
+    app.state.jobs, app.state.maps, app.state.liveness = StandInJobs(), StandInMaps(), Liveness()
     return Client(app)
 
 
@@ -368,7 +376,7 @@ def test_strict_request_models(client, body, status, field, words):
     r = client.post("/v1/jobs", json=body, headers=AUTH)
     err = is_error_body(r, status, field)
     assert words in err["error"], err
-    assert client.app.state.runner.created == []
+    assert client.app.state.jobs.created == []
 
 
 @pytest.mark.parametrize("text, field", [
@@ -382,17 +390,17 @@ def test_non_finite_numbers_and_broken_text_are_refused(client, text, field):
     is_error_body(r, 400, field)
 
 
-def test_a_good_request_reaches_the_runner_as_given(client):
+def test_a_good_request_reaches_the_coordinator_as_given(client):
     body = {"source": "office:5", "mode": "2d", "options": {"frames": 4, "size": "64x48", "seed": 3, "time": "night",
                                                           "fusion": {"nms_iou": 1, "unconfirmed": "drop", "mode": "2d"}}}
     r = client.post("/v1/jobs", json=body, headers=AUTH)
     assert r.status_code == 202, r.text
-    (source, mode, options), = client.app.state.runner.created
+    (source, mode, options), = client.app.state.jobs.created
     assert (source, mode) == ("office:5", "2d") and options == body["options"] and type(mode) is str
     r = client.post("/v1/jobs", json={"source": "office:5", "options": {"frames": 4.0, "seed": 0.0}}, headers=AUTH)
-    assert r.status_code == 202 and client.app.state.runner.created[-1][2] == {"frames": 4, "seed": 0}   # integral
+    assert r.status_code == 202 and client.app.state.jobs.created[-1][2] == {"frames": 4, "seed": 0}   # integral
     r = client.post("/v1/jobs", json={"source": "live"}, headers=AUTH)
-    assert client.app.state.runner.created[-1] == ("live", "fused+propsel", {})
+    assert client.app.state.jobs.created[-1] == ("live", "fused+propsel", {})
 
 
 @pytest.mark.parametrize("path, params, field", [
@@ -460,7 +468,7 @@ def test_a_failure_inside_the_api_is_a_500_with_an_id_in_the_log(tmp_path, caplo
     def broken(*_a, **_k):
         raise RuntimeError("the disk is on fire")
 
-    client.app.state.runner.map = broken
+    client.app.state.maps.map = broken
     with caplog.at_level(logging.ERROR, logger="fusemap.api"):
         r = client.get("/v1/jobs/job1/map")
     assert r.status_code == 500
@@ -474,7 +482,7 @@ def test_a_failure_inside_the_api_is_a_500_with_an_id_in_the_log(tmp_path, caplo
 
 def test_a_response_that_breaks_its_model_is_a_500_with_the_error_body(tmp_path):
     client = make_client(tmp_path)
-    client.app.state.runner.jobs["job1"].state = "limbo"               # not a JobState
+    client.app.state.jobs.records["job1"].state = "limbo"              # not a JobState
     r = client.get("/v1/jobs/job1")
     assert r.status_code == 500 and r.json()["error"] == "internal error" and r.json()["id"]
 
@@ -497,22 +505,18 @@ def test_cors_is_off_by_default_and_set_by_a_setting(tmp_path):
     assert "access-control-allow-origin" not in r.headers
 
 
-# -- the real runner, served --------------------------------------------------------------------------
+# -- the real coordinator, served --------------------------------------------------------------------------
 @pytest.fixture
 def served(router, tmp_path, monkeypatch):
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(tmp_path / "state" / "api"))
     from fusemap.runtime.settings import ApiSettings, load
-    wanted = {"api_state_dir": tmp_path / "state" / "api"}
-    settings = load(ApiSettings, data_root=tmp_path / "data", api_token=TOKEN, job_stall_timeout=2.0,
-                    api_max_body_bytes=4096, **{k: v for k, v in wanted.items() if k in ApiSettings.model_fields})
+    settings = load(ApiSettings, data_root=tmp_path / "data", api_token=TOKEN, api_max_body_bytes=4096)
     app = create_app(settings, bus=BusConfig(mode="client", connect=[router]))
-    with serving(app) as url:
+    bus = BusConfig(mode="client", connect=[router])
+    with coordinating(bus, job_stall_timeout=2.0, jobs_state_dir=tmp_path / "state" / "jobs"), serving(app) as url:
         with httpx.Client(base_url=url, timeout=20, headers=AUTH) as c:
             yield c
 
 
-@pytest.mark.skipif(not hasattr(JobManager, "delete"),
-                    reason="JobManager.delete is not in services/api/runner.py yet (the runner's owner is adding it)")
 def test_delete_a_job(served):
     job = served.post("/v1/jobs", json={"source": "live"}).json()["id"]
     is_error_body(served.delete(f"/v1/jobs/{job}", headers={"Authorization": "Bearer wrong"}), 401, "authorization")

@@ -13,8 +13,8 @@ from fastapi import Depends
 from services.api import deps, errors
 from services.api.app import STATUS, create_app, status_of
 from services.api.errors import (
-    ApiError, BadRequest, BadSequence, JobConflict, JobNotFound, MapperBusy, MapperDown, MapUnavailable, NoGroundTruth,
-    SourceNotFound, SourceRefused, TooManyJobs, Unauthorised,
+    BadRequest, BadSequence, CoordinatorDown, JobConflict, JobNotFound, MapperBusy, MapperDown, MapUnavailable,
+    NoGroundTruth, RequestError, SourceNotFound, SourceRefused, TooManyJobs, Unauthorised,
 )
 
 CASES = [
@@ -26,14 +26,15 @@ CASES = [
     (JobConflict("abc", "failed"), 409, "job", "job abc is already failed"),
     (NoGroundTruth(), 409, "job", "this job's source has no ground truth"),
     (BadSequence("seqs is not a recognised sequence"), 422, "source", "seqs is not a recognised sequence"),
-    (TooManyJobs(4, 4), 429, "jobs", "4 jobs are queued or running, the most this API runs at once "
-                                      "(FUSEMAP_API_MAX_ACTIVE_JOBS=4); wait for one to end, or cancel one"),
+    (TooManyJobs(4, 4), 429, "jobs", "4 jobs are queued or running, the most this stack runs at once "
+                                      "(FUSEMAP_JOBS_MAX_ACTIVE=4); wait for one to end, or cancel one"),
     (MapUnavailable(), 503, "map", "no map for this job yet (the mapper is down or has not seen the job)"),
     (MapperDown(), 503, "map", "no mapper is up to give this job's map (is the mapper service running?)"),
     (MapperBusy(1.5), 503, "map", "the mapper is up but busy: it did not answer within 1.5 s and no earlier map of "
                                   "this job is kept; try again in 2 s"),
+    (CoordinatorDown(), 503, "jobs", "no job coordinator is up to answer (is the coordinator service running?)"),
 ]
-RETRY_AFTER = {TooManyJobs: "10", MapperBusy: "2"}      # the errors that say when to try again
+RETRY_AFTER = {TooManyJobs: "10", MapperBusy: "2", CoordinatorDown: "2"}      # the errors that say when to try again
 
 
 class Client:
@@ -68,7 +69,7 @@ def app_raising(tmp_path, **kw):
 
 
 def test_every_domain_error_class_has_its_status():
-    classes = {c for _, c in inspect.getmembers(errors, inspect.isclass) if issubclass(c, ApiError) and c is not ApiError}
+    classes = {c for _, c in inspect.getmembers(errors, inspect.isclass) if issubclass(c, RequestError) and c is not RequestError}
     assert classes == set(STATUS)
     assert {type(e) for e, *_ in CASES} == classes
 
@@ -143,7 +144,7 @@ def test_the_openapi_document_describes_the_json(tmp_path):
                                 "/jobs/{job_id}/map/objects", "/jobs/{job_id}/evaluation", "/health", "/metrics")} <= set(doc["paths"])
     assert doc["paths"]["/v1/jobs/{job_id}/cancel"]["post"]["responses"]["409"]
     created = doc["paths"]["/v1/jobs"]["post"]["responses"]
-    assert "Retry-After" in created["429"]["headers"] and "FUSEMAP_API_MAX_ACTIVE_JOBS" in created["429"]["description"]
+    assert "Retry-After" in created["429"]["headers"] and "FUSEMAP_JOBS_MAX_ACTIVE" in created["429"]["description"]
     assert "Retry-After" in doc["paths"]["/v1/jobs/{job_id}/map"]["get"]["responses"]["503"]["headers"]
     assert "degraded" in schemas["JobState"]["enum"]
     frames = schemas["FrameCounts"]["properties"]

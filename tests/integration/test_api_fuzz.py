@@ -42,7 +42,6 @@ def test_schemathesis_finds_nothing(tmp_path):
     assert result["operations"] >= 14 and result["cases"] >= 500, result["output"][-3000:]
     statuses = result["statuses"]
     assert not any(s.startswith("5") for s in statuses), statuses
-    from services.api.runner import JobManager
-    expected = ["200", "202", "400", "401", "404", "405", "409", "422"] + (["204"] if hasattr(JobManager, "delete") else [])
+    expected = ["200", "202", "204", "400", "401", "404", "405", "409", "422"]
     for status in expected:
         assert statuses.get(status), (status, statuses)              # the run reached every kind of answer

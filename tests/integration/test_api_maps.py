@@ -13,8 +13,8 @@ from fusemap.types import CLASS_LIST
 from proto import MapObject, MapSnapshot
 from services.api.errors import BadRequest
 from services.api.routes.maps import parse_class, parse_region, select
-from services.api.runner import JobMap
-from services.api.schemas import MapObjectList, ObjectMap
+from services.api.maps import JobMap
+from services.api.schemas import MapObjectList, map_object_content, map_object_list, object_map
 
 C = len(CLASS_LIST)
 CHAIR, TABLE, BACKGROUND = CLASS_LIST.index("chair"), CLASS_LIST.index("table"), CLASS_LIST.index("background")
@@ -44,7 +44,7 @@ def job_map() -> JobMap:
 
 
 def test_the_objects_json(job_map):
-    doc = MapObjectList.of(job_map, range(4)).model_dump(mode="json", by_alias=True)
+    doc = map_object_list(job_map, range(4)).model_dump(mode="json", by_alias=True)
     assert doc["count"] == 4 and doc["complete"] is True
     first = doc["objects"][0]
     assert list(first) == ["id", "class", "probability", "centroid", "extent", "observations", "first_seq",
@@ -57,7 +57,7 @@ def test_the_objects_json(job_map):
 
 
 def test_the_benchbot_object_map(job_map):
-    doc = ObjectMap.of(job_map).model_dump(mode="json")
+    doc = object_map(job_map).model_dump(mode="json")
     assert list(doc) == ["objects", "class_list", "complete", "frames", "stale"]
     assert doc["class_list"] == list(CLASS_LIST) and doc["frames"] == 10 and doc["stale"] is False
     assert list(doc["objects"][0]) == ["label_probs", "centroid", "extent"] and len(doc["objects"]) == 4
@@ -108,45 +108,40 @@ def test_the_body_is_the_models_document_byte_for_byte(job_map):
     objs = job_map.objects
     for rows, offset, limit in [(range(4), 0, 10000), (select(objs, "chair", None, 0.0), 0, 10000), (range(4), 1, 2),
                                 (range(4), 9, 5), ([], 0, 10)]:
-        assert json_body(MapObjectList.content(job_map, rows, offset, limit)) == _reference_body(job_map, rows, offset, limit)
-        assert MapObjectList.of(job_map, rows, offset, limit).model_dump(mode="json", by_alias=True) == \
+        assert json_body(map_object_content(job_map, rows, offset, limit)) == _reference_body(job_map, rows, offset, limit)
+        assert map_object_list(job_map, rows, offset, limit).model_dump(mode="json", by_alias=True) == \
             json.loads(_reference_body(job_map, rows, offset, limit))
 
 
-class _Replies:
-    """A bus session whose map query answers the payload it holds (counting the queries)."""
-
-    def __init__(self, payload):
-        self.payload, self.asked = payload, 0
-
-    def get(self, key, timeout=None):
-        from types import SimpleNamespace
-        self.asked += 1
-        if self.payload is None:
-            return []
-        return [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: self.payload)))]
-
-
-def test_the_runner_decodes_a_snapshot_once_while_it_is_unchanged():
+def test_the_map_reader_decodes_a_snapshot_once_while_it_is_unchanged(bus_config, bus, tmp_path):
+    """A real mapper on the test router: the reader asks it every time, decodes a snapshot once
+    while the mapper answers the same bytes, and a new frame gives a new map."""
+    from fusemap.runtime.bus import publish
+    from proto import Control, FusedDetections, keys
     from services.api.errors import MapUnavailable
-    from services.api.runner import Job, JobManager, SourceKind
+    from services.api.maps import MapReader
+    from services.mapper.main import MapperService
+    from tests.waiting import wait_until
 
-    objects = [MapObject(7, np.array([0.0, 0.0, 0.5]), np.array([0.5, 0.5, 1.0]), probs(**{f"i{CHAIR}": 0.8}), 5, 0, 9)]
-    runner = JobManager.__new__(JobManager)              # only its map fetching: no bus, no store
-    import threading
-    job = Job("j1", "live", SourceKind.LIVE, "3d", {})
-    runner.lock, runner._maps, runner.jobs, runner._dirty = threading.RLock(), {}, {"j1": job}, set()
-    runner.map_query_timeout, runner.kept_query_timeout = 5.0, 1.0
-    runner.get = lambda job_id: job
-    runner.mapper_alive = lambda: False
-    runner.session = _Replies(MapSnapshot("j1", objects, frames=10, complete=False).encode())
-    first = runner.map("j1")
-    assert runner.map("j1") is first and runner.session.asked == 2        # asked every time, decoded once
-    assert not first.objects.centroids.flags.writeable
-    runner.session.payload = MapSnapshot("j1", objects, frames=11, complete=True).encode()
-    changed = runner.map("j1")
-    assert changed is not first and changed.frames == 11 and changed.complete and changed.bodies == {}
-    assert job.frames_integrated == 11
-    runner.session.payload = None
-    with pytest.raises(MapUnavailable):
-        runner.map("j1")
+    def fused(seq: int) -> bytes:
+        return FusedDetections("j1", seq, float(seq), "3d", np.array([[0.0, 0.0, 0.5]]), np.array([[0.5, 0.5, 1.0]]),
+                               probs(**{f"i{CHAIR}": 0.8})[None], np.array([0.9], np.float32), ["3d"]).encode()
+
+    mapper = MapperService(bus=bus_config, state_dir=tmp_path / "mapper", instance="m1")
+    session = bus()
+    reader = MapReader(session, query_timeout=5.0, kept_timeout=1.0)
+    try:
+        publish(session, keys.control("j1"), Control("j1", "start", {"mode": "3d"}).encode())
+        publish(session, keys.fused("j1"), fused(0))
+        first = wait_until(lambda: reader.map("j1") if "j1" in mapper.maps and mapper.maps["j1"].frames == 1 else None,
+                           10, what="the mapper's map of j1 with frame 0")
+        assert reader.map("j1") is first                                   # the same bytes: decoded once
+        assert not first.objects.centroids.flags.writeable and first.frames == 1 and not first.complete
+        publish(session, keys.fused("j1"), fused(1))
+        changed = wait_until(lambda: (m := reader.map("j1")).frames == 2 and m, 10, what="frame 1 in the map")
+        assert changed is not first and changed.bodies == {} and len(changed.objects) == 1
+        with pytest.raises(MapUnavailable, match="no map for this job yet"):
+            reader.map("nope")                                             # the mapper answers: no such map
+    finally:
+        reader.close()
+        mapper.close()

@@ -8,7 +8,7 @@ import re
 import httpx
 import pytest
 
-from tests.conftest import serving, wait_state
+from tests.conftest import coordinating, serving, wait_state
 from fusemap.runtime.bus import BusConfig
 from services.api.app import create_app
 
@@ -21,9 +21,8 @@ def api(router, tmp_path):
     (tmp_path / "outside").mkdir()
     # the source service checks sequence paths and renders scenes (the API has no open3d)
     source = SourceService(bus=BusConfig(mode="client", connect=[router]), data_root=tmp_path / "data", instance="src1")
-    app = create_app(bus=BusConfig(mode="client", connect=[router]), data_root=tmp_path / "data", token="s3cret",
-                     stall_timeout=2.0)
-    with serving(app) as url:
+    app = create_app(bus=BusConfig(mode="client", connect=[router]), data_root=tmp_path / "data", token="s3cret")
+    with coordinating(BusConfig(mode="client", connect=[router]), job_stall_timeout=2.0), serving(app) as url:
         with httpx.Client(base_url=url, timeout=20,
                           headers={"Authorization": "Bearer s3cret"}) as client:
             yield client, tmp_path
@@ -60,7 +59,7 @@ def test_malformed_json_and_unknown_jobs(api):
     assert r.status_code == 422 and r.json()["error"]
     for path in ("/jobs/nope", "/jobs/nope/map", "/jobs/nope/evaluation", "/jobs/nope/map/objects"):
         r = client.get(path)
-        assert r.status_code == 404 and "no job" in r.json()["error"]
+        assert r.status_code == 404 and "no job" in r.json()["error"], (path, r.text)
     assert client.post("/jobs/nope/cancel").status_code == 404
 
 

@@ -20,6 +20,7 @@ from fusemap.runtime.wire import frame_from_message, frame_message
 from fusemap.sim.world import World
 from proto import Control, FrameMessage, keys
 from services.api.app import create_app
+from services.coordinator.main import CoordinatorService
 from services.detector2d.main import Detector2DService
 from services.detector3d.main import Detector3DService
 from services.fusion.main import FusionService
@@ -39,7 +40,7 @@ def frames():
 @pytest.fixture
 def running(router, bus_config, tmp_path, monkeypatch):
     """Every service but the router in this process, and the API served by uvicorn."""
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(tmp_path / "state" / "api"))
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(tmp_path / "state" / "jobs"))
     services = {}
     server = thread = None
     try:
@@ -49,6 +50,7 @@ def running(router, bus_config, tmp_path, monkeypatch):
         services["fusion"] = FusionService(bus=bus_config, instance="fusion-1", branch_deadline=60.0)
         services["mapper"] = MapperService(bus=bus_config, instance="mapper-1", state_dir=tmp_path / "state")
         services["source"] = SourceService(bus=bus_config, instance="source-1", data_root=tmp_path / "data")
+        services["coordinator"] = CoordinatorService(bus=bus_config, instance="coordinator-1")
         app = create_app(bus=bus_config, data_root=tmp_path / "data")
         port = free_port()
         server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", lifespan="on"))
@@ -100,7 +102,8 @@ def test_metrics_from_every_service_are_one_valid_family_each(running, bus, fram
 
     instances = {(s.labels["service"], s.labels["instance"]) for s in fams["fusemap_uptime_seconds"].samples}
     assert instances == {("detector2d", "d2-1"), ("detector2d", "d2-2"), ("detector3d", "d3-1"),
-                         ("fusion", "fusion-1"), ("mapper", "mapper-1"), ("source", "source-1")}
+                         ("fusion", "fusion-1"), ("mapper", "mapper-1"), ("source", "source-1"),
+                         ("coordinator", "coordinator-1")}
     assert [s.value for s in _samples(fams, "fusemap_bad_messages", service="fusion", key="frames")] == [1]
     assert _samples(fams, "fusemap_frames_fused", service="fusion")[0].value == 2
     assert _samples(fams, "fusemap_frames_integrated", service="mapper")[0].value == 2
@@ -133,14 +136,15 @@ def test_metrics_from_every_service_are_one_valid_family_each(running, bus, fram
     frames_fused = _samples(fams, "fusemap_frame_stage_seconds", service="fusion", stage="total")
     assert [s.value for s in frames_fused if s.name.endswith("_count")] == [2]
 
-    # queue depths of fusion's dispatchers, worker counts and jobs from the API
+    # queue depths of fusion's dispatchers, worker counts from the API, jobs from the coordinator
     for kind in ("detector2d", "detector3d"):
         assert len(_samples(fams, "fusemap_dispatch_pending", service="fusion", kind=kind)) == 1
         assert len(_samples(fams, "fusemap_dispatch_in_flight", service="fusion", kind=kind)) == 1
     workers = {s.labels["kind"]: s.value for s in _samples(fams, "fusemap_workers", service="api")}
     assert workers == {"detector2d": 2, "detector3d": 1}
-    assert {s.labels["state"] for s in fams["fusemap_jobs"].samples} >= {"queued", "running", "completed"}
-    assert _samples(fams, "fusemap_metrics_replies", service="api")[0].value == 6
+    jobs = {s.labels["state"]: s.value for s in _samples(fams, "fusemap_jobs", service="coordinator")}
+    assert jobs == {"queued": 0, "running": 0, "completed": 0, "degraded": 0, "failed": 0, "cancelled": 0}
+    assert _samples(fams, "fusemap_metrics_replies", service="api")[0].value == 7
     assert "fusemap_metrics_problems" not in fams
     assert _samples(fams, "fusemap_http_requests", service="api", path="/health")
 
@@ -154,7 +158,7 @@ def test_openmetrics_is_served_when_asked_and_parses_strictly(running, bus, fram
     assert r.text.endswith("# EOF\n")
     fams = {f.name: f for f in openmetrics_families(r.text)}
     assert fams["fusemap_frame_stage_seconds"].type == "histogram"
-    assert fams["fusemap_uptime_seconds"].type == "gauge" and len(fams["fusemap_uptime_seconds"].samples) == 6
+    assert fams["fusemap_uptime_seconds"].type == "gauge" and len(fams["fusemap_uptime_seconds"].samples) == 7
     assert _samples(fams, "fusemap_odd_labels", service="mapper")[0].labels["why"] == WEIRD
     plain = client.get("/metrics", headers={"Accept": "*/*"})
     assert plain.headers["content-type"] == CONTENT_TYPE_LATEST and "# EOF" not in plain.text
@@ -170,7 +174,7 @@ def test_a_reply_that_is_not_prometheus_text_is_left_out_and_counted(running, bu
 
         def rogue_answered() -> bool:                       # its queryable reached through the router
             gathered.append({f.name: f for f in text_string_to_metric_families(client.get("/metrics").text)})
-            return _samples(gathered[-1], "fusemap_metrics_replies", service="api")[0].value == 7
+            return _samples(gathered[-1], "fusemap_metrics_replies", service="api")[0].value == 8
 
         wait_until(rogue_answered, 10, interval=0.1, what="a metrics gather with the rogue's reply")
         first = gathered[-1]
@@ -178,6 +182,6 @@ def test_a_reply_that_is_not_prometheus_text_is_left_out_and_counted(running, bu
         assert first["fusemap_metrics_problems"].samples[0].value == 1      # counted in the gather it came in
         again = {f.name: f for f in text_string_to_metric_families(client.get("/metrics").text)}
         assert again["fusemap_metrics_problems"].samples[0].value == 2      # and in each gather after
-        assert _samples(again, "fusemap_metrics_replies", service="api")[0].value == 7
+        assert _samples(again, "fusemap_metrics_replies", service="api")[0].value == 8
     finally:
         rogue.undeclare()

@@ -1,21 +1,22 @@
-"""The jobs outlive the API: two API lifespans on one state folder (SQLite), the second with every
-job of the first; jobs that were running come back failed saying the API restarted, and their
-streams are cancelled. Deleting a job forgets it and has the mapper drop its map and its rows in
+"""The jobs outlive the coordinator: two coordinator lifespans on one state folder (SQLite), the
+second with every job of the first; jobs that were running come back failed saying the
+coordinator restarted, and their streams are cancelled. Deleting a job forgets it and has the mapper drop its map and its rows in
 the mapper's database, also when the mapper was down at the time."""
 
 from __future__ import annotations
 
 import json
 import sqlite3
-import time
 
 import pytest
 
 from fusemap.mapping.store import MapStore
 from fusemap.runtime.bus import wait_for
-from services.api.errors import JobConflict, JobNotFound
-from services.api.runner import RESTARTED, JobStore
+from fusemap.jobs.coordinator import RESTARTED
+from fusemap.jobs.errors import JobConflict, JobNotFound
+from fusemap.jobs.store import JobStore
 from services.mapper.main import MapperService
+from tests.waiting import assert_stays
 from tests.integration.test_runner_source import TINY, delivered, pipeline, wait_state  # noqa: F401  (the fixture)
 
 
@@ -30,12 +31,12 @@ def saved_maps(folder) -> set[str]:
 
 @pytest.fixture
 def state(tmp_path, monkeypatch):
-    folder = tmp_path / "api-state"
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(folder))
+    folder = tmp_path / "jobs-state"
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(folder))
     return folder
 
 
-def test_jobs_survive_an_api_restart(pipeline, state):
+def test_jobs_survive_a_coordinator_restart(pipeline, state):
     with pipeline.api(stall_timeout=1.0) as client:
         done = client.post("/jobs", json=TINY).json()["id"]
         assert wait_state(client, done)["state"] == "completed"
@@ -48,9 +49,9 @@ def test_jobs_survive_an_api_restart(pipeline, state):
         before = {j["id"]: j for j in client.get("/jobs").json()["jobs"]}
         evaluation = client.get(f"/jobs/{done}/evaluation").json()
     assert (state / "jobs.sqlite3").is_file()
-    assert pipeline.source.streams[streaming].state == "streaming"         # the API stopping cancels nothing
+    assert pipeline.source.streams[streaming].state == "streaming"         # stopping cancels nothing
 
-    with pipeline.api() as client:                                          # the API again, same state folder
+    with pipeline.api() as client:                                          # again, the same state folder
         after = {j["id"]: j for j in client.get("/jobs").json()["jobs"]}
         assert list(after) == list(before) == [done, stalled, streaming, live]
         for job in (done, stalled):                                         # ended jobs: exactly as they were
@@ -69,7 +70,7 @@ def test_jobs_survive_an_api_restart(pipeline, state):
 
 def test_delete_forgets_the_job_and_the_mapper_drops_its_map(pipeline, state):
     with pipeline.api() as client:
-        runner = client.app.state.runner
+        runner = client.coordinator
         job = client.post("/jobs", json=TINY).json()["id"]
         assert wait_state(client, job)["state"] == "completed"
         assert job in saved_maps(pipeline.tmp / "mapper") and job in pipeline.mapper.maps
@@ -96,16 +97,19 @@ def test_a_deletion_reaches_a_mapper_that_was_down(pipeline, state, bus_config):
         job = client.post("/jobs", json=TINY).json()["id"]
         assert wait_state(client, job)["state"] == "completed"
         pipeline.mapper.close()
-        client.app.state.runner.delete(job)
-        time.sleep(1.0)
-        assert job in saved_maps(pipeline.tmp / "mapper")                   # nobody there to drop it
+        client.coordinator.delete(job)
+        # what is tested is that the deletion waits: nobody is there to drop the map, and the
+        # coordinator keeps the deletion to send again (watched for a second)
+        assert_stays(lambda: job in saved_maps(pipeline.tmp / "mapper")
+                     and client.coordinator.store.pending_deletions() == [job], 1.0, interval=0.1,
+                     what="the map kept and its deletion pending while no mapper is up")
     assert JobStore(state).pending_deletions() == [job]
-    with pipeline.api() as client:                                          # a later API sends it again
+    with pipeline.api() as client:                                          # a later coordinator sends it again
         pipeline.mapper = MapperService(bus=bus_config, state_dir=pipeline.tmp / "mapper", instance="m2")
         try:
             assert job in pipeline.mapper.maps                             # the mapper loaded it back
             assert wait_for(lambda: job not in saved_maps(pipeline.tmp / "mapper") and job not in pipeline.mapper.maps, 15)
-            assert wait_for(lambda: client.app.state.runner.store.pending_deletions() == [], 15)
+            assert wait_for(lambda: client.coordinator.store.pending_deletions() == [], 15)
         finally:
             pipeline.mapper.close()
 

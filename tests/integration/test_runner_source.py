@@ -1,7 +1,7 @@
-"""The job runner and the source service on a real zenoh router: the API asks the source service
-to stream a job (scene or sequence), follows its SourceStatus, counts the fused frames and waits
-for the mapper; cancel reaches the source; a source that goes away fails the job; and the API
-process itself never imports open3d (it runs here with open3d made unimportable)."""
+"""The job coordinator and the source service on a real zenoh router: the coordinator asks the
+source service to stream a job (scene or sequence), follows its SourceStatus, counts the fused
+frames and waits for the mapper; cancel reaches the source; a source that goes away fails the
+job; and the API process itself never imports open3d (it runs here with open3d made unimportable)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import shutil
 import subprocess
 import sys
 import threading
-import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -22,14 +22,36 @@ from fusemap.runtime.bus import BusConfig, open_session, payload_bytes, publish,
 from fusemap.types.classes import CLASS_LIST
 from proto import ErrorReply, FrameMessage, FusedDetections, ProtoError, SourceRequest, SourceStatus, keys
 from services.api.app import create_app
-from services.api.runner import NO_SOURCE, JobManager
+from services.coordinator.main import CoordinatorService
+from fusemap.jobs.coordinator import NO_SOURCE, JobCoordinator
 from services.mapper.main import MapperService
 from services.source.main import SourceService, fused_seq
-from tests.conftest import free_port, real_tum_samples, wait_state
+from tests.conftest import coordinating, free_port, real_tum_samples, wait_state
 
 REPO = Path(__file__).resolve().parents[2]
 TUM = real_tum_samples()
 TINY = {"source": "miniroom:1", "mode": "3d", "options": {"frames": 5, "size": "64x48", "time": "day"}}
+
+
+class Pause:
+    """An event turned round: while it is set, :meth:`wait_cleared` blocks (the fake fusion's
+    answers are held back); ``clear()`` lets them go."""
+
+    def __init__(self):
+        self._cleared = threading.Event()
+        self._cleared.set()
+
+    def set(self) -> None:
+        self._cleared.clear()
+
+    def clear(self) -> None:
+        self._cleared.set()
+
+    def is_set(self) -> bool:
+        return not self._cleared.is_set()
+
+    def wait_cleared(self) -> None:
+        self._cleared.wait()
 
 
 class FakeFusion:
@@ -38,21 +60,21 @@ class FakeFusion:
 
     def __init__(self, bus_config: BusConfig):
         self.session = open_session(bus_config)
-        self.paused = threading.Event()
+        self.paused = Pause()
         self.frames: list[FrameMessage] = []
         self.sub = self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame)
 
     def _on_frame(self, sample) -> None:
         msg = FrameMessage.decode(payload_bytes(sample))
         self.frames.append(msg)
-        while self.paused.is_set():
-            time.sleep(0.01)
+        self.paused.wait_cleared()
         fused = FusedDetections(msg.job, msg.seq, msg.stamp, "3d", np.zeros((0, 3)), np.zeros((0, 3)),
                                 np.zeros((0, len(CLASS_LIST)), np.float32), np.zeros(0, np.float32), [],
                                 timings={"fuse": 0.001})
         publish(self.session, keys.fused(msg.job), fused.encode())
 
     def close(self) -> None:
+        self.paused.clear()                                           # a held answer goes, then the subscription
         self.sub.undeclare()
         self.session.close()
 
@@ -70,8 +92,13 @@ def pipeline(bus_config, tmp_path):
         def __init__(self):
             self.source, self.mapper, self.fusion, self.data, self.tmp = source, mapper, fusion, data, tmp_path
 
-        def api(self, **kw):
-            return TestClient(create_app(bus=bus_config, data_root=data, stall_timeout=kw.pop("stall_timeout", 5.0), **kw))
+        @contextmanager
+        def api(self, stall_timeout: float = 5.0, **kw):
+            """The API (a TestClient) and a real coordinator for the block."""
+            with coordinating(bus_config, job_stall_timeout=stall_timeout) as coordinator, \
+                    TestClient(create_app(bus=bus_config, data_root=data, **kw)) as client:
+                client.coordinator = coordinator.coordinator
+                yield client
 
     try:
         yield Pipeline()
@@ -88,7 +115,7 @@ def delivered(n: int, total: int | None = None) -> dict:
 
 
 def test_a_scene_is_rendered_and_streamed_by_the_source_service(pipeline, monkeypatch, tmp_path):
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(tmp_path / "api"))
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(tmp_path / "jobs"))
     with pipeline.api() as client:
         r = client.post("/jobs", json=TINY)
         assert r.status_code == 202, r.text
@@ -105,7 +132,7 @@ def test_a_scene_is_rendered_and_streamed_by_the_source_service(pipeline, monkey
 
 
 def test_cancel_reaches_the_source_service(pipeline, monkeypatch, tmp_path):
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(tmp_path / "api"))
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(tmp_path / "jobs"))
     pipeline.fusion.paused.set()
     with pipeline.api() as client:
         job = client.post("/jobs", json={**TINY, "options": {**TINY["options"], "frames": 12, "window": 2}}).json()["id"]
@@ -116,13 +143,13 @@ def test_cancel_reaches_the_source_service(pipeline, monkeypatch, tmp_path):
         assert body["state"] == "cancelled" and body["frames"]["sent"] == 2
         assert wait_for(lambda: pipeline.source.streams[job].state == "cancelled", 10)
         pipeline.fusion.paused.clear()
-        time.sleep(0.5)
+        pipeline.source.streams[job].thread.join(10)                       # the stream's sender has ended
         assert pipeline.source.streams[job].frames_sent == 2               # no frame after the cancel
         assert client.post(f"/jobs/{job}/cancel").status_code == 409
 
 
 def test_at_window_1_each_frame_waits_for_the_last_one_fused(pipeline, monkeypatch, tmp_path):
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(tmp_path / "api"))
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(tmp_path / "jobs"))
     with pipeline.api() as client:
         job = client.post("/jobs", json={**TINY, "options": {**TINY["options"], "window": 1}}).json()["id"]
         body = wait_state(client, job)
@@ -144,7 +171,7 @@ def test_back_pressure_reads_only_the_seq_of_a_fused_message():
 
 @pytest.mark.parametrize("how", ["stopped", "killed"])
 def test_a_source_service_that_goes_away_fails_the_job(pipeline, monkeypatch, tmp_path, how):
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(tmp_path / "api"))
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(tmp_path / "jobs"))
     pipeline.fusion.paused.set()
     with pipeline.api() as client:
         job = client.post("/jobs", json={**TINY, "options": {**TINY["options"], "frames": 12}}).json()["id"]
@@ -159,14 +186,14 @@ def test_a_source_service_that_goes_away_fails_the_job(pipeline, monkeypatch, tm
 
 
 def test_with_no_source_service_a_job_fails_saying_so(bus_config, bus):
-    runner = JobManager(bus(), source_wait=0.3)
+    coordinator = JobCoordinator(bus(), source_wait=0.3)
     try:
-        job = runner.create("office:2", "3d", {"frames": 3})
+        job = coordinator.create("office:2", "3d", {"frames": 3})
         assert job.state == "failed" and job.error == NO_SOURCE
-        live = runner.create("live", "3d")                                 # a live job needs no source service
+        live = coordinator.create("live", "3d")                            # a live job needs no source service
         assert live.state == "running"
     finally:
-        runner.close()
+        coordinator.close()
 
 
 def test_the_source_service_refuses_what_it_cannot_serve(pipeline, bus):
@@ -194,7 +221,7 @@ def test_the_source_service_refuses_what_it_cannot_serve(pipeline, bus):
 
 @pytest.mark.skipif(not TUM, reason="no real TUM RGB-D sample under tests/data/tum_*")
 def test_a_real_tum_sequence_runs_through_a_job(pipeline, monkeypatch, tmp_path):
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(tmp_path / "api"))
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(tmp_path / "jobs"))
     shutil.copytree(TUM[0], pipeline.data / "seqs" / TUM[0].name)
     with pipeline.api() as client:
         r = client.post("/jobs", json={"source": f"seqs/{TUM[0].name}", "mode": "3d"})
@@ -261,11 +288,11 @@ def test_the_api_process_never_imports_open3d(router, bus_config, tmp_path):
     if TUM:
         shutil.copytree(TUM[0], data / "seqs" / TUM[0].name)      # its name tells the reader the freiburg camera
     source = SourceService(bus=bus_config, data_root=data, instance="src1")
+    coordinator = CoordinatorService(bus=bus_config, job_stall_timeout=2.0)
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("FUSEMAP_")}
     env.update({"FUSEMAP_ZENOH_CONNECT": router, "FUSEMAP_API_PORT": str(port), "FUSEMAP_API_HOST": "127.0.0.1",
-                "FUSEMAP_DATA_ROOT": str(tmp_path / "api-data"), "FUSEMAP_API_STATE_DIR": str(tmp_path / "api"),
-                "FUSEMAP_JOB_STALL_TIMEOUT": "2"})
+                "FUSEMAP_DATA_ROOT": str(tmp_path / "api-data")})
     boot = "import runpy, sys; sys.modules['open3d'] = None; runpy.run_module('services.api.main', run_name='__main__')"
     api = subprocess.Popen([sys.executable, "-c", boot], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -288,11 +315,13 @@ def test_the_api_process_never_imports_open3d(router, bus_config, tmp_path):
     finally:
         api.terminate()
         out = api.communicate(timeout=20)[0].decode()
+        coordinator.close()
         source.close()
     assert "open3d" not in out and "Traceback" not in out, out
 
 
-def test_importing_the_api_imports_no_open3d():
-    r = subprocess.run([sys.executable, "-c", "import services.api.app, sys; assert 'open3d' not in sys.modules"],
+@pytest.mark.parametrize("module", ["services.api.app", "services.coordinator.main"])
+def test_importing_the_api_or_the_coordinator_imports_no_open3d(module):
+    r = subprocess.run([sys.executable, "-c", f"import {module}, sys; assert 'open3d' not in sys.modules"],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -18,6 +18,7 @@ from fusemap.runtime.bus import open_session, payload_bytes, publish, wait_for
 from fusemap.types.classes import CLASS_LIST
 from proto import Control, ErrorReply, FrameError, FrameMessage, FusedDetections, SourceRequest, SourceStatus, keys
 from services.api.app import create_app
+from tests.conftest import coordinating
 from services.source.main import SourceService
 from tests.unit.sequence.test_native import write_sequence
 from tests.waiting import assert_stays, wait_until
@@ -156,8 +157,8 @@ def test_links_that_stay_inside_the_root_are_accepted(setup):
 
 def test_the_api_answers_403_for_a_linked_file_and_names_no_server_path(setup, monkeypatch):
     link_out(setup, copy_run(setup, "api_link") / "rgb" / "000000.png")
-    monkeypatch.setenv("FUSEMAP_API_STATE_DIR", str(setup.tmp / "api"))
-    with TestClient(create_app(bus=setup.bus_config, data_root=setup.data, stall_timeout=5.0)) as client:
+    monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(setup.tmp / "jobs"))
+    with coordinating(setup.bus_config), TestClient(create_app(bus=setup.bus_config, data_root=setup.data)) as client:
         r = client.post("/jobs", json={"source": "seqs/api_link", "mode": "3d"})
     assert r.status_code == 403 and r.json()["field"] == "source", r.text
     assert "outside the data root" in r.json()["error"] and no_server_paths(setup, r.text)

@@ -24,7 +24,7 @@ from proto import Control, FusedDetections, keys
 from services.api.app import create_app
 from services.api.routes import viewer
 from services.mapper.main import MapperService
-from tests.conftest import serving
+from tests.conftest import coordinating, serving
 
 C = len(CLASS_LIST)
 # class, centroid, extent, provenance
@@ -53,9 +53,9 @@ def served(router, bus, tmp_path):
     mapper = MapperService(state_dir=tmp_path / "state", mapper_grace=5, bus=BusConfig(mode="client", connect=[router]),
                            instance="m1")
     app = create_app(bus=BusConfig(mode="client", connect=[router]), data_root=tmp_path / "data")
-    with serving(app, join_timeout=30) as url:
+    with coordinating(BusConfig(mode="client", connect=[router])) as coordinator, serving(app, join_timeout=30) as url:
         with httpx.Client(base_url=url, timeout=20) as client:
-            yield client, app, bus()
+            yield client, coordinator.coordinator, bus()
     mapper.close()
 
 
@@ -130,10 +130,10 @@ def test_an_object_with_where_it_came_from_and_the_trajectory(served):
 
 
 def test_the_evaluation_object_by_object(served):
-    client, app, session = served
+    client, coordinator, session = served
     job = live_job(client, session)
     assert client.get(f"/jobs/{job}/evaluation/objects").status_code == 409    # a live source has no ground truth
-    app.state.runner.get(job).ground_truth = {
+    coordinator.get(job).ground_truth = {
         "class_list": list(CLASS_LIST[:-1]),
         "objects": [{"class": "chair", "id": 1, "centroid": [0.0, 0.0, 0.45], "extent": [0.5, 0.5, 0.9]},
                     {"class": "bed", "id": 2, "centroid": [-4.0, 3.0, 0.3], "extent": [2.0, 1.5, 0.6]}]}
@@ -174,7 +174,7 @@ def read_events(lines, until: str, limit: float = 30.0):
 
 
 def test_live_updates_stream_as_server_sent_events(served):
-    client, app, session = served
+    client, _, session = served
     job = live_job(client, session, frames=2)
     with client.stream("GET", f"/jobs/{job}/map/events") as r:
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")

@@ -33,7 +33,7 @@ def prefix_of(request: Request) -> str:
 def create_job(req: JobRequest, jobs: JobsDep, request: Request) -> JobCreated:
     """Start a job: a synthetic scene, a recorded sequence under the data root, or ``live`` (a
     robot bridge publishes the frames). It runs in the background; poll ``GET /jobs/{id}``.
-    429 (with ``Retry-After``) while ``FUSEMAP_API_MAX_ACTIVE_JOBS`` jobs are queued or running."""
+    429 (with ``Retry-After``) while ``FUSEMAP_JOBS_MAX_ACTIVE`` jobs are queued or running."""
     options = req.options.as_dict()
     fusion_mode = options.get("fusion", {}).get("mode")
     if fusion_mode is not None and fusion_mode != req.mode.value:

@@ -117,6 +117,7 @@ def get_objects(job_id: JobId, jobs: JobsDep, maps: MapsDep, chosen: ObjectFilte
     # The body is the MapObjectList document, written from the map's arrays (map_object_content)
     # rather than validated model by model, and kept with the map (the map reader gives the same
     # JobMap while the mapper's snapshot is unchanged) for the next request that asks alike.
+    jobs.get(job_id)
     m = maps.map(job_id)
     key = (chosen.key, offset, limit) if isinstance(chosen, Selection) else None
     body = m.bodies.get(key) if key is not None else None

@@ -124,8 +124,9 @@ CANCELLED = End(JobState.CANCELLED)
 COMPLETED = End(JobState.COMPLETED)
 MATRIX = {   # (phase, event): (the actions, the phase after)
     ("streaming", "tick"): ([], S),
-    # 99 s without a word from a source that is up: it lost the stream, the delivery takes over
-    ("streaming", "tick much later"): ([TakeOver(3, 5), eos(5), QueryMap()], M),
+    # 99 s without a word from a source that is up, but no poll answered that it has no such
+    # stream (a busy source): polled again, no take-over
+    ("streaming", "tick much later"): ([PollSource()], S),
     ("streaming", "complete snapshot"): ([], S),
     ("streaming", "partial snapshot"): ([], S),
     ("streaming", "cancel"): ([PublishCancel()], C),    # ends when the source has stopped
@@ -272,6 +273,7 @@ def test_a_source_up_but_silent_for_source_lost_lost_the_stream_and_the_delivery
     assert d.source_status("streaming", 4, 10, "", 1.0) == []
     d.fused(0, 1.0)
     assert d.tick(2.5) == [PollSource()]
+    assert d.source_unaware(3.0) == []                # the poll: "no stream of that job here"
     assert d.tick(16.0) == [PollSource()]             # 15 s silent: not yet more than 15
     assert d.tick(17.0) == []                         # polled 1 s ago
     assert d.tick(18.5) == [TakeOver(4, 10), eos(10), QueryMap()]
@@ -286,7 +288,20 @@ def test_a_source_that_lost_the_stream_before_it_knew_its_frames_fails_the_job()
     d = started()
     assert d.source_status("streaming", 4, None, "", 1.0) == []
     assert d.tick(2.5) == [PollSource()]
+    d.source_unaware(3.0)
     assert d.tick(18.5) == [End(JobState.FAILED, LOST_STREAM)]
+
+
+def test_a_silent_source_whose_polls_go_unanswered_is_not_taken_over():
+    """A busy source answers no poll: silence alone is no lost stream (the polls go on), and a
+    status heard after an unaware answer cancels it."""
+    d = started()
+    assert d.source_status("streaming", 4, 10, "", 1.0) == []
+    assert d.tick(18.5) == [PollSource()]
+    assert d.tick(60.0) == [PollSource()] and d.phase is Phase.STREAMING
+    d.source_unaware(61.0)
+    assert d.source_status("streaming", 5, 10, "", 62.0) == []       # it knows the job after all
+    assert d.tick(63.0) == [PollSource()] and d.phase is Phase.STREAMING
 
 
 # -- DRAINING ---------------------------------------------------------------------------------------------
@@ -633,10 +648,12 @@ SOURCE_STATES = ("opening", "streaming", "streaming", "ended", "ended", "failed"
 
 def _random_event(d: Delivery, rng: random.Random, total: int, now: float):
     """One random event at ``now``: (its name, what it returned)."""
-    kind = rng.choices(["tick", "status", "sources", "fused", "failed", "snapshot", "cancel"],
-                       weights=[30, 8, 4, 20, 5, 30, 1])[0]
+    kind = rng.choices(["tick", "status", "sources", "fused", "failed", "snapshot", "cancel", "unaware"],
+                       weights=[30, 8, 4, 20, 5, 30, 1, 3])[0]
     if kind == "tick":
         return kind, d.tick(now)
+    if kind == "unaware":
+        return kind, d.source_unaware(now)
     if kind == "status":
         state = rng.choice(SOURCE_STATES)
         return kind, d.source_status(state, rng.randint(0, total), rng.choice([total, total, None]),
