@@ -1,8 +1,8 @@
 """The source service in the real stack (docker-compose.yml's commands as local processes): the
 running API process never loads open3d while the source process renders and reads with it; a
-real TUM RGB-D sample runs through a job with the real detectors; killing the API mid-job loses
-no job (the running one comes back failed, saying the API restarted); killing the source
-mid-job fails that job with the reason."""
+real TUM RGB-D sample runs through a job with the real detectors; killing the API mid-job stops
+no job; killing the coordinator mid-job loses no job (the running one comes back failed, saying
+the coordinator restarted); killing the source mid-job fails that job with the reason."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import pytest
 from fusemap.mapping.store import MapStore
 
 from fusemap.runtime.bus import wait_for
-from services.api.runner import RESTARTED
+from fusemap.jobs.coordinator import RESTARTED
 from tests.conftest import real_tum_samples, wait_state
 from tests.stack.conftest import started_stack
 
@@ -72,20 +72,33 @@ def test_a_real_tum_sample_runs_through_a_job(api):
                                        api.get(f"/jobs/{job}/map/objects").json()["objects"]])
 
 
-def test_killing_the_api_mid_job_loses_no_job(stack, api):
+def _answers(api) -> bool:
+    try:
+        return api.get("/jobs").status_code == 200
+    except httpx.TransportError:
+        return False
+
+
+def test_killing_the_api_mid_job_stops_no_job(stack, api):
+    """The API holds no job: killed and started again mid-job, it finds the job still running
+    and the job completes with every frame."""
+    running = api.post("/jobs", json={**SMALL, "options": {**SMALL["options"], "frames": 30}}).json()["id"]
+    assert wait_for(lambda: api.get(f"/jobs/{running}").json()["frames"]["fused"] >= 2, 120)
+    stack.kill("api-1", signal.SIGKILL)
+    stack.start_process("api-1")
+    assert wait_for(lambda: _answers(api), 60)
+    state = wait_state(api, running, timeout=300)
+    assert state["state"] == "completed" and state["frames"]["integrated"] == 30 and state["error"] is None, state
+
+
+def test_killing_the_coordinator_mid_job_loses_no_job(stack, api):
     done, _ = run(api, SMALL)
     running = api.post("/jobs", json={**SMALL, "options": {**SMALL["options"], "frames": 60}}).json()["id"]
     assert wait_for(lambda: api.get(f"/jobs/{running}").json()["frames"]["fused"] >= 2, 120)
     before = api.get(f"/jobs/{done}").json()
-    stack.kill("api-1", signal.SIGKILL)
-    stack.start_process("api-1")
-
-    def up():
-        try:
-            return api.get("/jobs").status_code == 200
-        except httpx.TransportError:
-            return False
-    assert wait_for(up, 60)
+    stack.kill("coordinator-1", signal.SIGKILL)
+    stack.start_process("coordinator-1")
+    assert wait_for(lambda: _answers(api), 60)
     after = {j["id"]: j for j in api.get("/jobs").json()["jobs"]}
     assert after[done] == {k: v for k, v in before.items() if k != "workers"}
     assert after[running]["state"] == "failed" and after[running]["error"] == RESTARTED
