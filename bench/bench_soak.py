@@ -53,7 +53,7 @@ from fusemap.runtime.process_table import read_state  # noqa: E402
 
 ENDED = ("completed", "degraded", "failed", "cancelled")
 TARGETS = ("detector2d", "detector3d", "mapper", "fusion", "router")
-STATE_VOLUMES = {"mapper": "mapper-state", "api": "api-state"}     # what holds state, by service
+STATE_VOLUMES = {"mapper": "mapper-state", "coordinator": "coordinator-state"}     # what holds state, by service
 
 
 def fusemap(*argv: str, timeout: float = 300, env: dict | None = None) -> subprocess.CompletedProcess:

@@ -85,7 +85,8 @@ def test_only_the_roles_that_own_a_key_reach_the_mapper(secured, login, tmp_path
         detector.put(keys.control("job1"), Control("job1", "end-of-stream", frames=2).encode())
         detector.put(keys.control("forged"), Control("forged", "end-of-stream", frames=0).encode())
         detector.put(keys.control("forged"), Control("forged", "start").encode())
-        api.put(keys.fused("forged2"), _fused("forged2", 0))        # the API may send controls, not fused frames
+        api.put(keys.fused("forged2"), _fused("forged2", 0))        # the API sends neither controls nor fused frames
+        api.put(keys.control("job1"), Control("job1", "end-of-stream", frames=2).encode())
         # what is tested is that nothing arrives: a dropped put leaves no trace to wait for, so the
         # mapper is watched for SETTLE seconds and must not change
         assert_stays(lambda: mapper.metrics.get("frames_integrated_total") == 2 and set(mapper.maps) == {"job1"}
@@ -110,13 +111,17 @@ def test_a_role_reads_and_asks_only_what_it_owns(secured, login, tmp_path):
     mapper = MapperService(state_dir=tmp_path / "maps", mapper_grace=30, bus=as_role(secured, "mapper"), instance="m1")
     try:
         fusion, api, detector = login("fusion"), login("api"), login("detector3d")
-        seen = {"api": [], "detector3d": []}
+        coordinator = login("coordinator")
+        seen = {"coordinator": [], "api": [], "detector3d": []}
+        coordinator.declare_subscriber(keys.ALL_JOB_FUSED, lambda s: seen["coordinator"].append(str(s.key_expr)))
         api.declare_subscriber(keys.ALL_JOB_FUSED, lambda s: seen["api"].append(str(s.key_expr)))
         detector.declare_subscriber(keys.ALL_JOB_FUSED, lambda s: seen["detector3d"].append(str(s.key_expr)))
-        assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or seen["api"], 10, interval=0.3)
-        # its subscription gets nothing: a message the router withholds leaves no trace to wait
-        # for, so the subscription is watched for SETTLE seconds
-        assert_stays(lambda: seen["detector3d"] == [], SETTLE, what=lambda: f"no fused frame for the detector: {seen}")
+        assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or seen["coordinator"], 10,
+                        interval=0.3)
+        # the others' subscriptions get nothing (the API reads no frame traffic): a message the
+        # router withholds leaves no trace to wait for, so they are watched for SETTLE seconds
+        assert_stays(lambda: seen["detector3d"] == [] and seen["api"] == [], SETTLE,
+                     what=lambda: f"no fused frame for the detector nor the API: {seen}")
 
         # the API's one wildcard get of every service's metrics reaches the mapper's queryable
         replies = []

@@ -79,6 +79,8 @@ def test_the_page_and_its_scripts_come_from_the_api_alone(served):
     assert urls and not [u for u in urls if "//" in u], urls                  # relative: nothing from a CDN
     classes = json.loads(re.search(r"window.FUSEMAP_CLASSES = (.*?);</script>", page.text).group(1))
     assert [c[0] for c in classes] == list(CLASS_LIST) and all(re.fullmatch(r"#[0-9a-f]{6}", c[1]) for c in classes)
+    ended = json.loads(re.search(r"window.FUSEMAP_ENDED_STATES = (.*?);</script>", page.text).group(1))
+    assert ended == ["completed", "degraded", "failed", "cancelled"]              # the API's JobState, served
     script = client.get("/viewer/static/viewer.js")
     assert script.status_code == 200 and script.headers["content-type"].startswith("text/javascript")
     imports = re.findall(r"^import .* from '([^']+)';", script.text, re.M)

@@ -45,6 +45,6 @@ def test_a_small_soak_loses_no_frame_silently_and_every_killed_process_comes_bac
     for process, n in r["kills_by_process"].items():
         assert r["restarts"][process] >= n, (process, n, r["restarts"])
     assert len(r["samples"]) >= 3 and r["rss_mb"]["mapper-1"]["max"] > 20, r["rss_mb"]
-    assert r["state_bytes"]["mapper"]["end"] > 0 and r["state_bytes"]["api"]["end"] > 0, r["state_bytes"]
+    assert r["state_bytes"]["mapper"]["end"] > 0 and r["state_bytes"]["coordinator"]["end"] > 0, r["state_bytes"]
     assert (tmp_path / "soak.png").stat().st_size > 5000
     assert "frames lost SILENTLY: 0" in printed and "machine:" in printed

@@ -34,6 +34,7 @@ from proto import MapSnapshot, MapUpdate, ProtoError, keys
 from services.api.deps import JobsDep, MapsDep, SessionDep
 from services.api.errors import MapUnavailable, NoGroundTruth
 from fusemap.eval import evaluate
+from fusemap.jobs.model import ENDED_STATES
 from fusemap.viz.palette import class_hex
 from services.api.schemas import MapObjectDetail, ObjectEvaluation, Trajectory, error_responses
 
@@ -75,7 +76,8 @@ def class_colours() -> list[list[str]]:
 def viewer_page(request: Request) -> HTMLResponse:
     html = (VIEWER_DIR / "index.html").read_text(encoding="utf-8")
     html = html.replace("{{BASE}}", _base(request, "/viewer")).replace(
-        "{{CLASSES}}", json.dumps(class_colours()).replace("<", "\\u003c"))
+        "{{CLASSES}}", json.dumps(class_colours()).replace("<", "\\u003c")).replace(
+        "{{ENDED_STATES}}", json.dumps([s.value for s in ENDED_STATES]))
     return HTMLResponse(html, headers={"Cache-Control": "no-cache"})
 
 

@@ -18,7 +18,7 @@ const EVAL_HEX = { matched: '#66bb6a', missed: '#ff5252', false_positive: '#ff52
 const TRAJECTORY_HEX = '#ffd54f';
 const GT_HEX = '#b8bec8';                                 // ground-truth boxes the map matched
 const SELECTED_HEX = '#00e5ff';
-const ENDED = new Set(['completed', 'degraded', 'failed', 'cancelled']);
+const ENDED = new Set(window.FUSEMAP_ENDED_STATES || []);   // the job states that are for good, as the API serves them
 const CONFIDENT = 0.5;                                    // labels mode "confident": objects at least this probable
 
 const viewer = window.fusemapViewer = {
