@@ -24,7 +24,7 @@ from fusemap.runtime.seq_ranges import RANGES_SHOWN
 __all__ = [
     "ErrorBody", "Evaluation", "FrameCounts", "GroundTruthVerdict", "Health", "JobCancelled",
     "JobCreated", "JobDetail", "JobList", "JobState", "JobSummary", "MapObjectDetail", "MapObjectItem",
-    "MapObjectList", "Mode", "ObjectEvaluation", "ObjectMap", "ObjectMapEntry", "ObjectVerdict", "Page", "Pose",
+    "MapObjectList", "Mode", "ObjectEvaluation", "ObjectMapDocument", "ObjectMapEntry", "ObjectVerdict", "Page", "Pose",
     "Provenance", "Scores", "Sighting", "SourceKind", "Trajectory",
 ]
 
@@ -134,7 +134,7 @@ class ObjectMapEntry(_Model):
     extent: list[float] = Field(description="full dx, dy, dz, metres")
 
 
-class ObjectMap(_Model):
+class ObjectMapDocument(_Model):
     """The BenchBot ``object_map`` results document, and how far the map has got."""
 
     objects: list[ObjectMapEntry]

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fusemap.api_models import Evaluation, JobDetail, JobState, MapObjectList, ObjectEvaluation, ObjectMap
+from fusemap.api_models import Evaluation, JobDetail, JobState, MapObjectList, ObjectEvaluation, ObjectMapDocument
 from fusemap.cli.job_progress import JobProgress
 from fusemap.client import ApiError, ApiUnreachable, Client, ClientError, JobTimeout
 from fusemap.perception.modes import MODES
@@ -152,7 +152,7 @@ def _print_scores(scores: Evaluation) -> None:
           f"FP quality {s.avg_fp_quality:.3f}; TP {s.TP}, FP {s.FP}, FN {s.FN})")
 
 
-def _results_document(source: str, results: ObjectMap) -> dict:
+def _results_document(source: str, results: ObjectMapDocument) -> dict:
     """The map as a BenchBot ``object_map`` results file."""
     return {"task_details": {"name": "semantic_slam:passive:ground_truth", "results_format": "object_map"},
             "environment_details": [{"name": source}],
@@ -217,7 +217,7 @@ def _api_camera_path(api: Client, job_id: str):
     return np.array([p.position[:2] for p in poses], np.float64) if poses else None
 
 
-def _write_outputs(out: Path, source: str, mode: str, options: dict, results: ObjectMap, objects: list[dict],
+def _write_outputs(out: Path, source: str, mode: str, options: dict, results: ObjectMapDocument, objects: list[dict],
                    ground_truth: dict | None, world, frames: int | None, camera_path=None, judged=None) -> list[Path]:
     """``results.json``, ``map.png``, ``map.ply`` and ``map.glb`` under ``out`` (their paths); the
     camera path is the synthetic scene's, else ``camera_path``; ``judged`` is the API's evaluation."""

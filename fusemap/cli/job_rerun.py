@@ -24,7 +24,7 @@ from fusemap.client import Client, ClientError
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes
 from fusemap.runtime.stack import stack_bus
 from fusemap.runtime.wire import cuboids_from_message, frame_from_message, map_objects
-from fusemap.sim.generate import parse_size
+from fusemap.types.units import parse_size
 from fusemap.viz.rerun_log import open_recording
 from proto import FrameMessage, FusedDetections, MapUpdate, keys
 

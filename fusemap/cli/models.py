@@ -14,6 +14,7 @@ import json
 import sys
 
 from fusemap.sim.world import World
+from fusemap.types.units import parse_size
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -176,19 +177,11 @@ def _export_fail(message: str) -> int:
     return EXIT_BAD_INPUT
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--size must be WIDTHxHEIGHT (e.g. 640x480), got {text!r}") from None
-    return w, h
-
-
 def run_export_maskrcnn(args) -> int:
     try:
         size = parse_size(args.size)
     except ValueError as e:
-        return _export_fail(str(e))
+        return _export_fail(f"--size: {e}")
     try:
         import torch  # noqa: F401  # lazy: torch, training only (make install-train)
         import torchvision  # noqa: F401  # lazy: torchvision, training only (make install-train)

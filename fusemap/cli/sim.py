@@ -7,7 +7,8 @@ import sys
 
 from fusemap.sequence import SequenceError
 from fusemap.sequence.images import write_rgb
-from fusemap.sim.generate import generate_sequence, parse_size
+from fusemap.sim.generate import generate_sequence
+from fusemap.types.units import parse_size
 from fusemap.sim.scenes import SPLITS, all_scenes
 from fusemap.sim.sensor import SENSOR_LOOKS
 from fusemap.sim.world import World

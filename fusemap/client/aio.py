@@ -12,7 +12,7 @@ import httpx
 
 from fusemap.api_models import (
     Evaluation, Health, JobCancelled, JobCreated, JobDetail, JobList, JobState, JobSummary, MapObjectDetail,
-    MapObjectItem, MapObjectList, ObjectEvaluation, ObjectMap, Trajectory,
+    MapObjectItem, MapObjectList, ObjectEvaluation, ObjectMapDocument, Trajectory,
 )
 import fusemap.client.calls as calls
 from fusemap.client.calls import Call, Region
@@ -104,7 +104,7 @@ class AsyncClient:
         await self._send(calls.delete_job(job_id))
 
     # -- maps -------------------------------------------------------------------------------------
-    async def get_map(self, job_id: str) -> ObjectMap:
+    async def get_map(self, job_id: str) -> ObjectMapDocument:
         return await self._send(calls.get_map(job_id))
 
     async def list_objects(self, job_id: str, class_: str | None = None, region: Region | None = None,

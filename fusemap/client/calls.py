@@ -19,7 +19,7 @@ from pydantic import BaseModel, ValidationError
 
 from fusemap.api_models import (
     Evaluation, Health, JobCancelled, JobCreated, JobDetail, JobList, JobState, MapObjectDetail, MapObjectList,
-    ObjectEvaluation, ObjectMap, Trajectory,
+    ObjectEvaluation, ObjectMapDocument, Trajectory,
 )
 from fusemap.client.errors import UnexpectedAnswer, error_from
 
@@ -121,7 +121,7 @@ def delete_job(job_id: str) -> Call:
 
 
 def get_map(job_id: str) -> Call:
-    return Call("GET", _job(job_id, "/map"), model=ObjectMap)
+    return Call("GET", _job(job_id, "/map"), model=ObjectMapDocument)
 
 
 def list_objects(job_id: str, class_: str | None = None, region: Region | None = None,

@@ -10,7 +10,7 @@ import httpx
 
 from fusemap.api_models import (
     Evaluation, Health, JobCancelled, JobCreated, JobDetail, JobList, JobState, JobSummary, MapObjectDetail,
-    MapObjectItem, MapObjectList, ObjectEvaluation, ObjectMap, Trajectory,
+    MapObjectItem, MapObjectList, ObjectEvaluation, ObjectMapDocument, Trajectory,
 )
 import fusemap.client.calls as calls
 from fusemap.client.calls import Call, Region
@@ -122,7 +122,7 @@ class Client:
         self._send(calls.delete_job(job_id))
 
     # -- maps -------------------------------------------------------------------------------------
-    def get_map(self, job_id: str) -> ObjectMap:
+    def get_map(self, job_id: str) -> ObjectMapDocument:
         """The map as BenchBot's ``object_map`` document (Unavailable while there is none)."""
         return self._send(calls.get_map(job_id))
 

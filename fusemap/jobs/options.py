@@ -1,30 +1,173 @@
-"""What a job may be asked to run: its source's kind and the options that source takes.
+"""What a job may be asked to run: its options, checked by one set of rules wherever a job is made.
 
-The coordinator checks every request with :func:`check_request` before it reserves the job, so a
-job created on the bus (not only through the API's models) is checked by the same rules; each
-refusal is a :class:`~fusemap.jobs.errors.BadRequest` naming the option.
+:class:`JobOptions` (with :class:`FusionOptions`) is the one schema of a job's options: the API
+declares ``POST /jobs`` with it (so the ranges are in the OpenAPI document and a client can check
+before it asks), and the coordinator checks every :class:`proto.JobCommand` it is sent with it
+(:func:`check_request`), so a job created on the bus is held to the same rules, refused with the
+same words. A value that breaks a rule is a ``bad_value`` error (the API answers 400 naming the
+field); a value of the wrong JSON type keeps pydantic's error (422). What depends on the source
+(``seed``, ``frames``, ``size`` and ``time`` only for a synthetic scene) is :func:`check_request`'s.
 """
 
 from __future__ import annotations
 
+import enum
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, StrictStr, ValidationError, WrapValidator, model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from fusemap.api_models import Mode, strip_null_defaults
 from fusemap.jobs.errors import BadRequest
 from fusemap.jobs.model import SourceKind
-from fusemap.perception.modes import MODES
 from fusemap.perception.fusion import FusionSettings
-from fusemap.sim.generate import parse_size
+from fusemap.perception.modes import MODES
 from fusemap.sim.scenes import parse_scene
 
-COMMON_OPTIONS = {"window", "fusion"}           # options any source takes
-SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time"}
-WINDOW_RANGE = (1, 64)                          # frames sent but not yet fused, at most
-FRAMES_RANGE = (1, 2000)
-MAX_SIZE = (1920, 1440)
-TIMES = ("day", "night")
+# The kind of error a rule raises: the API answers 400 (a value not allowed); "_type" and
+# "missing" errors (the JSON's shape) are 422.
+BAD_VALUE = "bad_value"
+
+
+class _Request(BaseModel):
+    """A request object: unknown keys are refused."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra=strip_null_defaults)
+
+
+def rule(problem: str) -> WrapValidator:
+    """Annotated metadata: a value that breaks the field's constraints is refused with ``problem``
+    (a 400 naming the field); a value of the wrong JSON type keeps pydantic's error (a 422)."""
+    def check(value, handler):
+        try:
+            return handler(value)
+        except ValidationError as e:
+            if any(err["type"].endswith("_type") for err in e.errors()):
+                raise
+            raise PydanticCustomError(BAD_VALUE, problem) from None
+    return WrapValidator(check)
+
+
+def bad_value(problem: str) -> PydanticCustomError:
+    return PydanticCustomError(BAD_VALUE, problem)
+
+
+# -- the vocabulary ---------------------------------------------------------------------------------
+def _integral(value):
+    """4.0 is the integer 4 (JSON Schema's integers are the numbers without a fraction); true is not."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+def json_int(ge: int, le: int, problem: str):
+    """A JSON integer from ``ge`` to ``le`` (never a bool, a string or a number with a fraction);
+    one out of range is refused with ``problem``."""
+    return Annotated[StrictInt, Field(ge=ge, le=le), BeforeValidator(_integral), rule(problem)]
+
+
+MODE_HELP = f"must be one of {', '.join(MODES)}"
+
+
+def _mode_checked(value, handler):
+    try:
+        return handler(value)
+    except ValidationError:
+        raise bad_value(f"{value!r} is not one of {', '.join(MODES)}") from None
+
+
+ModeField = Annotated[Mode, WrapValidator(_mode_checked)]
+
+
+class TimeOfDay(str, enum.Enum):
+    DAY = "day"
+    NIGHT = "night"
+
+
+class FusionOptions(_Request):
+    """Fusion settings of a job (``fusemap.perception.fusion.FusionSettings``; the same rules)."""
+
+    mode: ModeField = Field(None, description="the fusion mode; when given, it must be the job's mode")
+    propsel_iou: Annotated[float, Field(strict=True, gt=0, le=1, allow_inf_nan=False),
+                           rule("must be a number in (0, 1]")] = Field(
+        None, description="3D IoU above which a 2D proposal confirms a 3D one (0.5)")
+    unconfirmed: Annotated[Literal["drop", "downweight"], rule("fusion option 'unconfirmed' must be 'drop' or 'downweight'")] = Field(
+        None, description="what proposal selection does with an unconfirmed 3D proposal (downweight)")
+    downweight: Annotated[float, Field(strict=True, ge=0, le=1, allow_inf_nan=False),
+                          rule("must be a number in [0, 1]")] = Field(
+        None, description="the factor an unconfirmed 3D proposal's score is multiplied by (0.5)")
+    nms_iou: Annotated[float, Field(strict=True, gt=0, le=1, allow_inf_nan=False),
+                       rule("must be a number in (0, 1]")] = Field(
+        None, description="3D IoU above which 3D NMS suppresses the weaker cuboid (0.4)")
+    min_points: json_int(1, 1_000_000, "must be an integer from 1 to 1000000") = Field(
+        None, description="object points Algorithm 1 needs to fit a cuboid (20)")
+    trim_percentile: Annotated[float, Field(strict=True, ge=0, lt=50, allow_inf_nan=False),
+                               rule("must be a number in [0, 50)")] = Field(
+        None, description="per-axis trimming of the rectified points, percent (2.0)")
+    min_score: Annotated[float, Field(strict=True, ge=0, le=1, allow_inf_nan=False),
+                         rule("must be a number in [0, 1]")] = Field(
+        None, description="detections under this score are dropped (0.05)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data):
+        if isinstance(data, dict):
+            unknown = sorted(set(data) - set(cls.model_fields), key=str)
+            if unknown:
+                raise bad_value(f"unknown fusion option {unknown[0]!r}; known: {sorted(cls.model_fields)}")
+            if isinstance(data.get("unconfirmed"), str) and data["unconfirmed"] not in ("drop", "downweight"):
+                raise bad_value("fusion option 'unconfirmed' must be 'drop' or 'downweight'")
+        return data
+
+    @model_validator(mode="after")
+    def _fusion_accepts_them(self) -> "FusionOptions":
+        """Whatever else FusionSettings.from_options refuses is refused with its words (the
+        fusion service builds its settings from these options with it)."""
+        try:
+            FusionSettings.from_options(self.model_dump(mode="json", exclude_unset=True))
+        except ValueError as e:
+            raise bad_value(str(e)) from None
+        return self
+
+
+# WIDTHxHEIGHT, 16 to 1920 by 16 to 1440
+SIZE_PATTERN = (r"^(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-8][0-9]{2}|19[01][0-9]|1920)"
+                r"x(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-3][0-9]{2}|14[0-3][0-9]|1440)$")
+
+
+class JobOptions(_Request):
+    """A job's options: ``window`` and ``fusion`` for every source; ``seed``, ``frames``, ``size``
+    and ``time`` for a synthetic scene only."""
+
+    window: json_int(1, 64, "must be an integer from 1 to 64 (frames in flight)") = Field(
+        None, description="frames in flight (sent, not yet fused); default FUSEMAP_JOB_WINDOW")
+    fusion: FusionOptions = Field(None, description="fusion settings")
+    seed: json_int(0, 2**31 - 1, "must be an integer from 0 to 2147483647") = Field(
+        None, description="synthetic scene: the seed of its layout and noise (0)")
+    frames: json_int(1, 2000, "must be an integer from 1 to 2000") = Field(
+        None, description="synthetic scene: frames to render (default: one loop of the room)")
+    size: Annotated[StrictStr, Field(pattern=SIZE_PATTERN, examples=["320x240"]),
+                    rule("image size must be WIDTHxHEIGHT with both at least 16 and at most 1920x1440, as in 320x240")] = Field(
+        None, description="synthetic scene: WIDTHxHEIGHT, each at least 16, at most 1920x1440 (320x240)")
+    time: Annotated[TimeOfDay, rule("must be 'day' or 'night'")] = Field(
+        None, description="synthetic scene: day or night (default: by variation)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data):
+        if isinstance(data, dict):
+            unknown = sorted(set(data) - set(cls.model_fields), key=str)
+            if unknown:
+                raise bad_value(f"unknown option(s) {unknown}; a job takes {sorted(cls.model_fields)}")
+        return data
+
+    def as_dict(self) -> dict[str, Any]:
+        """The options as the coordinator takes them (the keys given, JSON values)."""
+        return self.model_dump(mode="json", exclude_unset=True)
+
+
+SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time"}     # what only a synthetic scene takes
 SOURCE_HELP = "must be a scene name (office:2), a sequence path under the data root, or 'live'"
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def source_kind(source: str) -> SourceKind:
@@ -42,53 +185,32 @@ def source_kind(source: str) -> SourceKind:
     return SourceKind.SEQUENCE
 
 
+def refusal(e: ValidationError, prefix: str) -> BadRequest:
+    """The BadRequest of a failed model: its first error's field (under ``prefix``) and words."""
+    first = e.errors()[0]
+    where = ".".join(str(p) for p in (prefix, *first.get("loc", ())) if p != "")
+    problem = str(first.get("msg") or "not allowed")
+    return BadRequest(where, problem.removeprefix("Value error, "))
+
+
 def check_request(source: str, mode: str, options: dict) -> SourceKind:
-    """The source's kind, once the mode and every option are allowed for it."""
+    """The source's kind, once the mode and every option are allowed for it (BadRequest naming
+    the field when one is not)."""
     if mode not in MODES:
         raise BadRequest("mode", f"{mode!r} is not one of {', '.join(MODES)}")
     if not isinstance(options, dict):
         raise BadRequest("options", "must be an object")
     kind = source_kind(source)
-    _check_common(options, mode)
-    allowed = COMMON_OPTIONS | (SYNTHETIC_OPTIONS if kind is SourceKind.SYNTHETIC else set())
-    unknown = set(options) - allowed
-    if unknown:
-        takes = sorted(SYNTHETIC_OPTIONS) if kind is SourceKind.SYNTHETIC else sorted(COMMON_OPTIONS)
-        raise BadRequest("options", f"unknown option(s) {sorted(unknown)}; {kind.value} sources take {takes}")
-    if kind is SourceKind.SYNTHETIC:
-        _check_synthetic(options)
+    try:
+        checked = JobOptions.model_validate(options)
+    except ValidationError as e:
+        raise refusal(e, "options") from None
+    fusion_mode = options.get("fusion", {}).get("mode")
+    if fusion_mode is not None and fusion_mode != mode:
+        raise BadRequest("options.fusion.mode", f"when given, must be the job's mode ({mode!r}), not {fusion_mode!r}")
+    if kind is not SourceKind.SYNTHETIC:
+        given = sorted(SYNTHETIC_OPTIONS & set(checked.model_fields_set))
+        if given:
+            raise BadRequest("options", f"unknown option(s) {given}; {kind.value} sources take "
+                                        f"{sorted(set(JobOptions.model_fields) - SYNTHETIC_OPTIONS)}")
     return kind
-
-
-def _check_common(options: dict, mode: str) -> None:
-    lo, hi = WINDOW_RANGE
-    if "window" in options and (not _is_int(options["window"]) or not lo <= options["window"] <= hi):
-        raise BadRequest("options.window", f"must be an integer from {lo} to {hi} (frames in flight)")
-    if "fusion" in options:
-        fusion = options["fusion"]
-        if not isinstance(fusion, dict):
-            raise BadRequest("options.fusion", "must be an object of fusion settings")
-        if "mode" in fusion and fusion["mode"] != mode:
-            raise BadRequest("options.fusion.mode", f"when given, must be the job's mode ({mode!r}), "
-                                                    f"not {fusion['mode']!r}")
-        try:
-            FusionSettings.from_options({k: v for k, v in fusion.items() if k != "mode"})
-        except ValueError as e:
-            raise BadRequest("options.fusion", str(e)) from None
-
-
-def _check_synthetic(options: dict) -> None:
-    if "seed" in options and not _is_int(options["seed"]):
-        raise BadRequest("options.seed", "must be an integer")
-    lo, hi = FRAMES_RANGE
-    if "frames" in options and (not _is_int(options["frames"]) or not lo <= options["frames"] <= hi):
-        raise BadRequest("options.frames", f"must be an integer from {lo} to {hi}")
-    if "size" in options:
-        try:
-            w, h = parse_size(options["size"])
-        except (TypeError, ValueError) as e:
-            raise BadRequest("options.size", str(e)) from None
-        if w > MAX_SIZE[0] or h > MAX_SIZE[1]:
-            raise BadRequest("options.size", f"at most {MAX_SIZE[0]}x{MAX_SIZE[1]}")
-    if "time" in options and options["time"] not in TIMES:
-        raise BadRequest("options.time", f"must be {' or '.join(repr(t) for t in TIMES)}")

@@ -19,14 +19,6 @@ class GenerationCancelled(Exception):
     """``generate_sequence`` stopped because its ``cancel`` callback said so."""
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """``"320x240"`` → (320, 240); raises ValueError naming the bad value."""
-    w, sep, h = str(text).lower().partition("x")
-    if not sep or not w.isdigit() or not h.isdigit() or int(w) < 16 or int(h) < 16:
-        raise ValueError(f"image size must be WIDTHxHEIGHT with both at least 16, as in 320x240; got {text!r}")
-    return int(w), int(h)
-
-
 def generate_sequence(scene: str, out_dir, seed: int = 0, n_frames: int | None = None,
                       size: tuple[int, int] = DEFAULT_SIZE, time_of_day: str | None = None,
                       overwrite: bool = False, progress: bool = True,

@@ -1,5 +1,6 @@
 """Depth units: the one place depth is converted between metres and integer units, and the
-depth sensor's noise model (:func:`depth_sigma`) the renderer, depth segmentation and the map use.
+depth sensor's noise model (:func:`depth_sigma`) the renderer, depth segmentation and the map use;
+and image sizes as users write them (:func:`parse_size`, ``320x240``).
 
 In memory depth is float32 metres with 0 for no return (a :class:`fusemap.types.Frame`'s
 ``depth``). On the wire it is uint16 millimetres; on disk uint16 units of 1/``scale`` metre
@@ -13,6 +14,7 @@ import numpy as np
 
 MM_PER_M = 1000.0
 MAX_UNITS = 65535
+MIN_IMAGE_SIDE = 16                 # pixels: the smallest image side anything here takes
 # the axial noise of a structured-light depth sensor (Kinect class; Nguyen, Izadi and Lovell
 # 2012): sigma(z) = a + b (z - c)^2 metres at z-depth z metres, as (a, b, c)
 DEPTH_NOISE = (0.0012, 0.0019, 0.4)
@@ -56,3 +58,13 @@ def depth_metres(depth) -> np.ndarray:
     d = d.astype(np.float32, copy=True)
     d[~np.isfinite(d) | (d < 0)] = 0.0
     return d
+
+
+def parse_size(text) -> tuple[int, int]:
+    """``"320x240"`` -> (320, 240): an image size as WIDTHxHEIGHT, each side at least
+    :data:`MIN_IMAGE_SIDE`; ValueError naming the value."""
+    w, sep, h = str(text).lower().partition("x")
+    if not sep or not w.isdigit() or not h.isdigit() or int(w) < MIN_IMAGE_SIDE or int(h) < MIN_IMAGE_SIDE:
+        raise ValueError(f"image size must be WIDTHxHEIGHT with both at least {MIN_IMAGE_SIDE}, as in 320x240; "
+                         f"got {text!r}")
+    return int(w), int(h)

@@ -7,7 +7,7 @@ Every route is served under ``/v1`` (the versioned API, the only one in the Open
 working. ``/docs`` is Swagger UI from the package's own files (``static-docs/``), so it works offline.
 
 Every answer that is not a success is an :class:`~services.api.schemas.ErrorBody`,
-``{"error": ..., "field": ...}``: the domain errors of the job runner (:data:`STATUS` gives each
+``{"error": ..., "field": ...}``: the coordinator's and the map's errors (:data:`STATUS` gives each
 its status), a request that fails its model (422 for the JSON's shape, 400 for a value not
 allowed), an unknown route (404) or method (405), a body over ``FUSEMAP_API_MAX_BODY_BYTES``
 (413), a new job beyond ``FUSEMAP_JOBS_MAX_ACTIVE`` queued or running (429, with
@@ -18,8 +18,9 @@ requests that change state need ``Authorization: Bearer TOKEN`` (the OpenAPI ``b
 ``FUSEMAP_API_CORS_ORIGINS`` lets browsers on those origins call the API.
 
 Layout: ``routes/`` (one module per resource), ``deps.py`` (the shared dependencies),
-``schemas.py`` (the JSON models), ``runner.py`` (jobs and the runner that streams their frames),
-``errors.py`` (the domain errors; :data:`STATUS` below gives each its HTTP status).
+``schemas.py`` (the request model, the answers' builders), ``coordinator_client.py`` (jobs, asked
+of the coordinator service), ``maps.py`` (maps, asked of the mapper), ``errors.py`` (the errors;
+:data:`STATUS` below gives each its HTTP status). The API runs no job and reads no frame traffic.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
-"""Request models of the API, the errors it documents, and how its answers are built.
+"""The API's request model (``POST /jobs``), the errors it documents, and how its answers are built.
 
 The response models (the JSON the API answers with) are :mod:`fusemap.api_models`, shared with
-:mod:`fusemap.client`; this module re-exports them and builds them from the runner's jobs and maps
-(:func:`job_summary`, :func:`object_map`, ...).
+:mod:`fusemap.client`; a job's options are :mod:`fusemap.jobs.options`' one schema, which the
+coordinator checks jobs with too. This module re-exports both for the routes and builds the
+answers from the coordinator's jobs and the mapper's maps (:func:`job_summary`, :func:`object_map`, ...).
 
 Field order is the order of the keys in the JSON. Python names that are not the JSON key carry
 it as an alias (``source_kind`` is ``kind``, ``class_`` is ``class``).
@@ -12,30 +13,25 @@ are strings, and every object refuses keys it does not know. A body that is not 
 object, or has a field of the wrong JSON type or missing is answered 422; a value of the right
 type that is out of range or not one of the allowed ones is answered 400 (``services.api.app``
 decides, from the kind of error). Either way the answer is an :class:`ErrorBody` naming the field.
-The ranges and choices below are in the OpenAPI document, so a client can check before it asks.
+The ranges and choices are in the OpenAPI document, so a client can check before it asks.
 """
 
 from __future__ import annotations
 
-import enum
 import re
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
-from pydantic import (
-    BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, StrictStr, ValidationError, WrapValidator, field_validator,
-    model_validator,
-)
-from pydantic_core import PydanticCustomError
+from pydantic import ConfigDict, Field, StrictStr, ValidationError, field_validator
 
 from fusemap.api_models import (  # noqa: F401  (re-exported: the routes' response models)
     ErrorBody, Evaluation, FrameCounts, GroundTruthVerdict, Health, JobCancelled, JobCreated, JobDetail, JobList,
-    JobState, JobSummary, MapObjectDetail, MapObjectItem, MapObjectList, Mode, ObjectEvaluation, ObjectMap,
+    JobState, JobSummary, MapObjectDetail, MapObjectItem, MapObjectList, Mode, ObjectEvaluation, ObjectMapDocument,
     ObjectMapEntry, ObjectVerdict, Page, Pose, Provenance, Scores, Sighting, SourceKind, Trajectory,
-    strip_null_defaults,
 )
-from fusemap.perception.fusion import FusionSettings
-from fusemap.perception.modes import MODES
+from fusemap.jobs.options import (  # noqa: F401  (the one schema of a job's options, shared with the coordinator)
+    BAD_VALUE, MODE_HELP, FusionOptions, JobOptions, ModeField, TimeOfDay, _Request, bad_value, json_int, rule,
+)
 from fusemap.types.classes import top_labels
 from fusemap.runtime.seq_ranges import compact_ranges
 
@@ -43,62 +39,7 @@ if TYPE_CHECKING:
     from fusemap.jobs.model import Job
     from services.api.maps import JobMap
 
-# The kind of error services.api.app answers 400 (a value not allowed); "_type" and "missing"
-# errors (the JSON's shape) are 422.
-BAD_VALUE = "bad_value"
 
-
-class _Request(BaseModel):
-    """A request object: unknown keys are refused."""
-
-    model_config = ConfigDict(extra="forbid", json_schema_extra=strip_null_defaults)
-
-
-def rule(problem: str) -> WrapValidator:
-    """Annotated metadata: a value that breaks the field's constraints is refused with ``problem``
-    (a 400 naming the field); a value of the wrong JSON type keeps pydantic's error (a 422)."""
-    def check(value, handler):
-        try:
-            return handler(value)
-        except ValidationError as e:
-            if any(err["type"].endswith("_type") for err in e.errors()):
-                raise
-            raise PydanticCustomError(BAD_VALUE, problem) from None
-    return WrapValidator(check)
-
-
-def bad_value(problem: str) -> PydanticCustomError:
-    return PydanticCustomError(BAD_VALUE, problem)
-
-
-# -- the vocabulary ---------------------------------------------------------------------------------
-def _integral(value):
-    """4.0 is the integer 4 (JSON Schema's integers are the numbers without a fraction); true is not."""
-    return int(value) if isinstance(value, float) and value.is_integer() else value
-
-
-def json_int(ge: int, le: int, problem: str):
-    """A JSON integer from ``ge`` to ``le`` (never a bool, a string or a number with a fraction);
-    one out of range is refused with ``problem``."""
-    return Annotated[StrictInt, Field(ge=ge, le=le), BeforeValidator(_integral), rule(problem)]
-
-
-MODE_HELP = f"must be one of {', '.join(MODES)}"
-
-
-def _mode_checked(value, handler):
-    try:
-        return handler(value)
-    except ValidationError:
-        raise bad_value(f"{value!r} is not one of {', '.join(MODES)}") from None
-
-
-ModeField = Annotated[Mode, WrapValidator(_mode_checked)]
-
-
-class TimeOfDay(str, enum.Enum):
-    DAY = "day"
-    NIGHT = "night"
 
 
 # -- errors ---------------------------------------------------------------------------------------
@@ -132,98 +73,6 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
 SOURCE_FORBIDDEN = re.compile(r"[\x00-\x1f\x7f]")
 NAME_MAX = 255                         # bytes in one path component (Linux's NAME_MAX)
 SOURCE_MAX = 4096                      # characters in a source (Linux's PATH_MAX)
-
-
-class FusionOptions(_Request):
-    """Fusion settings of a job (``fusemap.perception.fusion.FusionSettings``; the same rules)."""
-
-    mode: ModeField = Field(None, description="the fusion mode; when given, it must be the job's mode")
-    propsel_iou: Annotated[float, Field(strict=True, gt=0, le=1, allow_inf_nan=False),
-                           rule("must be a number in (0, 1]")] = Field(
-        None, description="3D IoU above which a 2D proposal confirms a 3D one (0.5)")
-    unconfirmed: Annotated[Literal["drop", "downweight"], rule("fusion option 'unconfirmed' must be 'drop' or 'downweight'")] = Field(
-        None, description="what proposal selection does with an unconfirmed 3D proposal (downweight)")
-    downweight: Annotated[float, Field(strict=True, ge=0, le=1, allow_inf_nan=False),
-                          rule("must be a number in [0, 1]")] = Field(
-        None, description="the factor an unconfirmed 3D proposal's score is multiplied by (0.5)")
-    nms_iou: Annotated[float, Field(strict=True, gt=0, le=1, allow_inf_nan=False),
-                       rule("must be a number in (0, 1]")] = Field(
-        None, description="3D IoU above which 3D NMS suppresses the weaker cuboid (0.4)")
-    min_points: json_int(1, 1_000_000, "must be an integer from 1 to 1000000") = Field(
-        None, description="object points Algorithm 1 needs to fit a cuboid (20)")
-    trim_percentile: Annotated[float, Field(strict=True, ge=0, lt=50, allow_inf_nan=False),
-                               rule("must be a number in [0, 50)")] = Field(
-        None, description="per-axis trimming of the rectified points, percent (2.0)")
-    min_score: Annotated[float, Field(strict=True, ge=0, le=1, allow_inf_nan=False),
-                         rule("must be a number in [0, 1]")] = Field(
-        None, description="detections under this score are dropped (0.05)")
-
-    @model_validator(mode="before")
-    @classmethod
-    def _known_keys(cls, data):
-        if isinstance(data, dict):
-            unknown = sorted(set(data) - set(cls.model_fields), key=str)
-            if unknown:
-                raise bad_value(f"unknown fusion option {unknown[0]!r}; known: {sorted(cls.model_fields)}")
-            if isinstance(data.get("unconfirmed"), str) and data["unconfirmed"] not in ("drop", "downweight"):
-                raise bad_value("fusion option 'unconfirmed' must be 'drop' or 'downweight'")
-        return data
-
-    @model_validator(mode="after")
-    def _fusion_accepts_them(self) -> "FusionOptions":
-        """Whatever else FusionSettings.from_options refuses is refused with its words (the
-        fusion service builds its settings from these options with it)."""
-        try:
-            FusionSettings.from_options(self.model_dump(mode="json", exclude_unset=True))
-        except ValueError as e:
-            raise bad_value(str(e)) from None
-        return self
-
-
-# WIDTHxHEIGHT, 16 to 1920 by 16 to 1440
-SIZE_PATTERN = (r"^(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-8][0-9]{2}|19[01][0-9]|1920)"
-                r"x(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-3][0-9]{2}|14[0-3][0-9]|1440)$")
-
-
-class JobOptions(_Request):
-    """A job's options: ``window`` and ``fusion`` for every source; ``seed``, ``frames``, ``size``
-    and ``time`` for a synthetic scene only."""
-
-    window: json_int(1, 64, "must be an integer from 1 to 64 (frames in flight)") = Field(
-        None, description="frames in flight (sent, not yet fused); default FUSEMAP_JOB_WINDOW")
-    fusion: FusionOptions = Field(None, description="fusion settings")
-    seed: json_int(0, 2**31 - 1, "must be an integer from 0 to 2147483647") = Field(
-        None, description="synthetic scene: the seed of its layout and noise (0)")
-    frames: json_int(1, 2000, "must be an integer from 1 to 2000") = Field(
-        None, description="synthetic scene: frames to render (default: one loop of the room)")
-    size: Annotated[StrictStr, Field(pattern=SIZE_PATTERN, examples=["320x240"]),
-                    rule("image size must be WIDTHxHEIGHT with both at least 16 and at most 1920x1440, as in 320x240")] = Field(
-        None, description="synthetic scene: WIDTHxHEIGHT, each at least 16, at most 1920x1440 (320x240)")
-    time: Annotated[TimeOfDay, rule("must be 'day' or 'night'")] = Field(
-        None, description="synthetic scene: day or night (default: by variation)")
-
-    @model_validator(mode="before")
-    @classmethod
-    def _known_keys(cls, data):
-        if isinstance(data, dict):
-            unknown = sorted(set(data) - set(cls.model_fields), key=str)
-            if unknown:
-                raise bad_value(f"unknown option(s) {unknown}; a job takes {sorted(cls.model_fields)}")
-        return data
-
-    @field_validator("size")
-    @classmethod
-    def _size_in_range(cls, size: str) -> str:
-        w, h = (int(v) for v in size.split("x"))
-        if w < 16 or h < 16:
-            raise bad_value(f"image size must be WIDTHxHEIGHT with both at least 16, as in 320x240; got {size!r}")
-        if w > 1920 or h > 1440:
-            raise bad_value("at most 1920x1440")
-        return size
-
-    def as_dict(self) -> dict[str, Any]:
-        """The options as the job runner takes them (the keys given, JSON values)."""
-        return self.model_dump(mode="json", exclude_unset=True)
 
 
 class JobRequest(_Request):
@@ -265,7 +114,7 @@ class JobRequest(_Request):
 
 # -- building the answers ---------------------------------------------------------------------------
 # The response models are fusemap.api_models (shared with fusemap.client); these build them from
-# the runner's jobs and maps.
+# the coordinator's jobs and the mapper's maps.
 def frame_counts(job: "Job") -> FrameCounts:
     """A job's frames along the pipeline, as ``GET /jobs/{id}`` gives them."""
     return FrameCounts(total=job.frames_total, sent=job.frames_sent, fused=job.frames_fused, failed=job.frames_failed,
@@ -296,9 +145,9 @@ def page_bounds(total: int, offset: int, limit: int) -> dict[str, Any]:
     return {"total": total, "offset": offset, "limit": limit, "next_offset": end if end < total else None}
 
 
-def object_map(m: "JobMap") -> ObjectMap:
+def object_map(m: "JobMap") -> ObjectMapDocument:
     """A job's map as BenchBot's ``object_map`` document, with how far it has got."""
-    return ObjectMap(**m.objects.object_map(), complete=m.complete, frames=m.frames, stale=m.stale)
+    return ObjectMapDocument(**m.objects.object_map(), complete=m.complete, frames=m.frames, stale=m.stale)
 
 
 def map_object_list(m: "JobMap", rows, offset: int = 0, limit: int | None = None) -> MapObjectList:

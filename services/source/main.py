@@ -65,12 +65,13 @@ import numpy as np
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
 from fusemap.sequence import OutsideRoot, SequenceError, open_sequence
-from fusemap.sim.generate import GenerationCancelled, generate_sequence, parse_size
+from fusemap.sim.generate import GenerationCancelled, generate_sequence
 from fusemap.sim.scenes import parse_scene
 from fusemap.sim.world import World
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import SourceServiceSettings
 from fusemap.runtime.wire import frame_message
+from fusemap.types.units import parse_size
 from proto import Control, ErrorReply, FrameError, FusedDetections, ProtoError, SourceRequest, SourceStatus, codec, keys
 
 SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time", "window", "fusion"}

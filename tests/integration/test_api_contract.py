@@ -227,7 +227,7 @@ OPERATIONS = {("post", "/v1/jobs"): "create_job", ("get", "/v1/jobs"): "list_job
               ("get", "/v1/jobs/{job_id}/evaluation"): "get_evaluation", ("get", "/v1/health"): "health",
               ("get", "/v1/metrics"): "metrics"}
 MODELS = {"create_job": ("202", "JobCreated"), "list_jobs": ("200", "JobList"), "get_job": ("200", "JobDetail"),
-          "cancel_job": ("202", "JobCancelled"), "get_map": ("200", "ObjectMap"),
+          "cancel_job": ("202", "JobCancelled"), "get_map": ("200", "ObjectMapDocument"),
           "list_objects": ("200", "MapObjectList"), "get_evaluation": ("200", "Evaluation"), "health": ("200", "Health")}
 
 

@@ -25,7 +25,7 @@ ANSWERS = {
     "get_job": {"200": {"application/json": "JobDetail"}},
     "cancel_job": {"202": {"application/json": "JobCancelled"}},
     "delete_job": {"204": {}},
-    "get_map": {"200": {"application/json": "ObjectMap"}},
+    "get_map": {"200": {"application/json": "ObjectMapDocument"}},
     "list_objects": {"200": {"application/json": "MapObjectList"}},
     "get_evaluation": {"200": {"application/json": "Evaluation"}},
     "health": {"200": {"application/json": "Health"}},

@@ -53,6 +53,34 @@ def test_bad_job_requests_get_4xx_naming_the_field(api, body, status, field, wor
     assert r.json()["field"] == field and words in r.json()["error"]
 
 
+@pytest.mark.parametrize("options", [{"frames": 0}, {"window": 65}, {"size": "8x8"}, {"fusion": {"nms_iou": 2}},
+                                     {"fusion": {"nms": 1}}, {"colour": 1}])
+def test_the_bus_and_the_api_refuse_a_job_with_the_same_words(api, router, options):
+    """One schema of a job's options: a JobCommand sent straight to the coordinator is refused
+    with the field and the words POST /jobs answers the same request with."""
+    from fusemap.runtime.bus import open_session, payload_bytes
+    from proto import ErrorReply, JobCommand, keys
+
+    client, _ = api
+    r = client.post("/jobs", json={"source": "office:2", "mode": "3d", "options": options})
+    assert r.status_code == 400, r.text
+    session = open_session(BusConfig(mode="client", connect=[router]))
+    try:
+        (reply,) = list(session.get(keys.COORDINATOR_JOBS, timeout=10,
+                                    payload=JobCommand("create", source="office:2", mode="3d", options=options).encode()))
+    finally:
+        session.close()
+    err = ErrorReply.decode(payload_bytes(reply.err))
+    assert (err.code, err.field, err.message) == ("bad_request", r.json()["field"], r.json()["error"])
+
+
+def test_a_sequence_with_a_scenes_options_is_refused_naming_them(api):
+    client, _ = api
+    r = client.post("/jobs", json={"source": "seqs/any", "options": {"frames": 3, "window": 2}})
+    assert r.status_code == 400 and r.json() == {
+        "field": "options", "error": "unknown option(s) ['frames']; sequence sources take ['fusion', 'window']"}
+
+
 def test_malformed_json_and_unknown_jobs(api):
     client, _ = api
     r = client.post("/jobs", content=b"{not json", headers={"Content-Type": "application/json"})

@@ -15,7 +15,7 @@ from fusemap.types import MapObjects, canonical_class
 from services.api.deps import JobsDep, MapsDep
 from services.api.errors import BadRequest, NoGroundTruth
 from services.api.routes.jobs import JobId
-from services.api.schemas import Evaluation, MapObjectList, ObjectMap, error_responses, map_object_content, object_map
+from services.api.schemas import Evaluation, MapObjectList, ObjectMapDocument, error_responses, map_object_content, object_map
 
 router = APIRouter(prefix="/jobs/{job_id}", tags=["maps"])
 MAP_ERRORS = error_responses(404, 503)
@@ -23,9 +23,9 @@ _NUMBER = r"\s*[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?\s*"
 REGION_PATTERN = f"^{_NUMBER}(?:,{_NUMBER}){{5}}$"       # six numbers, comma-separated
 
 
-@router.get("/map", response_model=ObjectMap, operation_id="get_map",
+@router.get("/map", response_model=ObjectMapDocument, operation_id="get_map",
             summary="The map (BenchBot object_map)", responses=MAP_ERRORS)
-def get_map(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> ObjectMap:
+def get_map(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> ObjectMapDocument:
     """The job's map as BenchBot's ``object_map`` results document, with ``complete``, ``frames``
     (how many frames it holds) and ``stale`` (true: the mapper is up but busy, and this is the last
     map it gave). 503 when the mapper has no map for the job, when no mapper is up, or when the

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from fusemap.api_models import Evaluation, FrameCounts, JobCreated, JobDetail, MapObjectList, ObjectMap
+from fusemap.api_models import Evaluation, FrameCounts, JobCreated, JobDetail, MapObjectList, ObjectMapDocument
 
 
 def dump(model) -> dict:
@@ -30,7 +30,7 @@ def objects(rows: list[dict], complete: bool) -> dict:
 
 
 def object_map(entries: list[dict], class_list: list[str], frames: int) -> dict:
-    return dump(ObjectMap(objects=entries, class_list=class_list, complete=True, frames=frames))
+    return dump(ObjectMapDocument(objects=entries, class_list=class_list, complete=True, frames=frames))
 
 
 def evaluation(scores: dict, frames: int) -> dict:

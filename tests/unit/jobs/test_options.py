@@ -1,5 +1,6 @@
 """What a job may be asked to run (fusemap/jobs/options.py): each source's kind, and each refusal
-of check_request with the field it names and its words, exactly."""
+of check_request with the field it names and its words, exactly: the words the API answers the
+same request with (one schema, JobOptions)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from fusemap.jobs.model import SourceKind
 from fusemap.jobs.options import check_request
 
 MODES = "3d, 2d, depthseg+2d, fused, fused+propsel"
-SIZE_HELP = "image size must be WIDTHxHEIGHT with both at least 16, as in 320x240; got "
+SIZE_HELP = "image size must be WIDTHxHEIGHT with both at least 16 and at most 1920x1440, as in 320x240"
 
 
 @pytest.mark.parametrize("source,options,kind", [
@@ -37,33 +38,32 @@ def test_an_allowed_request_gives_its_source_kind(source, options, kind):
      "unknown environment 'garage' in scene 'garage:2'; choose from miniroom, house, apartment, office, company"),
     ("office:9", "fused", {}, "source", "scene 'office:9' needs a variation 1..5, as in 'office:2'"),
     ("office:2", "fused", {"speed": 2}, "options",
-     "unknown option(s) ['speed']; synthetic sources take ['frames', 'seed', 'size', 'time']"),
+     "unknown option(s) ['speed']; a job takes ['frames', 'fusion', 'seed', 'size', 'time', 'window']"),
     ("recordings/desk", "fused", {"frames": 10, "seed": 1}, "options",
      "unknown option(s) ['frames', 'seed']; sequence sources take ['fusion', 'window']"),
     ("live", "fused", {"time": "day"}, "options",
      "unknown option(s) ['time']; live sources take ['fusion', 'window']"),
     ("office:2", "fused", {"window": 0}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
     ("office:2", "fused", {"window": 65}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
-    ("live", "fused", {"window": True}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
-    ("recordings/desk", "fused", {"window": 4.0}, "options.window",
-     "must be an integer from 1 to 64 (frames in flight)"),
-    ("office:2", "fused", {"fusion": "strict"}, "options.fusion", "must be an object of fusion settings"),
+    ("live", "fused", {"window": True}, "options.window", "Input should be a valid integer"),   # a wrong JSON type
+    ("recordings/desk", "fused", {"window": 4.5}, "options.window", "Input should be a valid integer"),
+    ("office:2", "fused", {"fusion": "strict"}, "options.fusion",
+     "Input should be a valid dictionary or instance of FusionOptions"),
     ("office:2", "fused", {"fusion": {"mode": "3d"}}, "options.fusion.mode",
      "when given, must be the job's mode ('fused'), not '3d'"),
-    ("office:2", "fused", {"fusion": {"min_score": 1.5}}, "options.fusion",
-     "fusion option 'min_score' must be a number in [0, 1], got 1.5"),
+    ("office:2", "fused", {"fusion": {"min_score": 1.5}}, "options.fusion.min_score", "must be a number in [0, 1]"),
     ("live", "fused", {"fusion": {"speed": 1}}, "options.fusion", (
         "unknown fusion option 'speed'; known: ['downweight', 'min_points', 'min_score', 'mode', 'nms_iou', "
         "'propsel_iou', 'trim_percentile', 'unconfirmed']")),
-    ("office:2", "fused", {"seed": "1"}, "options.seed", "must be an integer"),
-    ("office:2", "fused", {"seed": 1.0}, "options.seed", "must be an integer"),
+    ("office:2", "fused", {"seed": "1"}, "options.seed", "Input should be a valid integer"),
+    ("office:2", "fused", {"seed": -1}, "options.seed", "must be an integer from 0 to 2147483647"),
     ("office:2", "fused", {"frames": 0}, "options.frames", "must be an integer from 1 to 2000"),
     ("office:2", "fused", {"frames": 2001}, "options.frames", "must be an integer from 1 to 2000"),
-    ("office:2", "fused", {"frames": True}, "options.frames", "must be an integer from 1 to 2000"),
-    ("office:2", "fused", {"size": "320by240"}, "options.size", SIZE_HELP + "'320by240'"),
-    ("office:2", "fused", {"size": "8x8"}, "options.size", SIZE_HELP + "'8x8'"),
-    ("office:2", "fused", {"size": "1921x1080"}, "options.size", "at most 1920x1440"),
-    ("office:2", "fused", {"size": "1920x1441"}, "options.size", "at most 1920x1440"),
+    ("office:2", "fused", {"frames": True}, "options.frames", "Input should be a valid integer"),
+    ("office:2", "fused", {"size": "320by240"}, "options.size", SIZE_HELP),
+    ("office:2", "fused", {"size": "8x8"}, "options.size", SIZE_HELP),
+    ("office:2", "fused", {"size": "1921x1080"}, "options.size", SIZE_HELP),
+    ("office:2", "fused", {"size": "1920x1441"}, "options.size", SIZE_HELP),
     ("office:2", "fused", {"time": "dusk"}, "options.time", "must be 'day' or 'night'"),
 ])
 def test_each_refusal_names_its_field_and_the_problem(source, mode, options, field, problem):
