@@ -36,7 +36,7 @@ from fusemap.eval.calibration import calibration_samples, expected_calibration_e
 from fusemap.perception.fusion import MODES  # noqa: E402
 from fusemap.pipeline import Pipeline  # noqa: E402
 from fusemap.sim.dataset import split_scenes  # noqa: E402
-from fusemap.sim.generate import parse_size  # noqa: E402
+from fusemap.types.units import parse_size  # noqa: E402
 from fusemap.sim.world import TIMES_OF_DAY, World  # noqa: E402
 
 SUB_SCORES = ("avg_pairwise", "avg_label", "avg_spatial", "avg_fp_quality")

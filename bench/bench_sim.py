@@ -20,7 +20,8 @@ import numpy as np  # noqa: E402
 import open3d  # noqa: E402
 
 from machine import describe  # noqa: E402
-from fusemap.sim.generate import generate_sequence, parse_size  # noqa: E402
+from fusemap.sim.generate import generate_sequence  # noqa: E402
+from fusemap.types.units import parse_size  # noqa: E402
 from fusemap.sim.world import World  # noqa: E402
 
 

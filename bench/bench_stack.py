@@ -55,7 +55,8 @@ from fusemap.pipeline import Pipeline  # noqa: E402
 from fusemap.runtime.bus import open_session  # noqa: E402
 from fusemap.runtime.stack import Stack, stack_bus  # noqa: E402
 from fusemap.sequence import open_sequence  # noqa: E402
-from fusemap.sim.generate import generate_sequence, parse_size  # noqa: E402
+from fusemap.sim.generate import generate_sequence  # noqa: E402
+from fusemap.types.units import parse_size  # noqa: E402
 from proto import keys  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
 

@@ -41,6 +41,7 @@ from fusemap.runtime.bus import payload_bytes, publish
 from fusemap.runtime.liveness import LivenessTracker
 from fusemap.runtime.logs import log_event
 from fusemap.runtime.seq_ranges import compact_ranges
+from fusemap.runtime.wire import query_map
 from proto import Control, ErrorReply, FrameError, FusedDetections, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys
 
 log = logging.getLogger("fusemap.coordinator")
@@ -416,7 +417,7 @@ class JobCoordinator:
                 entry.busy.discard(kind)
 
     def _query_map_for(self, entry: Entry) -> None:
-        payload, _ = self.query_map(entry.job.id, self.map_query_timeout)
+        payload, _ = query_map(self.session, entry.job.id, self.map_query_timeout)
         if payload is None:
             return
         snap = MapSnapshot.decode(payload)
@@ -485,21 +486,6 @@ class JobCoordinator:
         self._save(job)
         log_event(log, logging.WARNING if state in (JobState.DEGRADED, JobState.FAILED) else logging.INFO,
                   "job ended", job=job.id, state=state.value, error=error)
-
-    # -- the map -------------------------------------------------------------------------------
-    def query_map(self, job_id: str, timeout: float) -> tuple[bytes | None, bool]:
-        """The mapper's answer to the job's map query: (its encoded MapSnapshot or None, whether
-        a mapper answered at all; an ErrorReply, no map for the job, is an answer)."""
-        answered = False
-        for reply in self.session.get(keys.map_(job_id), timeout=timeout):
-            if reply.ok is not None:
-                return payload_bytes(reply.ok), True
-            try:
-                ErrorReply.decode(payload_bytes(reply.err))
-                answered = True
-            except (ProtoError, ValueError):
-                pass
-        return None, answered
 
     # -- persistence, retention, deletions ---------------------------------------------------------
     def _load(self) -> None:
@@ -576,7 +562,7 @@ class JobCoordinator:
         if not pending or not self._mappers.ids("mapper"):
             return
         for job_id in pending:
-            payload, answered = self.query_map(job_id, timeout=2.0)
+            payload, answered = query_map(self.session, job_id, 2.0)
             if answered and payload is None:
                 self.store.deletion_done(job_id)
             else:

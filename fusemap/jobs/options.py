@@ -54,6 +54,11 @@ def bad_value(problem: str) -> PydanticCustomError:
     return PydanticCustomError(BAD_VALUE, problem)
 
 
+def unknown_keys(model: type[BaseModel], data) -> list[str]:
+    """The keys of a request object ``data`` that ``model`` has no field for, sorted."""
+    return sorted(set(data) - set(model.model_fields), key=str) if isinstance(data, dict) else []
+
+
 # -- the vocabulary ---------------------------------------------------------------------------------
 def _integral(value):
     """4.0 is the integer 4 (JSON Schema's integers are the numbers without a fraction); true is not."""
@@ -111,12 +116,12 @@ class FusionOptions(_Request):
     @model_validator(mode="before")
     @classmethod
     def _known_keys(cls, data):
-        if isinstance(data, dict):
-            unknown = sorted(set(data) - set(cls.model_fields), key=str)
-            if unknown:
-                raise bad_value(f"unknown fusion option {unknown[0]!r}; known: {sorted(cls.model_fields)}")
-            if isinstance(data.get("unconfirmed"), str) and data["unconfirmed"] not in ("drop", "downweight"):
-                raise bad_value("fusion option 'unconfirmed' must be 'drop' or 'downweight'")
+        unknown = unknown_keys(cls, data)
+        if unknown:
+            raise bad_value(f"unknown fusion option {unknown[0]!r}; known: {sorted(cls.model_fields)}")
+        if isinstance(data, dict) and isinstance(data.get("unconfirmed"), str) and \
+                data["unconfirmed"] not in ("drop", "downweight"):
+            raise bad_value("fusion option 'unconfirmed' must be 'drop' or 'downweight'")
         return data
 
     @model_validator(mode="after")
@@ -155,10 +160,9 @@ class JobOptions(_Request):
     @model_validator(mode="before")
     @classmethod
     def _known_keys(cls, data):
-        if isinstance(data, dict):
-            unknown = sorted(set(data) - set(cls.model_fields), key=str)
-            if unknown:
-                raise bad_value(f"unknown option(s) {unknown}; a job takes {sorted(cls.model_fields)}")
+        unknown = unknown_keys(cls, data)
+        if unknown:
+            raise bad_value(f"unknown option(s) {unknown}; a job takes {sorted(cls.model_fields)}")
         return data
 
     def as_dict(self) -> dict[str, Any]:

@@ -18,8 +18,8 @@ import numpy as np
 from fusemap.types import CLASS_LISTS, PROVENANCE, Camera, Cuboids, DepthView, Frame, Instances2D, MapObjects
 from fusemap.types.units import depth_to_m, depth_to_units
 from proto import (
-    Detection2D, Detections2D, Detections3D, FrameMessage, FusedDetections, MapObject, MapSnapshot, MapUpdate,
-    ProtoError,
+    Detection2D, Detections2D, Detections3D, ErrorReply, FrameMessage, FusedDetections, MapObject, MapSnapshot,
+    MapUpdate, ProtoError,
 )
 from proto import keys
 from proto.messages import MapObjectRows
@@ -215,6 +215,22 @@ def map_selector(job: str, *options: str) -> str:
     if bad:
         raise ValueError(f"map query options must be among {MAP_QUERY_OPTIONS}, got {bad}")
     return keys.map_(job) + ("?" + ";".join(options) if options else "")
+
+
+def query_map(session, job: str, timeout: float, *options: str) -> tuple[bytes | None, bool]:
+    """The mapper's answer to a job's map query (selector :func:`map_selector`): (its encoded
+    MapSnapshot or None, whether a mapper answered at all: an ErrorReply, no map for the job, is an
+    answer; zenoh's own timeout is none)."""
+    answered = False
+    for reply in session.get(map_selector(job, *options), timeout=timeout):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes(), True
+        try:
+            ErrorReply.decode(reply.err.payload.to_bytes())
+            answered = True
+        except (ProtoError, ValueError):
+            pass
+    return None, answered
 
 
 def map_query_options(parameters) -> set[str]:

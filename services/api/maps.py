@@ -8,12 +8,11 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
-from fusemap.runtime.bus import payload_bytes
 from fusemap.runtime.liveness import LivenessTracker
 from fusemap.runtime.logs import log_event
-from fusemap.runtime.wire import map_objects, map_selector
+from fusemap.runtime.wire import map_objects, query_map
 from fusemap.types import MapObjects
-from proto import ErrorReply, MapSnapshot, ProtoError, keys
+from proto import MapSnapshot, keys
 from services.api.errors import MapperBusy, MapperDown, MapUnavailable
 
 log = logging.getLogger("fusemap.api.maps")
@@ -45,20 +44,6 @@ class MapReader:
         self._maps: dict[str, tuple[bytes, JobMap, JobMap | None]] = {}
         self._mappers = LivenessTracker(session, keys.alive_of("mapper"), keys.parse_alive)
 
-    def query(self, job_id: str, timeout: float, options: tuple[str, ...] = ()) -> tuple[bytes | None, bool]:
-        """The mapper's answer to the job's map query with selector ``options``: (its encoded
-        MapSnapshot or None, whether a mapper answered at all; an ErrorReply is an answer)."""
-        answered = False
-        for reply in self.session.get(map_selector(job_id, *options), timeout=timeout):
-            if reply.ok is not None:
-                return payload_bytes(reply.ok), True
-            try:                            # the mapper's ErrorReply; zenoh's own "Timeout" is no answer
-                ErrorReply.decode(payload_bytes(reply.err))
-                answered = True
-            except (ProtoError, ValueError):
-                pass
-        return None, answered
-
     def mapper_alive(self) -> bool:
         """Whether a mapper instance holds its liveliness token."""
         return bool(self._mappers.ids("mapper"))
@@ -72,7 +57,7 @@ class MapReader:
         """The mapper's snapshot with selector ``options`` (``provenance``, ``trajectory``), asked
         now (nothing kept: the viewer's detail routes). MapUnavailable when the mapper has no map
         for the job, MapperDown when no mapper is up, MapperBusy when it did not answer in time."""
-        payload, answered = self.query(job_id, self.query_timeout, options)
+        payload, answered = query_map(self.session, job_id, self.query_timeout, *options)
         if payload is None:
             raise self._unavailable(answered, self.query_timeout)
         return MapSnapshot.decode(payload)
@@ -84,7 +69,7 @@ class MapReader:
         with self.lock:
             kept = self._maps.get(job_id)
         timeout = self.kept_timeout if kept is not None else self.query_timeout
-        payload, answered = self.query(job_id, timeout)
+        payload, answered = query_map(self.session, job_id, timeout)
         if payload is None:
             if answered or not self.mapper_alive() or kept is None:
                 raise self._unavailable(answered, timeout)

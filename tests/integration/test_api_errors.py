@@ -149,4 +149,4 @@ def test_the_openapi_document_describes_the_json(tmp_path):
     assert "degraded" in schemas["JobState"]["enum"]
     frames = schemas["FrameCounts"]["properties"]
     assert {"failed", "integrated", "resent", "missing", "failed_seqs", "missing_seqs"} <= set(frames)
-    assert "stale" in schemas["ObjectMap"]["properties"] and "stale" in schemas["MapObjectList"]["properties"]
+    assert "stale" in schemas["ObjectMapDocument"]["properties"] and "stale" in schemas["MapObjectList"]["properties"]
