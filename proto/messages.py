@@ -25,6 +25,10 @@ from proto import keys
 from proto.checks import check_intrinsics, check_pose
 from proto.codec import Fields, ProtoError, decode, encode
 
+# the largest seq (and frame count) a message may carry: the largest integer a JSON client (the
+# viewer, any REST client) holds exactly, and far from int64's end, so no sum or +1 overflows
+MAX_SEQ = 2**53 - 1
+
 MAX_SIDE = 8192
 
 
@@ -72,7 +76,7 @@ class FrameMessage:
         T = f.array("T_map_cam", dtypes=[np.float64], shape=(4, 4), finite=True)
         check_intrinsics(K, "K")
         check_pose(T, "T_map_cam")
-        return cls(_job(f), f.int("seq", lo=0), f.float("stamp"), rgb, depth, K, T, _class_list(f))
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), f.float("stamp"), rgb, depth, K, T, _class_list(f))
 
 
 def pack_mask(mask: np.ndarray) -> dict:
@@ -146,7 +150,7 @@ class Detections2D:
             probs = _probs(d, "probs", width=n_classes)               # every instance over the same classes
             n_classes = len(probs)
             out.append(Detection2D(tuple(box), mask, probs, d.float("score", 0.0, 1.0)))
-        return cls(_job(f), f.int("seq", lo=0), width, height, out, f.str("model", optional=True, default=""),
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), width, height, out, f.str("model", optional=True, default=""),
                    f.str("worker", optional=True, default=""), f.float("seconds", lo=0.0, optional=True, default=0.0), cl)
 
     def full_masks(self) -> np.ndarray:
@@ -277,7 +281,7 @@ class Detections3D:
         f = decode(payload, cls.TYPE)
         cl = _class_list(f)
         c, e, p, s, sup = _boxes(f, with_support=True)
-        msg = cls(_job(f), f.int("seq", lo=0), c, e, p, s, sup, f.str("method", optional=True, default=""),
+        msg = cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), c, e, p, s, sup, f.str("method", optional=True, default=""),
                   f.str("worker", optional=True, default=""), f.float("seconds", lo=0.0, optional=True, default=0.0), cl,
                   _points(f, len(c)))
         seg = f.map("segmentation", optional=True)
@@ -346,7 +350,7 @@ class FusedDetections:
         if view_depth is not None:
             view_K = f.array("view_K", dtypes=[np.float64], shape=(3, 3), finite=True)
             check_intrinsics(view_K, "view_K")
-        return cls(_job(f), f.int("seq", lo=0), f.float("stamp"), f.str("mode"), c, e, p, s, prov, late, timings, cl,
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), f.float("stamp"), f.str("mode"), c, e, p, s, prov, late, timings, cl,
                    _optional_pose(f, "T_map_cam"), _points(f, len(c)), view_depth, view_K)
 
 
@@ -466,8 +470,8 @@ def _map_objects(f: Fields) -> MapObjectRows:
     n = len(c)
     ids = f.array("ids", dtypes=[np.int64], shape=(n,), lo=0)
     obs = f.array("observations", dtypes=[np.int64], shape=(n,), lo=1)
-    first = f.array("first_seq", dtypes=[np.int64], shape=(n,), lo=0)
-    last = f.array("last_seq", dtypes=[np.int64], shape=(n,), lo=0)
+    first = f.array("first_seq", dtypes=[np.int64], shape=(n,), lo=0, hi=MAX_SEQ)
+    last = f.array("last_seq", dtypes=[np.int64], shape=(n,), lo=0, hi=MAX_SEQ)
     if np.any(last < first):
         raise ProtoError("last_seq", "must not be before first_seq")
     counts = f.array("sighting_counts", dtypes=[np.int64], shape=(n,), lo=0, optional=True)
@@ -540,7 +544,7 @@ class MapUpdate:
         cl = _class_list(f)
         objs = _map_objects(f)
         removed = f.array("removed", dtypes=[np.int64], shape=(None,), lo=0)
-        return cls(_job(f), f.int("seq", lo=0), objs, [int(x) for x in removed], cl, _optional_pose(f, "T_map_cam"))
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), objs, [int(x) for x in removed], cl, _optional_pose(f, "T_map_cam"))
 
 
 @dataclass
@@ -581,8 +585,8 @@ class MapSnapshot:
         poses = f.array("trajectory", dtypes=[np.float64], shape=(None, 4, 4), finite=True, optional=True)
         seqs = None
         if poses is not None:
-            seqs = f.array("trajectory_seqs", dtypes=[np.int64], shape=(len(poses),), lo=0)
-        missing = f.array("missing", dtypes=[np.int64], shape=(None,), lo=0, optional=True)
+            seqs = f.array("trajectory_seqs", dtypes=[np.int64], shape=(len(poses),), lo=0, hi=MAX_SEQ)
+        missing = f.array("missing", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True)
         return cls(_job(f), _map_objects(f), f.int("frames", lo=0), complete, cl, seqs, poses,
                    missing)
 
@@ -612,8 +616,8 @@ class Control:
         f = decode(payload, cls.TYPE)
         opts = f.map("options", optional=True)
         return cls(_job(f), f.str("action", choices=CONTROL_ACTIONS), dict(opts.body) if opts else {},
-                   f.int("frames", lo=0, optional=True),
-                   f.array("skip", dtypes=[np.int64], shape=(None,), lo=0, optional=True))
+                   f.int("frames", lo=0, hi=MAX_SEQ, optional=True),
+                   f.array("skip", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True))
 
 
 @dataclass
@@ -665,7 +669,7 @@ class SourceRequest:
         return cls(_job(f), f.str("source"), f.str("kind", choices=SOURCE_KINDS), f.str("mode"),
                    dict(opts.body) if opts else {}, f.int("window", lo=1, hi=64),
                    f.float("stall_timeout", lo=1e-3),
-                   f.array("seqs", dtypes=[np.int64], shape=(None,), lo=0, optional=True))
+                   f.array("seqs", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True))
 
 
 @dataclass
@@ -718,7 +722,7 @@ class FrameError:
     @classmethod
     def decode(cls, payload: bytes) -> "FrameError":
         f = decode(payload, cls.TYPE)
-        return cls(_job(f), f.int("seq", lo=0), f.str("stage"), f.str("error"))
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), f.str("stage"), f.str("error"))
 
 
 JOB_COMMANDS = ("create", "get", "list", "cancel", "delete")

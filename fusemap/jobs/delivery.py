@@ -30,7 +30,8 @@ The phases of a scene's or a sequence's job:
     for ``map_timeout`` seconds fails the job.
 ``LIVE``
     a robot bridge streams: the map queried every ``live_poll`` seconds until it is complete (no
-    source to re-send from).
+    source to re-send from); no frame (fused or failed) for ``live_idle`` seconds ends the job
+    ``failed``, saying so, so a bridge that went away holds no slot for ever.
 ``CANCELLING``
     a user cancelled while the source streamed: its stream is told to stop, and the job ends
     ``cancelled`` when the source says it stopped (or ended, or failed), is gone, or after
@@ -58,6 +59,7 @@ class Timing:
     source_lost: float = 15.0         # STREAMING: a source gone (or silent) this long
     source_poll: float = 2.0          # STREAMING: the source's status asked this often
     live_poll: float = 0.5            # LIVE: the map asked this often
+    live_idle: float = 300.0          # LIVE: no frame for this long ends the job (0: never)
     map_poll: float = 0.2             # MAPPING: the map asked this often
 
 
@@ -264,6 +266,11 @@ class Delivery:
         if self.phase is Phase.CANCELLING:
             return self._cancelling(now)
         if self.phase is Phase.LIVE:
+            idle = self.timing.live_idle
+            if idle and now - self.heard > idle:
+                return self._end(JobState.FAILED, (
+                    f"no frame of this live job for {idle:g} s: it ended without its end-of-stream (the bridge "
+                    "stopped?); its map so far stays with the mapper"))
             if self.last_query is None or now - self.last_query >= self.timing.live_poll:
                 self.last_query = now
                 return [QueryMap()]
@@ -358,15 +365,17 @@ class Delivery:
 
     def _settle(self, frames: int, missing) -> list:
         failed = set(self.failed_seqs)
-        if missing is not None:
-            lost, unknown = ({int(q) for q in missing} | self.given_up) - failed, 0
-        else:                                    # a mapper that does not name what it lacks: count it
-            lost = self.given_up - failed
-            expected = self.frames_sent - len(failed) if not self.live else 0
-            unknown = max(0, expected - frames - len(lost))
+        named = missing is not None
+        lost = (({int(q) for q in missing} if named else set()) | self.given_up) - failed
+        # the verdict counts for itself: every frame sent, less the failed ones, must be in the map,
+        # whatever the map says it lacks (a mapper that names nothing, or one an end-of-stream
+        # announcing fewer frames than were sent completed early)
+        expected = self.frames_sent - len(failed) if not self.live else 0
+        unknown = max(0, expected - frames - len(lost))
         self.frames_integrated, self.missing_seqs, self.missing_unknown = frames, lost, unknown
         state, error = delivery_verdict(self.frames_sent or self.frames_total or 0, frames, failed, lost, unknown,
-                                        self.frame_error, None if self.live else self.rounds)
+                                        self.frame_error, None if self.live else self.rounds,
+                                        unknown_why=EARLY if named else UNNAMED)
         return self._end(state, error)
 
     def _end(self, state: JobState, error: str | None = None) -> list:
@@ -382,12 +391,18 @@ class Delivery:
                 f"first error: {self.frame_error})")
 
 
+UNNAMED = "lost on the way (the mapper does not say which)"
+EARLY = ("not integrated, though the map is complete (completed early: an end-of-stream announced fewer frames "
+         "than were sent)")
+
+
 def delivery_verdict(sent: int, integrated: int, failed: set, lost: set, unknown: int, first_error: str | None,
-                     rounds: int | None) -> tuple[JobState, str | None]:
+                     rounds: int | None, unknown_why: str = UNNAMED) -> tuple[JobState, str | None]:
     """A job's end state by its complete map, and the error naming what the map lacks:
     ``completed`` when nothing failed and nothing is missing, ``failed`` when no frame was
     integrated, else ``degraded``. ``rounds`` is the re-send rounds tried (None: a live job,
-    with no source to re-send from)."""
+    with no source to re-send from); ``unknown`` frames are missing by the count alone, for the
+    reason ``unknown_why`` gives."""
     absent = len(failed) + len(lost) + unknown
     if not absent:
         return JobState.COMPLETED, None
@@ -402,7 +417,7 @@ def delivery_verdict(sent: int, integrated: int, failed: set, lost: set, unknown
     if lost:
         parts.append(f"{len(lost)} lost on the way and not recovered{after} (seqs {compact_ranges(lost)})")
     if unknown:
-        parts.append(f"{unknown} lost on the way (the mapper does not say which)")
+        parts.append(f"{unknown} {unknown_why}")
     if integrated == 0:
         if failed and not lost and not unknown:
             return JobState.FAILED, (f"fusion failed every frame ({len(failed)}{of}; seqs {compact_ranges(failed)}): "

@@ -169,6 +169,8 @@ class CoordinatorSettings(ServiceSettings):
                                                                         "jobs (an SQLite file)")
     job_window: int = Field(4, ge=1, le=64, description="frames a job has sent but not yet seen fused (back-pressure)")
     job_stall_timeout: float = Field(120.0, gt=0, description="seconds without a fused frame before a job fails")
+    job_live_idle_timeout: float = Field(300.0, ge=0, description="seconds a live job may go without a frame before "
+                                                                  "it ends failed, saying so (0: never)")
     jobs_max_active: int = Field(4, ge=1, le=1024, description="jobs queued or running at once; a new job beyond "
                                                                "them is refused (HTTP 429)")
     jobs_retain: int = Field(0, ge=0, description="ended jobs kept (their records and maps); the oldest beyond "

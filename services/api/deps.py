@@ -94,8 +94,11 @@ MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 
 
 def token_matches(authorization: str | None, token: str) -> bool:
-    """Whether an Authorization header carries ``Bearer <token>`` (compared in constant time)."""
-    return hmac.compare_digest((authorization or "").encode("utf-8"), f"Bearer {token}".encode("utf-8"))
+    """Whether an Authorization header carries ``Bearer <token>``: the scheme in any case (HTTP
+    auth schemes are case-insensitive), one space, the token compared in constant time."""
+    scheme, _, credentials = (authorization or "").partition(" ")
+    same = hmac.compare_digest(credentials.encode("utf-8"), token.encode("utf-8"))
+    return scheme.lower() == "bearer" and same
 
 
 # The OpenAPI security scheme of the routes that change state (the Authorize button of /docs).

@@ -38,7 +38,8 @@ class CoordinatorService(Service):
                                if k in overrides}
         super().__init__(settings, bus=bus, **overrides)
         s: CoordinatorSettings = self.settings
-        timing = dataclasses.replace(Timing(stall_timeout=s.job_stall_timeout), **(delivery or {}))
+        timing = dataclasses.replace(Timing(stall_timeout=s.job_stall_timeout, live_idle=s.job_live_idle_timeout),
+                                     **(delivery or {}))
         self.coordinator = JobCoordinator(self.session, state_dir=s.jobs_state_dir, window=s.job_window,
                                           timing=timing, max_active_jobs=s.jobs_max_active,
                                           retain_jobs=s.jobs_retain, retain_seconds=s.jobs_retain_seconds,

@@ -90,6 +90,7 @@ class MapperService(Service):
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused))
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control))
         self.declare(self.session.declare_queryable(keys.ALL_JOB_MAPS, self._on_map_query))
+        self._failing: set[tuple[str, str]] = set()        # (loop, job) whose failure was logged
         self._timer = threading.Thread(target=self._watch_grace, daemon=True)
         self._timer.start()
         self.announce()
@@ -299,20 +300,37 @@ class MapperService(Service):
         return sorted(exp.seqs.difference(m.seqs, order.pending if order is not None else ()))
 
     def _watch_grace(self) -> None:
+        """Every 0.5 s, for every job: save a changed map, release frames held too long for an
+        earlier one, complete a map past its grace time. One job's failure is logged and counted
+        (``loop_errors_total``) and the loop goes on with the others."""
         while not self.stopped.wait(0.5):
             with self.lock:
                 for job in list(self._dirty):                 # flush maps that changed since their last save
                     if job in self.maps and time.monotonic() - self._dirty[job] >= self.save_interval:
-                        self._save(self.maps[job])
+                        self._guarded("save", job, self._save, self.maps[job])
                 for job, order in list(self._order.items()):  # frames held too long for an earlier one
                     if job in self.maps and not self.maps[job].complete:
-                        due = order.due(time.monotonic())
-                        if due:
-                            self._integrate(self.maps[job], due)
-                            self._maybe_finish(job)
+                        self._guarded("release", job, self._release_due, job, order)
                 for job, exp in list(self.expected.items()):
                     if time.monotonic() - exp.since > self.grace:
-                        self._maybe_finish(job, force=True)
+                        self._guarded("grace", job, self._maybe_finish, job, True)
+
+    def _release_due(self, job: str, order) -> None:
+        due = order.due(time.monotonic())
+        if due:
+            self._integrate(self.maps[job], due)
+            self._maybe_finish(job)
+
+    def _guarded(self, loop: str, job: str, step, *args) -> None:
+        """One job's step of the background loop; a failure is the job's, not the loop's."""
+        try:
+            step(*args)
+        except Exception as e:                             # noqa: BLE001 (any failure: the loop goes on)
+            self.metrics.inc("loop_errors_total", loop=loop)
+            if (loop, job) not in self._failing:            # logged once a job and loop, counted each time
+                self._failing.add((loop, job))
+                log_event(self.log, logging.ERROR, "a job's step of the mapper's loop failed", loop=loop, job=job,
+                          error=f"{type(e).__name__}: {e}")
 
     def _publish(self, m: ObjectMap, seq: int, ids, removed) -> None:
         changed = map_object_list(m.snapshot(ids), m.provenance(ids))

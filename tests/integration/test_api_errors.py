@@ -96,7 +96,10 @@ def test_a_subclass_takes_its_parents_status():
     ("Bearer wrong", False),
     ("Bearer s3cre", False),
     ("Bearer s3cret ", False),
-    ("bearer s3cret", False),
+    ("bearer s3cret", True),             # the scheme is case-insensitive (RFC 9110, 11.1); issue 30
+    ("BEARER s3cret", True),
+    ("Basic s3cret", False),
+    ("Bearer  s3cret", False),
     ("s3cret", False),
     ("", False),
     (None, False),
@@ -119,7 +122,7 @@ def test_the_token_is_compared_in_constant_time(monkeypatch):
     real = deps.hmac.compare_digest
     monkeypatch.setattr(deps.hmac, "compare_digest", lambda a, b: calls.append((a, b)) or real(a, b))
     assert deps.token_matches("Bearer t", "t") and not deps.token_matches("Bearer u", "t")
-    assert calls == [(b"Bearer t", b"Bearer t"), (b"Bearer u", b"Bearer t")]
+    assert calls == [(b"t", b"t"), (b"u", b"t")]
 
 
 @pytest.mark.parametrize("token", [None, ""])

@@ -323,3 +323,33 @@ def test_a_maps_missing_survives_the_store_and_old_rows_load_without_it(tmp_path
     store.close()
     assert problems == [] and maps["stored"].missing is None and maps["stored"].frames == 4
     assert ObjectMap.from_dict(m.to_dict()).missing == missing
+
+
+def test_one_jobs_failure_in_the_grace_loop_stops_no_other_job(bus_config, bus, tmp_path, monkeypatch):
+    """Issue 30, failure 3: the mapper's background loop (saves, in-order release, grace
+    completion for every job) survives a job whose completion raises: the failure is counted and
+    logged, and another job missing a frame still completes at its grace time."""
+    client, grace = bus(), 1.0
+    mapper = MapperService(state_dir=tmp_path, mapper_grace=grace, bus=bus_config, instance="mb-1")
+    real = mapper._maybe_finish
+
+    def poisoned(job, force=False):                       # one job's map breaks the loop's work for it
+        if job == "poisoned":
+            raise OverflowError("Python int too large to convert to C long")
+        return real(job, force)
+
+    monkeypatch.setattr(mapper, "_maybe_finish", poisoned)
+    try:
+        assert wait_for(lambda: _ask(client, "ok") is not None, 20)
+        for job in ("poisoned", "ok"):
+            for seq in (0, 1, 3):
+                publish(client, keys.fused(job), _fused(job, seq))
+        assert wait_for(lambda: all(j in mapper.maps and mapper.maps[j].frames == 3 for j in ("poisoned", "ok")), 10)
+        for job in ("poisoned", "ok"):
+            _eos(client, job, 4)
+        assert wait_for(lambda: _snapshot(client, "ok").complete, 10)
+        assert _missing(_snapshot(client, "ok")) == [2] and not _snapshot(client, "poisoned").complete
+        assert wait_for(lambda: mapper.metrics.get("loop_errors_total", loop="grace") >= 2, 10)
+        assert mapper._timer.is_alive()
+    finally:
+        mapper.close()

@@ -393,6 +393,44 @@ def test_a_live_job_whose_map_completes_without_a_frame_is_degraded(bus_config, 
         stack.close()
 
 
+def test_a_forged_end_of_stream_never_makes_a_truncated_map_completed(stack, bus):
+    """Issue 30, failure 1: an end-of-stream announcing 3 frames, put by another session while 12
+    stream, has the mapper complete the map early; the job is not `completed`: the verdict counts
+    the frames integrated against those sent and names what the map lacks."""
+    fusion = stack.with_fusion()
+    fusion.hold_from(4)
+    rogue = bus()
+    with stack.api() as client:
+        job = client.post("/jobs", json=job_body(12)).json()["id"]
+        assert wait_for(lambda: integrated(stack.mapper, job) == 4, 30)
+        publish(rogue, keys.control(job), Control(job, "end-of-stream", frames=3).encode())
+        assert wait_for(lambda: stack.mapper.maps[job].complete, 10)        # the mapper took it
+        fusion.hold_from(None)
+        body = wait_state(client, job, timeout=60)
+    assert body["state"] == "degraded", body
+    f = body["frames"]
+    assert (f["sent"], f["fused"], f["integrated"], f["missing"]) == (12, 12, 4, 8), f
+    assert body["error"] == ("8 of 12 frames are not in the map: 8 not integrated, though the map is complete "
+                             "(completed early: an end-of-stream announced fewer frames than were sent)"), body
+
+
+def test_a_live_job_nobody_feeds_ends_failed_saying_so_and_frees_its_slot(stack, monkeypatch):
+    """Issue 30: four live jobs with no bridge held every slot for ever; now each ends failed
+    after FUSEMAP_JOB_LIVE_IDLE_TIMEOUT seconds without a frame, and new jobs are taken again."""
+    monkeypatch.setenv("FUSEMAP_JOBS_MAX_ACTIVE", "2")
+    monkeypatch.setenv("FUSEMAP_JOB_LIVE_IDLE_TIMEOUT", "1.5")
+    with stack.api() as client:
+        jobs = [client.post("/jobs", json={"source": "live"}).json()["id"] for _ in range(2)]
+        assert client.post("/jobs", json={"source": "live"}).status_code == 429
+        for job in jobs:
+            body = wait_state(client, job, timeout=20)
+            assert body["state"] == "failed" and body["error"] == (
+                "no frame of this live job for 1.5 s: it ended without its end-of-stream (the bridge stopped?); "
+                "its map so far stays with the mapper"), body
+            assert body["finished"] - body["started"] >= 1.5
+        assert client.post("/jobs", json={"source": "live"}).status_code == 202
+
+
 # -- the concurrent-jobs cap ---------------------------------------------------------------------------
 def test_jobs_beyond_the_cap_are_refused_with_429(stack, monkeypatch):
     monkeypatch.setenv("FUSEMAP_JOBS_MAX_ACTIVE", "2")        # through the settings

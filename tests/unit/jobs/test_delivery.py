@@ -105,6 +105,9 @@ def ended() -> Delivery:
     return d
 
 
+LIVE_IDLE = ("no frame of this live job for 10 s: it ended without its end-of-stream (the bridge stopped?); "
+             "its map so far stays with the mapper")
+
 # -- every phase against every event ------------------------------------------------------------------
 PHASES = {"streaming": streaming, "draining": draining, "mapping": lambda: in_mapping(total=5), "live": live,
           "cancelling": cancelling, "ended": ended}
@@ -599,7 +602,7 @@ def test_a_live_job_asks_the_map_every_live_poll_seconds():
     assert d.tick(0.25) == []
     assert d.tick(0.5) == [QueryMap()]
     assert d.tick(0.75) == []
-    assert d.tick(1000.0) == [QueryMap()]             # no map timeout
+    assert d.tick(290.0) == [QueryMap()]              # no map timeout (live_idle, 300 s, is the bridge's)
 
 
 def test_a_live_map_completed_with_missing_frames_degrades_the_job_without_a_resend():
@@ -710,3 +713,40 @@ def test_random_event_sequences_keep_the_invariants():
     # the sequences reach every action and every end state, so the invariants were put to the test
     assert set(seen) >= {"PublishEndOfStream", "Resend", "GiveUp", "PublishCancel", "PollSource", "QueryMap",
                          "TakeOver", "End", "completed", "degraded", "failed", "cancelled"}, seen
+
+
+# -- a live job nobody feeds (issue 30) ---------------------------------------------------------------
+def test_a_live_job_with_no_frame_for_live_idle_seconds_ends_failed_saying_why():
+    t = Timing(live_idle=10.0)
+    d = Delivery(t, 0.0, live=True)
+    assert d.tick(9.5) == [QueryMap()] and d.phase is Phase.LIVE
+    assert d.fused(0, 9.6) is True                          # a frame: the idle clock starts again
+    assert d.tick(19.5) == [QueryMap()]
+    assert d.tick(19.7) == [End(JobState.FAILED, LIVE_IDLE)]
+    assert d.ended and d.tick(30.0) == []
+
+
+def test_live_idle_zero_never_ends_a_live_job():
+    d = Delivery(Timing(live_idle=0.0), 0.0, live=True)
+    assert d.tick(10_000.0) == [QueryMap()] and d.phase is Phase.LIVE
+
+
+# -- a verdict from counts (issue 30, failure 1) ------------------------------------------------------
+EARLY = "not integrated, though the map is complete (completed early: an end-of-stream announced fewer frames than were sent)"
+
+
+def test_a_map_completed_with_fewer_frames_than_were_sent_never_completes_the_job():
+    """A forged end-of-stream (frames=3 while 20 stream) has the mapper complete the map early,
+    with nothing `missing` by its count: the verdict counts integrated against sent itself."""
+    d = in_mapping(total=20, fused=[q for q in range(20) if q != 5], failed=(5,))
+    assert d.snapshot(13, True, [], 1.5) == [End(JobState.DEGRADED, (
+        f"7 of 20 frames are not in the map: 1 failed in fusion (seqs 5; first error: {ERR}); 6 {EARLY}"))]
+    assert (d.frames_integrated, d.missing_unknown, d.missing_seqs) == (13, 6, set())
+
+
+def test_a_complete_map_with_every_frame_but_the_failed_ones_is_judged_by_the_count():
+    d = in_mapping(total=20, fused=[q for q in range(20) if q != 5], failed=(5,))
+    assert d.snapshot(19, True, [], 1.5) == [End(JobState.DEGRADED, (
+        f"1 of 20 frames are not in the map: 1 failed in fusion (seqs 5; first error: {ERR})"))]
+    d = in_mapping(total=20)
+    assert d.snapshot(20, True, [], 1.5) == [COMPLETED]
