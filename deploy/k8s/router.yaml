@@ -543,7 +543,8 @@ data:
             ],
             "key_exprs": [
               "fusemap/workers/detector2d/*/infer",
-              "fusemap/workers/detector3d/*/infer"
+              "fusemap/workers/detector3d/*/infer",
+              "fusemap/coordinator/jobs"
             ]
           },
           {
@@ -557,7 +558,8 @@ data:
             ],
             "key_exprs": [
               "fusemap/workers/detector2d/*/infer",
-              "fusemap/workers/detector3d/*/infer"
+              "fusemap/workers/detector3d/*/infer",
+              "fusemap/coordinator/jobs"
             ]
           },
           {

@@ -140,8 +140,10 @@ class JobCoordinator:
         return job
 
     def get(self, job_id: str) -> Job:
+        """A job, also while its source is being opened (a fusion asking for its settings may
+        see its first frames then)."""
         with self.lock:
-            entry = self.entries.get(job_id)
+            entry = self.entries.get(job_id) or self._opening.get(job_id)
         if entry is None:
             raise JobNotFound(job_id)
         return entry.job

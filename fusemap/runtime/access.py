@@ -140,10 +140,11 @@ ROLES: dict[str, Role] = {r.name: r for r in (
                            "and its status; answers open requests and status queries",
                  put=(CONTROL, FRAMES, SOURCE_STATUS), subscribe=(FUSED, CONTROL, ERRORS),
                  answer=(SOURCE_OPEN, SOURCE_STATUS)),
-    service_role("fusion", "the fusion service: reads frames and controls, asks the detector workers, "
-                           "publishes fused detections and frame errors",
+    service_role("fusion", "the fusion service: reads frames and controls, asks the detector workers (and the "
+                           "coordinator for the settings of a job it has no start control of), publishes fused "
+                           "detections and frame errors",
                  put=(FUSED, ERRORS), subscribe=(FRAMES, CONTROL),
-                 query=tuple(f"{keys.workers(k)}/infer" for k in keys.WORKER_KINDS),
+                 query=(*(f"{keys.workers(k)}/infer" for k in keys.WORKER_KINDS), COORDINATOR_JOBS),
                  watch=tuple(keys.workers(k) for k in keys.WORKER_KINDS)),
     service_role("mapper", "the mapper: reads fused detections, controls and frame errors, publishes map "
                            "updates, answers map queries",

@@ -41,10 +41,21 @@ from fusemap.runtime.settings import FusionServiceSettings
 from fusemap.ops.geometry import GeometryError
 from fusemap.runtime.wire import cuboids_from_message, frame_from_message, fused_message, instances_from_message
 from fusemap.runtime.wire_segmentation import segmentation_from_message
-from proto import Control, Detections2D, Detections3D, FrameError, FrameMessage, ProtoError, keys
+from proto import (
+    Control, Detections2D, Detections3D, ErrorReply, FrameError, FrameMessage, JobCommand, JobReply, ProtoError, keys,
+)
 
 
-START_WAIT = 5.0          # seconds a frame waits for its job's start control
+START_WAIT = 5.0          # seconds a frame waits for its job's start control when no coordinator answers
+COORDINATOR_WAIT = 2.0    # seconds fusion waits for the coordinator's answer about a job
+UNKNOWN_KEPT = 4096       # job ids the coordinator said it does not know, remembered (oldest dropped)
+
+
+class UnknownJob(LookupError):
+    """A frame of a job the coordinator does not know: refused at once (a FrameError)."""
+
+    def __init__(self, job: str):
+        super().__init__(f"no such job {job!r}: the coordinator does not know it")
 
 
 class FusionService(Service):
@@ -62,6 +73,7 @@ class FusionService(Service):
         self.lock = threading.Lock()
         self.started = threading.Condition(self.lock)         # a job's start control arrived
         self.job_settings: dict[str, FusionSettings] = {}
+        self.unknown_jobs: OrderedDict[str, None] = OrderedDict()   # jobs the coordinator does not know
         self.fusing: set[tuple[str, int]] = set()               # (job, seq) of the frames being fused now
         self.replay: OrderedDict[tuple[str, int], bytes] = OrderedDict()   # (job, seq) -> its fused message, oldest first
         self.replay_bytes = 0
@@ -77,6 +89,7 @@ class FusionService(Service):
                 settings = FusionSettings.from_options(msg.options)
                 with self.lock:
                     self.job_settings[msg.job] = settings
+                    self.unknown_jobs.pop(msg.job, None)
                     self.started.notify_all()
         except (ProtoError, ValueError) as e:
             self.bad_message(key, e)
@@ -122,14 +135,51 @@ class FusionService(Service):
             self.replay_bytes -= len(self.replay.popitem(last=False)[1])
 
     def _job_settings(self, job: str) -> FusionSettings:
-        """The job's settings from its start control. The control and the frames travel on two
-        keys, so a first frame can overtake it: wait for it up to START_WAIT seconds, then fuse
-        in the default mode (a bridge that sends no start control) and say so in the log."""
+        """The settings of a job whose start control this fusion has not seen (it started after
+        it, or the frame overtook it): asked of the coordinator, which knows every job's mode and
+        options. A job the coordinator does not know is refused at once (:class:`UnknownJob`,
+        remembered); with no coordinator to ask, the start control is waited for up to
+        START_WAIT seconds, then the default mode is used and the log says so."""
+        with self.lock:
+            if job in self.unknown_jobs:
+                raise UnknownJob(job)
+        answer = self._ask_coordinator(job)
         with self.started:
+            if job in self.job_settings:                       # its start control came meanwhile
+                return self.job_settings[job]
+            if isinstance(answer, FusionSettings):
+                self.job_settings[job] = answer
+                return answer
+            if answer == "unknown":
+                self.unknown_jobs[job] = None
+                while len(self.unknown_jobs) > UNKNOWN_KEPT:
+                    self.unknown_jobs.popitem(last=False)
+                raise UnknownJob(job)
             if self.started.wait_for(lambda: job in self.job_settings, timeout=START_WAIT):
                 return self.job_settings[job]
-        log_event(self.log, logging.WARNING, "frame of a job with no start control; default mode", job=job)
+        log_event(self.log, logging.WARNING, "frame of a job with no start control and no coordinator to ask; "
+                                             "default mode", job=job)
         return FusionSettings()
+
+    def _ask_coordinator(self, job: str) -> FusionSettings | str | None:
+        """The job's fusion settings from the coordinator, "unknown" when it knows no such job,
+        None when no coordinator answered."""
+        try:
+            replies = list(self.session.get(keys.COORDINATOR_JOBS, payload=JobCommand("get", job).encode(),
+                                            timeout=COORDINATOR_WAIT))
+        except Exception as e:                                  # a closed session: the service is stopping
+            log_event(self.log, logging.WARNING, "could not ask the coordinator", job=job, error=str(e))
+            return None
+        for reply in replies:
+            try:
+                if reply.ok is not None:
+                    (record,) = JobReply.decode(reply.ok.payload.to_bytes()).jobs
+                    return FusionSettings.from_options({"mode": record["mode"], **record["options"].get("fusion", {})})
+                if ErrorReply.decode(reply.err.payload.to_bytes()).code == "not_found":
+                    return "unknown"
+            except (ProtoError, ValueError, KeyError, TypeError) as e:
+                log_event(self.log, logging.WARNING, "the coordinator's answer did not read", job=job, error=str(e))
+        return None
 
     def _process(self, message: FrameMessage, payload: bytes, settings: FusionSettings | None) -> None:
         """Fuse one frame and publish its FusedDetections (kept for a replay), or, when anything

@@ -622,3 +622,48 @@ def test_with_the_real_fusion_a_restarted_mapper_gets_the_lost_frames_replayed(b
         for s in reversed(started):
             s.close()
         stack.close()
+
+
+def test_a_restarted_fusion_fuses_every_remaining_frame_in_the_jobs_own_mode(bus_config, tmp_path, bus):
+    """Issue 30, failure 2: fusion learned a job's mode only from its start control, which nobody
+    sends again; a fusion started mid-job now asks the coordinator, fuses the rest of a `3d` job
+    as `3d` with no wait, and refuses at once the frames of a job nobody knows."""
+    from services.detector3d.main import Detector3DService
+    from services.fusion.main import FusionService
+
+    stack = Stack(bus_config, tmp_path)
+    session = bus()
+    seen: list[tuple[int, str]] = []
+    errors: list[FrameError] = []
+    session.declare_subscriber(keys.ALL_JOB_FUSED, lambda s: seen.append(
+        (FusedDetections.decode(payload_bytes(s)).seq, FusedDetections.decode(payload_bytes(s)).mode)))
+    session.declare_subscriber(keys.ALL_JOB_ERRORS, lambda s: errors.append(FrameError.decode(payload_bytes(s))))
+    started = [Detector3DService(bus=bus_config, instance="d3-1")]
+    try:
+        first = FusionService(bus=bus_config, instance="fusion-1", branch_deadline=30.0)
+        started.append(first)
+        with stack.api(stall_timeout=30.0) as client:
+            job = client.post("/jobs", json=job_body(16)).json()["id"]
+            assert wait_for(lambda: len(seen) >= 4, 60)
+            first.close()                                            # its job settings are gone with it
+            started.remove(first)
+            second = FusionService(bus=bus_config, instance="fusion-2", branch_deadline=30.0)
+            started.append(second)
+            body = wait_state(client, job, timeout=120)
+            assert body["state"] == "completed", body
+            assert {mode for _, mode in seen} == {"3d"}, seen          # never the default mode
+            assert second.metrics.get("frames_fused_total") >= 1
+            assert "wait" in body["stage_seconds_per_frame"] and body["stage_seconds_per_frame"]["wait"] < 2.0, body
+            # a frame of a job the coordinator does not know: refused at once, naming why
+            t0 = time.monotonic()
+            publish(session, keys.frames("made-up"), FrameMessage(
+                "made-up", 0, 0.0, np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64), np.uint16),
+                np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]), np.eye(4)).encode())
+            assert wait_for(lambda: any(e.job == "made-up" for e in errors), 10)
+            assert time.monotonic() - t0 < 3.0
+            (err,) = [e for e in errors if e.job == "made-up"]
+            assert err.stage == "fusion" and "no such job" in err.error, err
+    finally:
+        for s in reversed(started):
+            s.close()
+        stack.close()
