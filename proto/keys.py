@@ -47,6 +47,13 @@ def control(job: str) -> str:
     return f"{PREFIX}/jobs/{check_id('job id', job)}/control"
 
 
+def lifecycle(job: str) -> str:
+    """Where a job's owner (the coordinator) publishes its ``cancel`` and ``delete`` controls:
+    a key of its own, so that only the owner's role may put on it (a bridge may put a job's
+    frames and end-of-stream on ``control``, never stop or delete it)."""
+    return f"{PREFIX}/jobs/{check_id('job id', job)}/lifecycle"
+
+
 def source_status(job: str) -> str:
     """Where the source service publishes a job's SourceStatus (and answers it as a queryable)."""
     return f"{PREFIX}/jobs/{check_id('job id', job)}/source"
@@ -107,6 +114,7 @@ ALL_SUPERVISORS = f"{PREFIX}/supervisor/*"
 ALL_JOB_FRAMES = f"{PREFIX}/jobs/*/frames"
 ALL_JOB_FUSED = f"{PREFIX}/jobs/*/fused"
 ALL_JOB_CONTROL = f"{PREFIX}/jobs/*/control"
+ALL_JOB_LIFECYCLE = f"{PREFIX}/jobs/*/lifecycle"
 ALL_JOB_MAPS = f"{PREFIX}/jobs/*/map"
 ALL_JOB_MAP_UPDATES = f"{PREFIX}/jobs/*/map/updates"
 ALL_JOB_SOURCE = f"{PREFIX}/jobs/*/source"

@@ -592,6 +592,9 @@ class MapSnapshot:
 
 
 CONTROL_ACTIONS = ("start", "end-of-stream", "cancel", "delete")    # delete: drop the job's map for good
+# the actions of a job's control key; cancel and delete travel on its lifecycle key (keys.lifecycle)
+STREAM_ACTIONS = ("start", "end-of-stream")
+LIFECYCLE_ACTIONS = ("cancel", "delete")
 
 
 @dataclass

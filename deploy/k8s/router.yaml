@@ -238,7 +238,8 @@ data:
               "put"
             ],
             "key_exprs": [
-              "fusemap/jobs/*/control"
+              "fusemap/jobs/*/control",
+              "fusemap/jobs/*/lifecycle"
             ]
           },
           {
@@ -399,7 +400,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/control",
+              "fusemap/jobs/*/lifecycle",
               "fusemap/jobs/*/errors"
             ]
           },
@@ -414,7 +415,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/control",
+              "fusemap/jobs/*/lifecycle",
               "fusemap/jobs/*/errors"
             ]
           },
@@ -659,6 +660,7 @@ data:
             "key_exprs": [
               "fusemap/jobs/*/fused",
               "fusemap/jobs/*/control",
+              "fusemap/jobs/*/lifecycle",
               "fusemap/jobs/*/errors"
             ]
           },
@@ -674,6 +676,7 @@ data:
             "key_exprs": [
               "fusemap/jobs/*/fused",
               "fusemap/jobs/*/control",
+              "fusemap/jobs/*/lifecycle",
               "fusemap/jobs/*/errors"
             ]
           },

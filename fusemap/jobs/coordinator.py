@@ -41,7 +41,7 @@ from fusemap.runtime.bus import payload_bytes, publish
 from fusemap.runtime.liveness import LivenessTracker
 from fusemap.runtime.logs import log_event
 from fusemap.runtime.seq_ranges import compact_ranges
-from fusemap.runtime.wire import query_map
+from fusemap.runtime.wire import job_message, query_map
 from proto import Control, ErrorReply, FrameError, FusedDetections, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys
 
 log = logging.getLogger("fusemap.coordinator")
@@ -180,7 +180,7 @@ class JobCoordinator:
             self._dirty.discard(job_id)
         if self.store is not None:
             self.store.delete(job_id)
-        self._publish(keys.control(job_id), Control(job_id, "delete").encode())
+        self._publish(keys.lifecycle(job_id), Control(job_id, "delete").encode())
         log_event(log, logging.INFO, "job deleted", job=job_id)
         return entry.job
 
@@ -267,7 +267,7 @@ class JobCoordinator:
 
     def _on_fused(self, sample) -> None:
         try:
-            msg = FusedDetections.decode(payload_bytes(sample))
+            msg = job_message(FusedDetections, str(sample.key_expr), payload_bytes(sample))
         except (ProtoError, ValueError):
             return                          # the mapper counts malformed fused messages
         with self.lock:
@@ -283,9 +283,7 @@ class JobCoordinator:
 
     def _on_frame_error(self, sample) -> None:
         try:
-            err = FrameError.decode(payload_bytes(sample))
-            if err.job != keys.parse_job(str(sample.key_expr)):
-                return
+            err = job_message(FrameError, str(sample.key_expr), payload_bytes(sample))
         except (ProtoError, ValueError):
             return
         with self.lock:
@@ -302,9 +300,7 @@ class JobCoordinator:
 
     def _on_source_status(self, sample) -> None:
         try:
-            status = SourceStatus.decode(payload_bytes(sample))
-            if status.job != keys.parse_job(str(sample.key_expr)):
-                return
+            status = job_message(SourceStatus, str(sample.key_expr), payload_bytes(sample))
         except (ProtoError, ValueError):
             return
         with self.lock:
@@ -383,7 +379,7 @@ class JobCoordinator:
                 skip = np.asarray(a.skip, np.int64) if a.skip else None
                 self._publish(keys.control(job.id), Control(job.id, "end-of-stream", frames=a.frames, skip=skip).encode())
             elif isinstance(a, dv.PublishCancel):
-                self._publish(keys.control(job.id), Control(job.id, "cancel").encode())
+                self._publish(keys.lifecycle(job.id), Control(job.id, "cancel").encode())
             elif isinstance(a, dv.QueryMap):
                 self._in_flight(self.map_pool, entry, "map", self._query_map_for, entry)
             elif isinstance(a, dv.PollSource):
@@ -507,7 +503,7 @@ class JobCoordinator:
             self.entries[job.id] = Entry(job)
         for job in interrupted:
             self._save(job)
-            self._publish(keys.control(job.id), Control(job.id, "cancel").encode())
+            self._publish(keys.lifecycle(job.id), Control(job.id, "cancel").encode())
             log_event(log, logging.WARNING, "job failed: the coordinator restarted", job=job.id)
 
     def _save(self, job: Job, final: bool = False) -> None:
@@ -568,7 +564,7 @@ class JobCoordinator:
             if answered and payload is None:
                 self.store.deletion_done(job_id)
             else:
-                self._publish(keys.control(job_id), Control(job_id, "delete").encode())
+                self._publish(keys.lifecycle(job_id), Control(job_id, "delete").encode())
 
     # -- the bus -------------------------------------------------------------------------------
     def _publish(self, key: str, payload: bytes) -> None:

@@ -18,9 +18,10 @@ import numpy as np
 from fusemap.types import CLASS_LISTS, PROVENANCE, Camera, Cuboids, DepthView, Frame, Instances2D, MapObjects
 from fusemap.types.units import depth_to_m, depth_to_units
 from proto import (
-    Detection2D, Detections2D, Detections3D, ErrorReply, FrameMessage, FusedDetections, MapObject, MapSnapshot,
-    MapUpdate, ProtoError,
+    Control, Detection2D, Detections2D, Detections3D, ErrorReply, FrameMessage, FusedDetections, MapObject,
+    MapSnapshot, MapUpdate, ProtoError,
 )
+from proto.messages import LIFECYCLE_ACTIONS, STREAM_ACTIONS
 from proto import keys
 from proto.messages import MapObjectRows
 
@@ -215,6 +216,35 @@ def map_selector(job: str, *options: str) -> str:
     if bad:
         raise ValueError(f"map query options must be among {MAP_QUERY_OPTIONS}, got {bad}")
     return keys.map_(job) + ("?" + ";".join(options) if options else "")
+
+
+def job_message(cls, key: str, payload: bytes):
+    """A message of one job's key, decoded (``cls.decode``) and held to its key: a payload whose
+    ``job`` is not the key's job is refused (ProtoError naming ``job``), as is a key that names
+    no job. The one place key and payload are made to agree, for every message kind a job's keys
+    carry."""
+    msg = cls.decode(payload)
+    try:
+        expected = keys.parse_job(key)
+    except ValueError as e:
+        raise ProtoError("job", str(e)) from None
+    if msg.job != expected:
+        raise ProtoError("job", f"{msg.job!r} does not match the key's job {expected!r}")
+    return msg
+
+
+def job_control(key: str, payload: bytes) -> Control:
+    """A Control of a job's ``control`` or ``lifecycle`` key (:func:`job_message`), whose action
+    that key carries: ``start`` and ``end-of-stream`` on ``control``, ``cancel`` and ``delete`` on
+    ``lifecycle`` (which only the coordinator may put on); any other is refused (ProtoError naming
+    ``action``)."""
+    msg = job_message(Control, key, payload)
+    lifecycle = key.rsplit("/", 1)[-1] == "lifecycle"
+    allowed = LIFECYCLE_ACTIONS if lifecycle else STREAM_ACTIONS
+    if msg.action not in allowed:
+        raise ProtoError("action", f"{msg.action!r} is not taken on a job's {'lifecycle' if lifecycle else 'control'} "
+                                   f"key (only {', '.join(allowed)})")
+    return msg
 
 
 def query_map(session, job: str, timeout: float, *options: str) -> tuple[bytes | None, bool]:

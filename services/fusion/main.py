@@ -39,10 +39,12 @@ from fusemap.runtime.logs import log_event
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import FusionServiceSettings
 from fusemap.ops.geometry import GeometryError
-from fusemap.runtime.wire import cuboids_from_message, frame_from_message, fused_message, instances_from_message
+from fusemap.runtime.wire import (
+    cuboids_from_message, frame_from_message, fused_message, instances_from_message, job_control, job_message,
+)
 from fusemap.runtime.wire_segmentation import segmentation_from_message
 from proto import (
-    Control, Detections2D, Detections3D, ErrorReply, FrameError, FrameMessage, JobCommand, JobReply, ProtoError, keys,
+    Detections2D, Detections3D, ErrorReply, FrameError, FrameMessage, JobCommand, JobReply, ProtoError, keys,
 )
 
 
@@ -84,7 +86,7 @@ class FusionService(Service):
     def _on_control(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = Control.decode(sample.payload.to_bytes())
+            msg = job_control(key, sample.payload.to_bytes())
             if msg.action == "start":
                 settings = FusionSettings.from_options(msg.options)
                 with self.lock:
@@ -98,9 +100,7 @@ class FusionService(Service):
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         try:
-            frame = FrameMessage.decode(payload)
-            if frame.job != keys.parse_job(key):
-                raise ProtoError("job", f"{frame.job!r} does not match the key's job")
+            frame = job_message(FrameMessage, key, payload)
         except (ProtoError, ValueError) as e:
             self.bad_message(key, e)
             return

@@ -53,7 +53,9 @@ from fusemap.runtime.logs import log_event
 from fusemap.runtime.seq_ranges import compact_ranges
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import MapperServiceSettings
-from fusemap.runtime.wire import cuboids_from_message, map_object_list, map_query_options, view_from_message
+from fusemap.runtime.wire import (
+    cuboids_from_message, job_control, job_message, map_object_list, map_query_options, view_from_message,
+)
 from fusemap.types import CLASS_LIST
 from proto import Control, ErrorReply, FusedDetections, MapSnapshot, MapUpdate, ProtoError, keys
 
@@ -89,6 +91,7 @@ class MapperService(Service):
         self._load()
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused))
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control))
+        self.declare(self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control))
         self.declare(self.session.declare_queryable(keys.ALL_JOB_MAPS, self._on_map_query))
         self._failing: set[tuple[str, str]] = set()        # (loop, job) whose failure was logged
         self._timer = threading.Thread(target=self._watch_grace, daemon=True)
@@ -156,9 +159,7 @@ class MapperService(Service):
     def _on_fused(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = FusedDetections.decode(sample.payload.to_bytes())
-            if msg.job != keys.parse_job(key):
-                raise ProtoError("job", f"{msg.job!r} does not match the key's job")
+            msg = job_message(FusedDetections, key, sample.payload.to_bytes())
             detections = cuboids_from_message(msg)         # its class list and provenance, as the map's types
         except (ProtoError, ValueError) as e:
             self.bad_message(key, e)
@@ -211,7 +212,7 @@ class MapperService(Service):
     def _on_control(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = Control.decode(sample.payload.to_bytes())
+            msg = job_control(key, sample.payload.to_bytes())
         except (ProtoError, ValueError) as e:
             self.bad_message(key, e)
             return
@@ -226,9 +227,6 @@ class MapperService(Service):
             elif msg.action == "cancel":
                 self.expected.pop(msg.job, None)
             elif msg.action == "delete":
-                if msg.job != keys.parse_job(key):
-                    self.bad_message(key, ProtoError("job", f"{msg.job!r} does not match the key's job"))
-                    return
                 self._delete(msg.job)
 
     def _expect(self, msg: Control) -> None:

@@ -70,7 +70,7 @@ from fusemap.sim.scenes import parse_scene
 from fusemap.sim.world import World
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import SourceServiceSettings
-from fusemap.runtime.wire import frame_message
+from fusemap.runtime.wire import frame_message, job_control
 from fusemap.types.units import parse_size
 from proto import Control, ErrorReply, FrameError, FusedDetections, ProtoError, SourceRequest, SourceStatus, codec, keys
 
@@ -224,7 +224,7 @@ class SourceService(Service):
         self.metrics.inc("frames_resent_total", 0, help="frames published again on a re-send request")
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused))
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_ERRORS, self._on_frame_error))
-        self.declare(self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control))
+        self.declare(self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control))
         self.declare(self.session.declare_queryable(keys.ALL_JOB_SOURCE, self._on_status_query))
         self.declare(self.session.declare_queryable(keys.source_open(self.instance), self._on_open))
         self.announce()
@@ -588,11 +588,11 @@ class SourceService(Service):
         if stream is None:
             return
         try:
-            msg = Control.decode(sample.payload.to_bytes())
+            msg = job_control(key, sample.payload.to_bytes())
         except (ProtoError, ValueError) as e:
             self.bad_message(key, e)
             return
-        if msg.action == "cancel" and msg.job == stream.job:
+        if msg.action == "cancel":
             stream.cancel.set()
             stream.wake()
             for resend in list(stream.resends):

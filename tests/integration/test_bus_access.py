@@ -169,3 +169,23 @@ def test_every_role_of_the_router_config_has_a_password_file(secured):
         assert (folder / f"{role}.password").read_text().strip() == passwords[role]
     with pytest.raises(SettingsError, match="FUSEMAP_ZENOH_PASSWORD_FILE"):
         ServiceSettings(zenoh_user="mapper").bus()
+
+
+def test_only_the_coordinator_cancels_or_deletes_a_job(secured, login, tmp_path):
+    """Issue 30: a bridge's session could cancel any job and delete a completed job's map. Cancel
+    and delete travel on a job's `lifecycle` key, which only the coordinator role may put on (the
+    router drops anyone else's), and the mapper obeys neither on the `control` key a bridge may
+    use (defence in depth)."""
+    mapper = MapperService(state_dir=tmp_path / "maps", mapper_grace=30, bus=as_role(secured, "mapper"), instance="m1")
+    try:
+        fusion, bridge, coordinator = login("fusion"), login("bridge"), login("coordinator")
+        assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or "job1" in mapper.maps, 10,
+                        interval=0.3)
+        bridge.put(keys.lifecycle("job1"), Control("job1", "delete").encode())      # dropped by the router
+        bridge.put(keys.control("job1"), Control("job1", "delete").encode())        # refused by the mapper
+        assert wait_for(lambda: mapper.metrics.get("bad_messages_total", key="control") == 1, 10)
+        assert_stays(lambda: "job1" in mapper.maps, SETTLE, what="job1's map kept despite the bridge's deletes")
+        coordinator.put(keys.lifecycle("job1"), Control("job1", "delete").encode())
+        assert wait_for(lambda: "job1" not in mapper.maps, 10)                       # its owner's delete arrives
+    finally:
+        mapper.close()

@@ -353,3 +353,22 @@ def test_one_jobs_failure_in_the_grace_loop_stops_no_other_job(bus_config, bus, 
         assert mapper._timer.is_alive()
     finally:
         mapper.close()
+
+
+@pytest.mark.parametrize("action", ["end-of-stream", "cancel", "start"])
+def test_a_control_whose_job_is_not_its_keys_is_refused(bus_config, bus, tmp_path, action):
+    """Issue 30: a control put on one job's key naming another job in its payload reaches neither:
+    refused and counted like any message that breaks the contract (key and payload agree, checked
+    in one place for every message kind)."""
+    client = bus()
+    mapper = MapperService(state_dir=tmp_path, mapper_grace=30, bus=bus_config, instance="mk-1")
+    try:
+        assert wait_for(lambda: _ask(client, "victim") is not None, 20)
+        publish(client, keys.fused("victim"), _fused("victim", 0))
+        assert wait_for(lambda: "victim" in mapper.maps and mapper.maps["victim"].frames == 1, 10)
+        publish(client, keys.control("other"), Control("victim", action, frames=1 if action == "end-of-stream"
+                                                       else None).encode())
+        assert wait_for(lambda: mapper.metrics.get("bad_messages_total", key="control") == 1, 10)
+        assert "victim" not in mapper.expected and not mapper.maps["victim"].complete and "other" not in mapper.maps
+    finally:
+        mapper.close()

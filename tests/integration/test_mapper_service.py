@@ -119,7 +119,7 @@ def test_a_restarted_mapper_moves_old_json_maps_in_and_skips_damaged_rows(bus_co
             assert again.frames == kept[job].frames
         assert [o.id for o in _snapshot(client, "job3").objects] == [o.id for o in kept["job3"].objects if o.id != gone]
         assert "could not load map object" in caplog.text and "could not load map" in caplog.text
-        client.put(keys.control("job2"), Control("job2", "delete").encode())
+        client.put(keys.lifecycle("job2"), Control("job2", "delete").encode())
         assert wait_for(lambda: "job2" not in restarted.maps, 10)
         assert restarted.store.jobs() == ["job3", "old1"]
     finally:
@@ -148,7 +148,7 @@ def test_the_map_query_answers_the_kept_snapshot_until_the_map_changes(bus_confi
         assert later.frames == 2 and later.objects[0].observations == 2
         client.put(keys.control("jobk"), Control("jobk", "end-of-stream", frames=2).encode())
         assert wait_for(lambda: MapSnapshot.decode(raw(keys.map_("jobk"))).complete, 10)
-        client.put(keys.control("jobk"), Control("jobk", "delete").encode())
+        client.put(keys.lifecycle("jobk"), Control("jobk", "delete").encode())
         assert wait_for(lambda: list(client.get(keys.map_("jobk"), timeout=5))[0].ok is None, 10)
         assert "jobk" not in mapper._answers
     finally:

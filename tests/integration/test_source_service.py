@@ -221,7 +221,7 @@ def test_a_cancel_stops_the_rendering_of_a_scene_within_a_frame(bus_config, tmp_
         assert wait_for(lambda: lines() >= 3, 60)                     # rendering is under way
         rendered = lines()
         t0 = time.monotonic()
-        publish(bus.session, keys.control("jrender"), Control("jrender", "cancel").encode())
+        publish(bus.session, keys.lifecycle("jrender"), Control("jrender", "cancel").encode())
         assert wait_for(lambda: any(s.job == "jrender" and s.state == "cancelled" for _, s in bus.statuses), 10)
         took = next(t for t, s in bus.statuses if s.job == "jrender" and s.state == "cancelled") - t0
         print(f"\ncancelled {took:.2f} s after the cancel, {rendered} -> {lines()} of 60 frames rendered")

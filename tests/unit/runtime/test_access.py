@@ -51,6 +51,7 @@ def test_the_rights_of_each_role():
     putters = {k: sorted(n for n, r in R.items() if k in r.put) for k in (A.FUSED, A.CONTROL, A.FRAMES, A.MAP_UPDATES)}
     assert putters == {A.FUSED: ["fusion"], A.CONTROL: ["bridge", "coordinator", "source"], A.FRAMES: ["bridge", "source"],
                        A.MAP_UPDATES: ["mapper"]}
+    assert sorted(n for n, r in R.items() if A.LIFECYCLE in r.put) == ["coordinator"]   # cancel, delete: its alone
     assert "fusemap/**" in R["admin"].put
     for kind in ("detector2d", "detector3d"):
         assert R[kind].put == () and R[kind].subscribe == () and R[kind].query == ()
@@ -60,7 +61,7 @@ def test_the_rights_of_each_role():
         assert A.ALL_METRICS in R[name].answer_wildcards
     rules = {r["id"]: r for r in R["mapper"].rules()}
     assert rules["mapper-receive"] == {"id": "mapper-receive", "permission": "allow", "flows": ["egress"],
-                                       "messages": ["put"], "key_exprs": [A.FUSED, A.CONTROL, A.ERRORS]}
+                                       "messages": ["put"], "key_exprs": [A.FUSED, A.CONTROL, A.LIFECYCLE, A.ERRORS]}
     assert rules["mapper-answer"]["messages"] == ["declare_queryable", "reply"]
 
 
