@@ -19,6 +19,7 @@ back ``failed`` (:data:`RESTARTED`) and its cancel control is published.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -155,8 +156,9 @@ class JobCoordinator:
         return sorted(jobs, key=lambda j: j.created)
 
     def cancel(self, job_id: str) -> Job:
-        """Stop a job that has not ended (JobConflict when it has). Returns the job as it is
-        after the cancel: ``cancelled`` at once, its stream told to stop while it streams."""
+        """Stop a job that has not ended (JobConflict when it has). Returns the job as the cancel
+        left it (a copy, taken before the source can answer): still ``running`` while its stream
+        is told to stop (the API says ``cancelling``), else ``cancelled``."""
         with self.lock:
             entry = self.entries.get(job_id)
             if entry is None:
@@ -164,8 +166,10 @@ class JobCoordinator:
             if entry.job.ended or entry.delivery is None:
                 raise JobConflict(job_id, entry.job.state)
             actions = entry.delivery.cancel(time.monotonic())
+            ends = [a for a in actions if isinstance(a, dv.End)]
+            answer = dataclasses.replace(entry.job, state=ends[0].state if ends else entry.job.state)
         self._carry_out(entry, actions)
-        return entry.job
+        return answer
 
     def delete(self, job_id: str) -> Job:
         """Forget an ended job (JobConflict while it is queued or running: cancel it first) and

@@ -75,6 +75,7 @@ class FusionService(Service):
         self.lock = threading.Lock()
         self.started = threading.Condition(self.lock)         # a job's start control arrived
         self.job_settings: dict[str, FusionSettings] = {}
+        self.stopping = threading.Event()                       # close() has begun: no frame is failed now
         self.unknown_jobs: OrderedDict[str, None] = OrderedDict()   # jobs the coordinator does not know
         self.fusing: set[tuple[str, int]] = set()               # (job, seq) of the frames being fused now
         self.replay: OrderedDict[tuple[str, int], bytes] = OrderedDict()   # (job, seq) -> its fused message, oldest first
@@ -203,8 +204,14 @@ class FusionService(Service):
         self.metrics.observe_stages({**timings, "total": time.perf_counter() - t0})
 
     def _failed(self, message: FrameMessage, error: Exception) -> None:
-        """A frame that could not be fused: logged, counted, and a FrameError on the job's errors key."""
+        """A frame that could not be fused: logged, counted, and a FrameError on the job's errors key.
+        A frame left unfused because this fusion is stopping is no failure of the frame: it is
+        only logged (its job's delivery brings it again, to the fusion that comes next)."""
         text = str(error) or type(error).__name__
+        if self.stopping.is_set():
+            log_event(self.log, logging.INFO, "frame left unfused: the service is stopping", job=message.job,
+                      seq=message.seq)
+            return
         self.metrics.inc("frame_errors_total", help="frames that could not be fused")
         log_event(self.log, logging.ERROR, "could not fuse frame", job=message.job, seq=message.seq, error=text)
         try:
@@ -289,6 +296,7 @@ class FusionService(Service):
             self.metrics.set("replay_bytes", self.replay_bytes, help="bytes of fused messages kept for a replay")
 
     def close(self) -> None:
+        self.stopping.set()
         for d in self.dispatch.values():
             d.close()
         self.pool.shutdown(wait=False, cancel_futures=True)
