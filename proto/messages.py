@@ -354,6 +354,26 @@ class FusedDetections:
                    _optional_pose(f, "T_map_cam"), _points(f, len(c)), view_depth, view_K)
 
 
+@dataclass
+class FusedProgress:
+    """What a FusedDetections says of a job's progress, read without its detections (the
+    coordinator's counts and the source's back-pressure need no more): the envelope, ``job``,
+    ``seq``, the stage ``timings`` and the ``late`` branches, checked as the full decoder checks
+    them; the mapper validates the whole message."""
+
+    job: str
+    seq: int
+    timings: dict
+    late: list
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "FusedProgress":
+        f = decode(payload, FusedDetections.TYPE)
+        tm = f.map("timings", optional=True)
+        timings = {k: tm.float(k, lo=0.0) for k in tm.body} if tm is not None else {}
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), timings, f.strs("late", optional=True) or [])
+
+
 def _optional_pose(f: Fields, key: str) -> np.ndarray | None:
     """An optional rigid 4x4 camera pose (absent in messages from older senders)."""
     T = f.array(key, dtypes=[np.float64], shape=(4, 4), finite=True, optional=True)

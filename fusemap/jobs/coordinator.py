@@ -43,7 +43,7 @@ from fusemap.runtime.liveness import LivenessTracker
 from fusemap.runtime.logs import log_event
 from fusemap.runtime.seq_ranges import compact_ranges
 from fusemap.runtime.wire import job_message, query_map
-from proto import Control, ErrorReply, FrameError, FusedDetections, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys
+from proto import Control, ErrorReply, FrameError, FusedProgress, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys
 
 log = logging.getLogger("fusemap.coordinator")
 
@@ -271,7 +271,7 @@ class JobCoordinator:
 
     def _on_fused(self, sample) -> None:
         try:
-            msg = job_message(FusedDetections, str(sample.key_expr), payload_bytes(sample))
+            msg = job_message(FusedProgress, str(sample.key_expr), payload_bytes(sample))
         except (ProtoError, ValueError):
             return                          # the mapper counts malformed fused messages
         with self.lock:

@@ -72,7 +72,7 @@ from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import SourceServiceSettings
 from fusemap.runtime.wire import frame_message, job_control
 from fusemap.types.units import parse_size
-from proto import Control, ErrorReply, FrameError, FusedDetections, ProtoError, SourceRequest, SourceStatus, codec, keys
+from proto import Control, ErrorReply, FrameError, FusedProgress, ProtoError, SourceRequest, SourceStatus, keys
 
 SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time", "window", "fusion"}
 DEFAULT_SIZE = "320x240"         # a scene's frame size when the job names none
@@ -85,10 +85,10 @@ def fused_seq(payload: bytes, job: str) -> int:
     """The seq of a FusedDetections of ``job``, all that back-pressure needs: the envelope, the
     job and the seq are checked, the detections are not decoded (the mapper validates the whole
     message). Raises ProtoError like the full decoder."""
-    f = codec.decode(payload, FusedDetections.TYPE)
-    if f.str("job") != job:
+    progress = FusedProgress.decode(payload)
+    if progress.job != job:
         raise ProtoError("job", "does not match the key's job")
-    return f.int("seq", lo=0)
+    return progress.seq
 
 
 def frame_error_seq(payload: bytes, job: str) -> int:

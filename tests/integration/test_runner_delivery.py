@@ -335,6 +335,28 @@ def test_fusemap_job_reports_a_degraded_job_and_exits_1_naming_the_missing_frame
         "(seqs 3)"), err
 
 
+def test_fusemap_job_json_reports_the_real_apis_final_job(stack, capsys):
+    """`fusemap job --json` against the real API on uvicorn and the real coordinator (the CLI's
+    own tests use a canned server): one JSON document with the job as it ended, its map's URL
+    and the evaluation against the scene's ground truth (the stand-in fusion's map is empty)."""
+    import json
+
+    from fusemap.cli import main
+    from tests.conftest import serving
+
+    stack.with_fusion()
+    with stack.coordinator(), serving(stack.app()) as url:
+        code = main(["job", "--api", url, "--source", TINY["source"], "--mode", "3d", "--option", "frames=4",
+                     "--option", "size=64x48", "--json", "--timeout", "120"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    doc = json.loads(out)
+    job = doc["job"]
+    assert job["state"] == "completed" and job["frames"]["integrated"] == 4 and job["error"] is None, job
+    assert doc["map"] == f"{url}/v1/jobs/{job['id']}/map"
+    assert doc["evaluation"]["TP"] == 0 and doc["evaluation"]["FP"] == 0 and doc["evaluation"]["FN"] > 0
+
+
 # -- fusion's FrameErrors ------------------------------------------------------------------------------
 def test_fusion_failing_every_frame_fails_the_job_with_fusions_error(stack):
     stack.with_fusion(fail_all=True)

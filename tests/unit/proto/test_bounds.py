@@ -53,3 +53,20 @@ def test_seq_lists_and_counts_are_bounded_too():
     with pytest.raises(ProtoError) as e:
         MapSnapshot.decode(MapSnapshot("j1", [], frames=1, complete=False, missing=np.array([TOO_BIG])).encode())
     assert e.value.field == "missing"
+
+
+def test_a_fused_messages_progress_is_read_without_its_detections_and_checked_alike():
+    from proto import FusedProgress
+
+    msg = FusedDetections("j1", 7, 0.0, "3d", np.zeros((1, 3)), np.ones((1, 3)), np.full((1, C), 1 / C, np.float32),
+                          np.ones(1, np.float32), ["3d"], late=["detector2d"], timings={"fuse": 0.25})
+    p = FusedProgress.decode(msg.encode())
+    assert (p.job, p.seq, p.timings, p.late) == ("j1", 7, {"fuse": 0.25}, ["detector2d"])
+    bad = FusedDetections("j1", 7, 0.0, "3d", np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, C), np.float32),
+                          np.zeros(0, np.float32), [], timings={"fuse": -1.0})
+    with pytest.raises(ProtoError) as e:
+        FusedProgress.decode(bad.encode())
+    assert e.value.field == "timings.fuse"
+    with pytest.raises(ProtoError) as e:
+        FusedProgress.decode(fused(TOO_BIG).encode())
+    assert e.value.field == "seq"
