@@ -32,20 +32,26 @@ spec:
             - {name: FUSEMAP_ZENOH_USER, value: "api"}
             - {name: FUSEMAP_ZENOH_PASSWORD_FILE, value: "/run/secrets/zenoh-password"}
             - {name: FUSEMAP_API_PORT, value: "8000"}
+            # the names it answers to, as in docker-compose.yml: the Service's (api, in its
+            # namespace) and localhost (kubectl port-forward). Add the Service's full name
+            # (api.NAMESPACE.svc) for clients in other namespaces, an Ingress's host before one
+            - {name: FUSEMAP_API_TRUSTED_HOSTS, value: "localhost,api"}
             - {name: FUSEMAP_LOG_LEVEL, value: "WARNING"}
           ports:
             - {name: http, containerPort: 8000, protocol: TCP}
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
           securityContext: {allowPrivilegeEscalation: false}
-          # the compose health check: GET /jobs answers
+          # the compose health check: GET /jobs answers. The probes (and Prometheus) name the pod
+          # by its IP address, which passes the trusted-host check (a DNS rebinding needs a name);
+          # the Host header says localhost all the same, one of the names the API answers to
           readinessProbe:
-            httpGet: {path: /jobs, port: http}
+            httpGet: {path: /jobs, port: http, httpHeaders: [{name: Host, value: localhost}]}
             periodSeconds: 10
             timeoutSeconds: 5
             failureThreshold: 3
           livenessProbe:
-            httpGet: {path: /jobs, port: http}
+            httpGet: {path: /jobs, port: http, httpHeaders: [{name: Host, value: localhost}]}
             initialDelaySeconds: 20
             periodSeconds: 15
             timeoutSeconds: 10

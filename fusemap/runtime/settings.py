@@ -12,7 +12,9 @@ Settings shared by every service (the bus, logs, the instance id) live in
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import os
+import re
 import socket
 import sys
 from pathlib import Path
@@ -194,10 +196,48 @@ class ApiSettings(ServiceSettings, _ApiToken):
                                                                    "answer (a new job's source is opened meanwhile)")
     api_cors_origins: str = Field("", description="comma-separated origins browsers may call the API from "
                                                   "(`*` for any; default none)")
+    api_trusted_hosts: str = Field(
+        "localhost",
+        description="comma-separated host names the API answers to, from the request's `Host` (its port not "
+                    "checked): a name (`api`), `*.example.org` for every name under example.org, or `*` for "
+                    "any. A guard against DNS rebinding, which needs a name: an IP address is always answered "
+                    "(`0.0.0.0` and `::` only when listed). Any other host gets 400")
 
     def cors_origins(self) -> list[str]:
         """The origins of ``api_cors_origins``."""
         return _split(self.api_cors_origins)
+
+    @field_validator("api_trusted_hosts")
+    @classmethod
+    def _hosts_named(cls, value: str) -> str:
+        # the entries' form only (services/api/hosts.py matches requests against them): `*`, a name
+        # of letters, digits, `-` and `_` in dot-separated labels, `*.` before it, or an address
+        label = r"[a-z0-9_]([a-z0-9_-]*[a-z0-9_])?"
+        entries = _split(value)
+        if not entries:
+            raise ValueError("no host given (`*` answers any host)")
+        for entry in entries:
+            host = entry.lower()
+            if host != "*" and not re.fullmatch(rf"(\*\.)?{label}(\.{label})*\.?", host) \
+                    and not _is_address(host.removeprefix("[").removesuffix("]")):
+                raise ValueError(f"{entry!r} is not a host: give a name (api), an address (127.0.0.1, ::1), "
+                                 f"'*.example.org' for every name under example.org, or '*' for any; no port "
+                                 f"or scheme (the port is not checked)")
+        return value
+
+    def trusted_hosts(self) -> list[str]:
+        """The entries of ``api_trusted_hosts`` as a Host header's host is compared with them:
+        lowercase, an IPv6 address without its brackets, a name without its final dot."""
+        return [e if e == "*" else e.lower().removeprefix("[").removesuffix("]").removesuffix(".")
+                for e in _split(self.api_trusted_hosts)]
+
+
+def _is_address(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
 
 
 class ClientSettings(_ApiToken):

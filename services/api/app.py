@@ -15,7 +15,9 @@ allowed), an unknown route (404) or method (405), a body over ``FUSEMAP_API_MAX_
 bare 500). A map query answers 503 only when no mapper is up, or when the mapper is busy and no
 earlier map of the job is kept (then with ``Retry-After``). With ``FUSEMAP_API_TOKEN`` set,
 requests that change state need ``Authorization: Bearer TOKEN`` (the OpenAPI ``bearer`` scheme).
-``FUSEMAP_API_CORS_ORIGINS`` lets browsers on those origins call the API.
+``FUSEMAP_API_CORS_ORIGINS`` lets browsers on those origins call the API. A request whose ``Host`` is
+not one of ``FUSEMAP_API_TRUSTED_HOSTS`` (default ``localhost``; an IP address always passes) is
+answered 400 with ``field`` ``host`` (:mod:`services.api.hosts`: DNS rebinding).
 
 Layout: ``routes/`` (one module per resource), ``deps.py`` (the shared dependencies),
 ``schemas.py`` (the request model, the answers' builders), ``coordinator_client.py`` (jobs, asked
@@ -42,6 +44,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi import HTTPException as FastAPIHTTPException
 from fastapi.openapi.utils import get_openapi
+from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
@@ -56,6 +59,7 @@ from services.api.errors import (
     BadRequest, BadSequence, CoordinatorDown, JobConflict, JobNotFound, MapperBusy, MapperDown, MapUnavailable,
     NoGroundTruth, RequestError, SourceNotFound, SourceRefused, TooManyJobs, Unauthorised,
 )
+from services.api.hosts import host_of, is_trusted, refusal
 from services.api.maps import MapReader
 from services.api.routes import exports, jobs, maps, system, viewer
 from services.api.schemas import BAD_VALUE, error_responses
@@ -145,8 +149,25 @@ async def http_error(request: Request, e: StarletteHTTPException) -> JSONRespons
     if e.status_code == 405:
         headers["Allow"] = ", ".join(allowed_methods(request))
         return error_json(405, f"{request.method} is not allowed on {request.url.path!r}", "method", headers)
+    unreadable = unreadable_body(e)
+    if unreadable:
+        return error_json(422, unreadable, "body", headers)
     field = "body" if e.status_code in (400, 413, 415) else ""
     return error_json(e.status_code, str(e.detail), field, headers)
+
+
+def unreadable_body(e: StarletteHTTPException) -> str | None:
+    """The problem of a JSON body FastAPI could not parse for a reason other than a syntax error:
+    it raises those as a 400, "There was an error parsing the body", the reason its cause. Nested
+    deeper than Python's parser recurses, or bytes that are not text: both are a body that is not
+    JSON the API reads, a 422 like a syntax error. None for any other error."""
+    if e.status_code != 400:
+        return None
+    if isinstance(e.__cause__, RecursionError):
+        return "the body is not JSON the API reads: it is nested too deeply (arrays or objects within each other)"
+    if isinstance(e.__cause__, UnicodeDecodeError):
+        return "the body is not valid JSON: it is not UTF-8 text"
+    return None
 
 
 ROUTE_METHODS = ("DELETE", "GET", "PATCH", "POST", "PUT")
@@ -235,6 +256,24 @@ class BodyLimit:
             return message
 
         await self.app(scope, limited, send)
+
+
+class TrustedHosts:
+    """ASGI middleware: a request whose ``Host`` is not one the API answers to
+    (``FUSEMAP_API_TRUSTED_HOSTS``, :mod:`services.api.hosts`) is answered 400 with the error body,
+    ``field`` ``host``, before any other layer sees it (DNS rebinding: docs/security.md)."""
+
+    def __init__(self, app, patterns: list[str]):
+        self.app, self.patterns = app, patterns
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        header = Headers(scope=scope).get("host")
+        host = host_of(header)
+        if host is not None and is_trusted(host, self.patterns):
+            return await self.app(scope, receive, send)
+        await error_json(400, refusal(header), "host")(scope, receive, send)
 
 
 async def count_requests(request: Request, call_next):
@@ -338,13 +377,15 @@ def create_app(settings: ApiSettings | None = None, *, bus: BusConfig | None = N
     app.state.metrics = Metrics("api", settings.instance_id())
     # middlewares, innermost first: BodyLimit (the routes read the body through it), CatchAll
     # answers what the routes raise, count_requests counts every answer (500s too), then CORS
-    # outermost (its preflight answers need nothing else)
+    # (its preflight answers need nothing else), and TrustedHosts outermost: no layer answers a
+    # host the API does not trust
     app.add_middleware(BodyLimit, max_bytes=settings.api_max_body_bytes)
     app.add_middleware(CatchAll)
     app.middleware("http")(count_requests)
     if settings.cors_origins():
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins(), allow_methods=["GET", "POST", "DELETE"],
                            allow_headers=["Authorization", "Content-Type", "Accept"], max_age=600)
+    app.add_middleware(TrustedHosts, patterns=settings.trusted_hosts())
     app.add_exception_handler(RequestError, domain_error)
     app.add_exception_handler(RequestValidationError, bad_request)
     app.add_exception_handler(StarletteHTTPException, http_error)

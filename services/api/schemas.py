@@ -51,8 +51,8 @@ ERROR_DESCRIPTIONS = {
     405: "the path does not take this method",
     409: "the job cannot do this in its state, or its source has no ground truth",
     413: "the request body is larger than FUSEMAP_API_MAX_BODY_BYTES",
-    422: "the body is not JSON, not an object, or a field is missing or of the wrong type; "
-         "or the sequence at the path cannot be read",
+    422: "the body is not JSON (malformed, nested too deeply, not UTF-8), not an object, or a field is missing "
+         "or of the wrong type; or the sequence at the path cannot be read",
     429: "FUSEMAP_JOBS_MAX_ACTIVE jobs are already queued or running; try again after Retry-After seconds",
     500: "a failure inside the API (logged under the answer's id)",
     503: "no map to give: the mapper has none for the job, no mapper is up, or the mapper is busy and no "
