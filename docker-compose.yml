@@ -24,6 +24,10 @@ services:
     # the REST plugin listens on the container's own loopback, for the health check only
     command: ["--config", "/etc/zenoh/router.json5", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
               "--rest-http-port", "127.0.0.1:8000"]
+    environment:
+      # zenohd's own default (z=info) plus each refused login and the connection it came on
+      # (docs/security.md, "Refused logins are logged")
+      RUST_LOG: "z=info,zenoh_transport::unicast::establishment::accept=debug,zenoh_link_tcp::unicast=debug"
     # access control and user/password authentication; the users' dictionary is a secret
     configs:
       - source: zenoh-router

@@ -308,6 +308,10 @@ def query_stack(args):
     from proto import FusedDetections, keys
     from services.api.app import create_app
     from services.mapper.main import MapperService
+    try:
+        from services.coordinator.main import CoordinatorService
+    except ImportError:                     # a tree (--tree) from before the coordinator: its API ran jobs
+        CoordinatorService = None
     from tests.conftest import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -316,6 +320,8 @@ def query_stack(args):
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["FUSEMAP_API_STATE_DIR"] = str(Path(tmp) / "api")
         mapper = MapperService(state_dir=Path(tmp) / "mapper", bus=bus, instance="bench-mapper")
+        coordinator = (CoordinatorService(bus=bus, jobs_state_dir=Path(tmp) / "jobs", instance="bench-coordinator")
+                       if CoordinatorService is not None else None)
         app = create_app(bus=bus, data_root=Path(tmp) / "data")
         server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=free_port(), log_level="error", lifespan="on"))
         thread = threading.Thread(target=server.run, daemon=True)
@@ -343,6 +349,8 @@ def query_stack(args):
             server.should_exit = True
             thread.join(timeout=10)
             session.close()
+            if coordinator is not None:
+                coordinator.close()
             mapper.close()
             router.close()
 

@@ -66,6 +66,9 @@ class JobCreated(_Model):
     id: str
     state: JobState
     url: str = Field(description="the job's path (under the prefix the request used)")
+    bridge_token: str | None = Field(
+        None, description="a live job's bridge token, given in this answer only: the bridge's end-of-stream "
+                          "control must carry it (docs/architecture.md, 'Live robots'); null for other jobs")
 
 
 class JobCancelled(_Model):

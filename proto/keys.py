@@ -44,13 +44,16 @@ def map_updates(job: str) -> str:
 
 
 def control(job: str) -> str:
+    """Where a live job's bridge publishes its end-of-stream (with the job's bridge token): read
+    by the coordinator alone, which checks it and passes it on to the mapper on :func:`lifecycle`."""
     return f"{PREFIX}/jobs/{check_id('job id', job)}/control"
 
 
 def lifecycle(job: str) -> str:
-    """Where a job's owner (the coordinator) publishes its ``cancel`` and ``delete`` controls:
-    a key of its own, so that only the owner's role may put on it (a bridge may put a job's
-    frames and end-of-stream on ``control``, never stop or delete it)."""
+    """Where a job's owner, the coordinator, publishes its controls (``start``, ``end-of-stream``,
+    ``cancel``, ``delete``) to fusion, the mapper and the source: a key of its own, so that only
+    the owner's role may put on it (a bridge may put a job's frames, and its end-of-stream on
+    :func:`control`, for the coordinator to check)."""
     return f"{PREFIX}/jobs/{check_id('job id', job)}/lifecycle"
 
 

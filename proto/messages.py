@@ -612,9 +612,12 @@ class MapSnapshot:
 
 
 CONTROL_ACTIONS = ("start", "end-of-stream", "cancel", "delete")    # delete: drop the job's map for good
-# the actions of a job's control key; cancel and delete travel on its lifecycle key (keys.lifecycle)
-STREAM_ACTIONS = ("start", "end-of-stream")
-LIFECYCLE_ACTIONS = ("cancel", "delete")
+# who may send which: the coordinator, a job's owner, sends every action on the job's lifecycle
+# key (only its role may put there); a live job's bridge sends its end-of-stream, with the job's
+# bridge token, on the job's control key, which only the coordinator reads (keys.control)
+COORDINATOR_ACTIONS = CONTROL_ACTIONS
+BRIDGE_ACTIONS = ("end-of-stream",)
+MAX_TOKEN = 256                                      # characters of a bridge token, at most
 
 
 @dataclass
@@ -624,6 +627,7 @@ class Control:
     options: dict = field(default_factory=dict)        # pipeline mode and its settings (start)
     frames: int | None = None                          # frames sent (end-of-stream): seqs 0 .. frames-1
     skip: np.ndarray | None = None                     # end-of-stream: seqs of those that will never come
+    token: str = ""                                    # a bridge's end-of-stream: the job's bridge token
     TYPE = "control"
 
     def encode(self) -> bytes:
@@ -632,6 +636,8 @@ class Control:
             body["frames"] = int(self.frames)
         if self.skip is not None:
             body["skip"] = np.asarray(self.skip, np.int64).reshape(-1)
+        if self.token:
+            body["token"] = self.token
         return encode(body)
 
     @classmethod
@@ -640,7 +646,13 @@ class Control:
         opts = f.map("options", optional=True)
         return cls(_job(f), f.str("action", choices=CONTROL_ACTIONS), dict(opts.body) if opts else {},
                    f.int("frames", lo=0, hi=MAX_SEQ, optional=True),
-                   f.array("skip", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True))
+                   f.array("skip", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True),
+                   f.str("token", optional=True, default="", check=_token))
+
+
+def _token(value: str) -> None:
+    if len(value) > MAX_TOKEN:
+        raise ValueError(f"{len(value)} characters, at most {MAX_TOKEN}")
 
 
 @dataclass

@@ -24,6 +24,9 @@ spec:
           # the REST plugin listens on the container's own loopback, for the probe only
           args: ["--config", "/etc/zenoh/router.json5", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
                  "--rest-http-port", "127.0.0.1:8000"]
+          env:
+            # zenohd's own default (z=info) plus each refused login and the connection it came on
+            - {name: RUST_LOG, value: "z=info,zenoh_transport::unicast::establishment::accept=debug,zenoh_link_tcp::unicast=debug"}
           ports:
             - {name: zenoh, containerPort: 7447, protocol: TCP}
           # access control (the ConfigMap below) and the users' dictionary (the Secret fusemap-zenoh)
@@ -238,7 +241,6 @@ data:
               "put"
             ],
             "key_exprs": [
-              "fusemap/jobs/*/control",
               "fusemap/jobs/*/lifecycle"
             ]
           },
@@ -254,7 +256,8 @@ data:
             "key_exprs": [
               "fusemap/jobs/*/fused",
               "fusemap/jobs/*/source",
-              "fusemap/jobs/*/errors"
+              "fusemap/jobs/*/errors",
+              "fusemap/jobs/*/control"
             ]
           },
           {
@@ -269,7 +272,8 @@ data:
             "key_exprs": [
               "fusemap/jobs/*/fused",
               "fusemap/jobs/*/source",
-              "fusemap/jobs/*/errors"
+              "fusemap/jobs/*/errors",
+              "fusemap/jobs/*/control"
             ]
           },
           {
@@ -384,7 +388,6 @@ data:
               "put"
             ],
             "key_exprs": [
-              "fusemap/jobs/*/control",
               "fusemap/jobs/*/frames",
               "fusemap/jobs/*/source"
             ]
@@ -516,7 +519,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/frames",
-              "fusemap/jobs/*/control"
+              "fusemap/jobs/*/lifecycle"
             ]
           },
           {
@@ -530,7 +533,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/frames",
-              "fusemap/jobs/*/control"
+              "fusemap/jobs/*/lifecycle"
             ]
           },
           {
@@ -659,7 +662,6 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/control",
               "fusemap/jobs/*/lifecycle",
               "fusemap/jobs/*/errors"
             ]
@@ -675,7 +677,6 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/control",
               "fusemap/jobs/*/lifecycle",
               "fusemap/jobs/*/errors"
             ]
@@ -918,8 +919,7 @@ data:
             "key_exprs": [
               "fusemap/jobs/*/fused",
               "fusemap/jobs/*/map/updates",
-              "fusemap/jobs/*/errors",
-              "fusemap/jobs/*/control"
+              "fusemap/jobs/*/errors"
             ]
           },
           {
@@ -934,8 +934,7 @@ data:
             "key_exprs": [
               "fusemap/jobs/*/fused",
               "fusemap/jobs/*/map/updates",
-              "fusemap/jobs/*/errors",
-              "fusemap/jobs/*/control"
+              "fusemap/jobs/*/errors"
             ]
           },
           {

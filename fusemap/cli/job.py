@@ -24,6 +24,7 @@ ID degraded: ...``, names the missing frames); 2 when it could not run, ``failed
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -66,6 +67,10 @@ def register(sub) -> None:
                      help="record the job's frames, detections and map over time for rerun (needs rerun-sdk)")
     job.add_argument("--timeout", type=float, default=1800.0, metavar="SECONDS",
                      help="give up waiting for the job after this long (exit 2; default: %(default)g)")
+    job.add_argument("--bridge-token-file", default=None, metavar="FILE",
+                     help="with --source live: write the job's id and bridge token there (mode 0600; one line, "
+                          "'JOB TOKEN'), for the robot bridge that feeds it (its end-of-stream must carry the "
+                          "token); without it they are printed on stderr")
     job.add_argument("--json", action="store_true",
                      help="print one JSON document on stdout instead of the table: the job as the API last gave "
                           "it, the map's URL, the evaluation (or null) and the files written")
@@ -97,16 +102,34 @@ def _unreachable(e: ApiUnreachable) -> JobError:
     return JobError(f"cannot reach the API at {e.url} ({e.reason}); is the stack up ('fusemap up')?")
 
 
-def _submit(api: Client, source: str, mode: str, options: dict) -> str:
-    """POST the job; its id. JobError when the API cannot be reached or refuses it."""
+def _submit(api: Client, source: str, mode: str, options: dict, token_file: str | None = None) -> str:
+    """POST the job; its id. JobError when the API cannot be reached or refuses it. A live job's
+    id and bridge token go to ``token_file`` (or stderr)."""
     try:
-        return api.create_job(source, mode, options).id
+        created = api.create_job(source, mode, options)
+        if created.bridge_token:
+            _hand_over(created.id, created.bridge_token, token_file)
+        return created.id
     except ApiUnreachable as e:
         raise _unreachable(e) from None
     except ApiError as e:
         raise JobError(f"job refused ({e.status}): {e.field}: {e.error}") from None
     except ClientError as e:
         raise JobError(f"job refused: {e}") from None
+
+
+def _hand_over(job_id: str, token: str, path: str | None) -> None:
+    """A live job's id and bridge token, for its bridge: written to ``path`` (created 0600, replaced
+    whole, so a bridge never reads half of it), or printed on stderr."""
+    if path is None:
+        print(f"live job {job_id}: bridge token {token}", file=sys.stderr, flush=True)
+        return
+    target = Path(path)
+    part = target.with_name(target.name + ".part")
+    fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{job_id} {token}\n")
+    os.replace(part, target)
 
 
 def _wait(api: Client, job_id: str, timeout: float, on_poll=None) -> JobDetail:
@@ -263,7 +286,7 @@ def run_job(args) -> int:
         recorder = None
         try:
             recorder = _recorder(args.rerun, settings.router, args.source) if args.rerun else None
-            job_id = _submit(api, args.source, args.mode, options)
+            job_id = _submit(api, args.source, args.mode, options, args.bridge_token_file)
             if recorder is not None:
                 recorder.follow(job_id)
             job = _wait(api, job_id, args.timeout, on_poll=recorder.poll if recorder is not None else None)

@@ -10,8 +10,12 @@ request) runs on small pools, one per kind of work, at most one of each kind in 
 
 For a scene or a sequence it asks a live instance of the source service (round robin) with a
 :class:`proto.SourceRequest`; the source's refusal (a path outside its data root, no such
-sequence, a broken one) is the request's error. For ``live`` it publishes the start control
-itself and waits for the mapper. At most ``max_active_jobs`` jobs are queued or running at once;
+sequence, a broken one) is the request's error. It publishes every job's controls (``start``,
+``end-of-stream``, ``cancel``, ``delete``) on the job's lifecycle key, which no other role may put
+on. A ``live`` job gets a bridge token, handed to its creator once: the bridge's end-of-stream on
+the job's control key counts only with it (compared in constant time) and with a frame count
+that covers every frame already fused; any other is refused, counted
+(``controls_refused_total``, by reason) and logged. At most ``max_active_jobs`` jobs are queued or running at once;
 ended jobs beyond the newest ``retain_jobs``, or ``retain_seconds`` after they ended, are deleted
 with their maps. A restarted coordinator has every job of its store; one that had not ended comes
 back ``failed`` (:data:`RESTARTED`) and its cancel control is published.
@@ -20,7 +24,9 @@ back ``failed`` (:data:`RESTARTED`) and its cancel control is published.
 from __future__ import annotations
 
 import dataclasses
+import hmac
 import logging
+import secrets
 import threading
 import time
 import uuid
@@ -42,7 +48,7 @@ from fusemap.runtime.bus import payload_bytes, publish
 from fusemap.runtime.liveness import LivenessTracker
 from fusemap.runtime.logs import log_event
 from fusemap.runtime.seq_ranges import compact_ranges
-from fusemap.runtime.wire import job_message, query_map
+from fusemap.runtime.wire import job_control, job_message, query_map
 from proto import Control, ErrorReply, FrameError, FusedProgress, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys
 
 log = logging.getLogger("fusemap.coordinator")
@@ -64,6 +70,7 @@ class Entry:
     polling: bool = False                       # a source poll is in flight
     busy: set = field(default_factory=set)    # kinds of blocking work in flight (map, poll, resend-N)
     pending: list = field(default_factory=list)   # actions that came while the job was being opened
+    bridge_token: str = ""                      # a live job's: its bridge's end-of-stream must carry it
 
 
 def source_error(reply: ErrorReply, source: str) -> Exception:
@@ -87,8 +94,10 @@ class JobCoordinator:
 
     def __init__(self, session, state_dir: str | Path | None = None, window: int = 4, timing: Timing | None = None,
                  source_wait: float = 5.0, source_timeout: float = 30.0, max_active_jobs: int = 4,
-                 retain_jobs: int = 0, retain_seconds: float = 0.0, map_query_timeout: float = 5.0):
+                 retain_jobs: int = 0, retain_seconds: float = 0.0, map_query_timeout: float = 5.0,
+                 metrics=None):
         self.session = session
+        self.metrics = metrics                  # fusemap.runtime.metrics.Metrics of the service, or None
         self.window, self.timing = window, timing or Timing()
         self.source_wait, self.source_timeout = source_wait, source_timeout
         self.max_active_jobs, self.retain_jobs, self.retain_seconds = max_active_jobs, retain_jobs, retain_seconds
@@ -111,7 +120,8 @@ class JobCoordinator:
         self._load()
         self._subs = [session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused),
                       session.declare_subscriber(keys.ALL_JOB_SOURCE, self._on_source_status),
-                      session.declare_subscriber(keys.ALL_JOB_ERRORS, self._on_frame_error)]
+                      session.declare_subscriber(keys.ALL_JOB_ERRORS, self._on_frame_error),
+                      session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_bridge_control)]
         self._ticker = threading.Thread(target=self._tick_loop, name="coordinator-ticker", daemon=True)
         self._ticker.start()
 
@@ -125,6 +135,7 @@ class JobCoordinator:
         entry = Entry(job, Delivery(self.timing, time.monotonic(), live=kind is SourceKind.LIVE))
         self._reserve(entry)
         if kind is SourceKind.LIVE:
+            entry.bridge_token = secrets.token_urlsafe(32)
             job.state, job.started = JobState.RUNNING, time.time()
             self._add(entry)
             self._publish_start(job)
@@ -136,9 +147,16 @@ class JobCoordinator:
                 self._opening.pop(job.id, None)
             raise
         if not job.ended:
+            self._publish_start(job)            # fusion asks for the settings of a frame that overtakes it
             job.state, job.started = JobState.RUNNING, time.time()
         self._add(entry)
         return job
+
+    def bridge_token(self, job_id: str) -> str:
+        """The bridge token of a live job ("" for any other): for its creator, once."""
+        with self.lock:
+            entry = self.entries.get(job_id)
+            return entry.bridge_token if entry is not None else ""
 
     def get(self, job_id: str) -> Job:
         """A job, also while its source is being opened (a fusion asking for its settings may
@@ -312,6 +330,39 @@ class JobCoordinator:
         if entry is not None:
             self._apply_status(entry, status)
 
+    def _on_bridge_control(self, sample) -> None:
+        """A live job's end-of-stream from a bridge (the job's control key): passed on to the
+        mapper when it carries the job's bridge token and a count that covers what was fused;
+        refused, counted and logged otherwise."""
+        key = str(sample.key_expr)
+        try:
+            msg = job_control(key, payload_bytes(sample))
+        except (ProtoError, ValueError) as e:
+            return self._refuse(key, "malformed", str(e))
+        with self.lock:
+            entry = self._live_entry(msg.job)
+            if entry is None:
+                return self._refuse(msg.job, "unknown", "no such job running")
+            if not entry.delivery.live:
+                return self._refuse(msg.job, "not-live", "the job streams from its source, whose end-of-stream is "
+                                                         "the coordinator's own")
+            if not hmac.compare_digest(msg.token.encode(), entry.bridge_token.encode()):
+                return self._refuse(msg.job, "token", "it does not carry the job's bridge token")
+            try:
+                actions = entry.delivery.bridge_end(msg.frames or 0, time.monotonic())
+            except dv.EndOfStreamRefused as e:
+                return self._refuse(msg.job, "count", str(e))
+            self._sync(entry)
+        log_event(log, logging.INFO, "live job's end-of-stream", job=msg.job, frames=msg.frames)
+        self._carry_out(entry, actions)
+
+    def _refuse(self, job: str, reason: str, words: str) -> None:
+        log_event(log, logging.WARNING, "end-of-stream refused", job=job, reason=reason, error=words)
+        if self.metrics is not None:
+            self.metrics.inc("controls_refused_total", reason=reason,
+                             help="bridge controls refused: malformed, unknown job, not live, no or a wrong "
+                                  "token, a count short of the frames fused")
+
     def _apply_status(self, entry: Entry, status: SourceStatus) -> None:
         """What a SourceStatus says of the job (from the instance streaming it only)."""
         job = entry.job
@@ -381,7 +432,8 @@ class JobCoordinator:
                 self._end(entry, a.state, a.error)
             elif isinstance(a, dv.PublishEndOfStream):
                 skip = np.asarray(a.skip, np.int64) if a.skip else None
-                self._publish(keys.control(job.id), Control(job.id, "end-of-stream", frames=a.frames, skip=skip).encode())
+                self._publish(keys.lifecycle(job.id), Control(job.id, "end-of-stream", frames=a.frames,
+                                                              skip=skip).encode())
             elif isinstance(a, dv.PublishCancel):
                 self._publish(keys.lifecycle(job.id), Control(job.id, "cancel").encode())
             elif isinstance(a, dv.QueryMap):
@@ -576,7 +628,7 @@ class JobCoordinator:
 
     def _publish_start(self, job: Job) -> None:
         options = {"mode": job.mode, **job.options.get("fusion", {})}
-        self._publish(keys.control(job.id), Control(job.id, "start", options).encode())
+        self._publish(keys.lifecycle(job.id), Control(job.id, "start", options).encode())
 
     def close(self) -> None:
         """Stop following the jobs (a job still running comes back failed when the coordinator

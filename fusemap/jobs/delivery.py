@@ -30,8 +30,10 @@ The phases of a scene's or a sequence's job:
     for ``map_timeout`` seconds fails the job.
 ``LIVE``
     a robot bridge streams: the map queried every ``live_poll`` seconds until it is complete (no
-    source to re-send from); no frame (fused or failed) for ``live_idle`` seconds ends the job
-    ``failed``, saying so, so a bridge that went away holds no slot for ever.
+    source to re-send from). The bridge's end-of-stream (:meth:`Delivery.bridge_end`, refused when
+    it announces fewer frames than have been fused) goes to the mapper, and again when a snapshot
+    says the mapper does not know it; no frame (fused or failed) for ``live_idle`` seconds ends the
+    job ``failed``, saying so, so a bridge that went away holds no slot for ever.
 ``CANCELLING``
     a user cancelled while the source streamed: its stream is told to stop, and the job ends
     ``cancelled`` when the source says it stopped (or ended, or failed), is gone, or after
@@ -241,7 +243,25 @@ class Delivery:
         self.frames_integrated = frames
         if complete:
             return self._settle(frames, missing)
-        return self._maybe_resend(missing, now) if self.phase is Phase.MAPPING else []
+        if self.phase is Phase.LIVE:
+            # after the bridge's end-of-stream, a mapper that does not know it (it restarted) gets it
+            # again; never more often (each restarts the mapper's grace clock)
+            lacks = missing is None and self.last_eos is not None and now - self.last_eos >= self.timing.eos_interval
+            return [self._eos(now)] if lacks else []
+        return self._maybe_resend(missing, now)
+
+    def bridge_end(self, frames: int, now: float) -> list:
+        """A live job's end-of-stream from its own bridge (the coordinator checked its token):
+        ``frames`` sent, seqs ``0 .. frames-1``, passed on to the mapper. Refused
+        (:class:`EndOfStreamRefused`) when it announces fewer frames than have already been fused
+        or failed: the map it would complete is truncated."""
+        if self.phase is not Phase.LIVE:
+            raise EndOfStreamRefused(f"the job is {self.phase.value}, not live")
+        seen = self.fused_seqs | self.failed_seqs
+        if seen and max(seen) >= frames:
+            raise EndOfStreamRefused(f"it announces {frames} frames, but seq {max(seen)} has already been fused")
+        self.frames_sent = frames
+        return [self._eos(now)]
 
     def cancel(self, now: float) -> list:
         """A user's cancel. While the source streams its stream is told to stop (``CANCELLING``
@@ -389,6 +409,10 @@ class Delivery:
             return error
         return (f"{error} ({len(self.failed_seqs)} frames failed in fusion, seqs {compact_ranges(self.failed_seqs)}; "
                 f"first error: {self.frame_error})")
+
+
+class EndOfStreamRefused(ValueError):
+    """A bridge's end-of-stream the delivery does not take (the words say why)."""
 
 
 UNNAMED = "lost on the way (the mapper does not say which)"

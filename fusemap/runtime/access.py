@@ -61,7 +61,7 @@ PASSWORD_BYTES = 32
 P = keys.PREFIX
 JOB = f"{P}/jobs/*"
 CONTROL, FRAMES, FUSED, ERRORS = f"{JOB}/control", f"{JOB}/frames", f"{JOB}/fused", f"{JOB}/errors"
-LIFECYCLE = f"{JOB}/lifecycle"                     # cancel and delete: the coordinator's alone
+LIFECYCLE = f"{JOB}/lifecycle"                     # every control the services obey: the coordinator's alone
 MAP, MAP_UPDATES, SOURCE_STATUS = f"{JOB}/map", f"{JOB}/map/updates", f"{JOB}/source"
 SOURCE_OPEN = f"{P}/source/*/open"
 COORDINATOR_JOBS = keys.COORDINATOR_JOBS
@@ -133,28 +133,29 @@ ROLES: dict[str, Role] = {r.name: r for r in (
                  subscribe=(MAP_UPDATES,), query=(COORDINATOR_JOBS, MAP, ALL_METRICS, SUPERVISORS),
                  watch=(keys.ALL_ALIVE, keys.ALL_WORKERS, SUPERVISORS)),
     service_role("coordinator", "the job coordinator: answers the API's job commands, opens sources and asks "
-                                "them to re-send, follows fused frames, frame errors and source statuses, "
-                                "publishes a job's start (live), end-of-stream again, cancel and delete controls",
-                 put=(CONTROL, LIFECYCLE), subscribe=(FUSED, SOURCE_STATUS, ERRORS),
+                                "them to re-send, follows fused frames, frame errors, source statuses and "
+                                "the live bridges' end-of-stream controls, publishes every job's start, "
+                                "end-of-stream, cancel and delete controls",
+                 put=(LIFECYCLE,), subscribe=(FUSED, SOURCE_STATUS, ERRORS, CONTROL),
                  query=(SOURCE_OPEN, SOURCE_STATUS, MAP), answer=(COORDINATOR_JOBS,), watch=(keys.ALL_ALIVE,)),
-    service_role("source", "the source service: streams a job's frames, its start and end-of-stream controls "
-                           "and its status; answers open requests and status queries",
-                 put=(CONTROL, FRAMES, SOURCE_STATUS), subscribe=(FUSED, LIFECYCLE, ERRORS),
+    service_role("source", "the source service: streams a job's frames and its status; answers open requests "
+                           "and status queries",
+                 put=(FRAMES, SOURCE_STATUS), subscribe=(FUSED, LIFECYCLE, ERRORS),
                  answer=(SOURCE_OPEN, SOURCE_STATUS)),
     service_role("fusion", "the fusion service: reads frames and controls, asks the detector workers (and the "
                            "coordinator for the settings of a job it has no start control of), publishes fused "
                            "detections and frame errors",
-                 put=(FUSED, ERRORS), subscribe=(FRAMES, CONTROL),
+                 put=(FUSED, ERRORS), subscribe=(FRAMES, LIFECYCLE),
                  query=(*(f"{keys.workers(k)}/infer" for k in keys.WORKER_KINDS), COORDINATOR_JOBS),
                  watch=tuple(keys.workers(k) for k in keys.WORKER_KINDS)),
     service_role("mapper", "the mapper: reads fused detections, controls and frame errors, publishes map "
                            "updates, answers map queries",
-                 put=(MAP_UPDATES,), subscribe=(FUSED, CONTROL, LIFECYCLE, ERRORS), answer=(MAP,)),
+                 put=(MAP_UPDATES,), subscribe=(FUSED, LIFECYCLE, ERRORS), answer=(MAP,)),
     _worker_role("detector2d"),
     _worker_role("detector3d"),
-    Role("bridge", "a live robot bridge: publishes the frames and the end-of-stream control of its jobs "
-                   "(any job id: give it only to the bridge), reads what comes back",
-         put=(FRAMES, CONTROL), subscribe=(FUSED, MAP_UPDATES, ERRORS, CONTROL), query=(MAP,)),
+    Role("bridge", "a live robot bridge: publishes the frames of its jobs and their end-of-stream (for the "
+                   "coordinator, which takes it only with the job's bridge token), reads what comes back",
+         put=(FRAMES, CONTROL), subscribe=(FUSED, MAP_UPDATES, ERRORS), query=(MAP,)),
     Role("supervisor", "the local stack's supervisor (fusemap up): its token and the queryable of its "
                        "processes' state",
          answer=(SUPERVISORS,), token=(SUPERVISORS,)),

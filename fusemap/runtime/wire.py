@@ -21,7 +21,7 @@ from proto import (
     Control, Detection2D, Detections2D, Detections3D, ErrorReply, FrameMessage, FusedDetections, MapObject,
     MapSnapshot, MapUpdate, ProtoError,
 )
-from proto.messages import LIFECYCLE_ACTIONS, STREAM_ACTIONS
+from proto.messages import BRIDGE_ACTIONS, COORDINATOR_ACTIONS
 from proto import keys
 from proto.messages import MapObjectRows
 
@@ -234,13 +234,13 @@ def job_message(cls, key: str, payload: bytes):
 
 
 def job_control(key: str, payload: bytes) -> Control:
-    """A Control of a job's ``control`` or ``lifecycle`` key (:func:`job_message`), whose action
-    that key carries: ``start`` and ``end-of-stream`` on ``control``, ``cancel`` and ``delete`` on
-    ``lifecycle`` (which only the coordinator may put on); any other is refused (ProtoError naming
-    ``action``)."""
+    """A Control of a job's ``lifecycle`` or ``control`` key (:func:`job_message`), whose action
+    that key carries: every action on ``lifecycle`` (which only the coordinator may put on), only
+    ``end-of-stream`` on ``control`` (a live job's bridge, to the coordinator); any other is
+    refused (ProtoError naming ``action``)."""
     msg = job_message(Control, key, payload)
     lifecycle = key.rsplit("/", 1)[-1] == "lifecycle"
-    allowed = LIFECYCLE_ACTIONS if lifecycle else STREAM_ACTIONS
+    allowed = COORDINATOR_ACTIONS if lifecycle else BRIDGE_ACTIONS
     if msg.action not in allowed:
         raise ProtoError("action", f"{msg.action!r} is not taken on a job's {'lifecycle' if lifecycle else 'control'} "
                                    f"key (only {', '.join(allowed)})")

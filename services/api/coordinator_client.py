@@ -32,11 +32,15 @@ class CoordinatorClient:
 
     def ask(self, command: JobCommand, timeout: float | None = None) -> list[Job]:
         """The jobs the coordinator answers ``command`` with (RequestError when it refuses)."""
+        return [job_from_record(r) for r in self.records(command, timeout)]
+
+    def records(self, command: JobCommand, timeout: float | None = None) -> list[dict]:
+        """The job records the coordinator answers ``command`` with (RequestError when it refuses)."""
         problem = None
         for reply in self.session.get(keys.COORDINATOR_JOBS, payload=command.encode(),
                                       timeout=timeout or self.timeout):
             if reply.ok is not None:
-                return [job_from_record(r) for r in JobReply.decode(payload_bytes(reply.ok)).jobs]
+                return JobReply.decode(payload_bytes(reply.ok)).jobs
             try:
                 err = ErrorReply.decode(payload_bytes(reply.err))
             except (ProtoError, ValueError):          # zenoh's own: a timeout
@@ -48,8 +52,11 @@ class CoordinatorClient:
         raise CoordinatorDown() if problem is None else CoordinatorDown(
             f"the job coordinator did not answer in time ({problem}); try again")
 
-    def create(self, source: str, mode: str, options: dict) -> Job:
-        return self.ask(JobCommand("create", source=source, mode=mode, options=options))[0]
+    def create(self, source: str, mode: str, options: dict) -> tuple[Job, str]:
+        """The new job, and its bridge token ("" unless the job is live: its bridge's end-of-stream
+        must carry it; the coordinator gives it in this reply only)."""
+        (record,) = self.records(JobCommand("create", source=source, mode=mode, options=options))
+        return job_from_record(record), str(record.get("bridge_token", ""))
 
     def get(self, job_id: str) -> Job:
         return self.ask(JobCommand("get", known_id(job_id)), timeout=min(self.timeout, 5.0))[0]

@@ -43,7 +43,7 @@ class CoordinatorService(Service):
         self.coordinator = JobCoordinator(self.session, state_dir=s.jobs_state_dir, window=s.job_window,
                                           timing=timing, max_active_jobs=s.jobs_max_active,
                                           retain_jobs=s.jobs_retain, retain_seconds=s.jobs_retain_seconds,
-                                          **coordinator_options)
+                                          metrics=self.metrics, **coordinator_options)
         self.answering = ThreadPoolExecutor(8, thread_name_prefix="commands")
         self.declare(self.session.declare_queryable(keys.COORDINATOR_JOBS, self._on_command))
         self.announce()
@@ -74,7 +74,9 @@ class CoordinatorService(Service):
         """The reply to one command (RequestError when it is refused)."""
         c = self.coordinator
         if command.action == "create":
-            return JobReply([job_record(c.create(command.source, command.mode or "fused+propsel", command.options))])
+            job = c.create(command.source, command.mode or "fused+propsel", command.options)
+            token = c.bridge_token(job.id)          # a live job's, for its creator only: in no other reply
+            return JobReply([{**job_record(job), **({"bridge_token": token} if token else {})}])
         if command.action == "list":
             if command.state and command.state not in {s.value for s in JobState}:
                 raise BadRequest("state", f"{command.state!r} is not a job state")

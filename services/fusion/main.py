@@ -2,8 +2,8 @@
 
     python -m services.fusion.main
 
-Subscribes ``fusemap/jobs/*/frames`` and ``fusemap/jobs/*/control`` (a job's start control
-carries its pipeline mode and fusion settings). For each frame it sends the frame to one live
+Subscribes ``fusemap/jobs/*/frames`` and ``fusemap/jobs/*/lifecycle`` (a job's start control,
+from the coordinator, carries its pipeline mode and fusion settings). For each frame it sends the frame to one live
 worker of each branch its mode needs (load-balanced, re-sent on timeout or a lost worker: see
 ``fusemap.runtime.dispatch.Dispatcher``), waits for both up to the branch deadline (settings:
 :class:`fusemap.runtime.settings.FusionServiceSettings`), fuses what it has (a late branch is recorded in the message's ``late``) and publishes
@@ -80,7 +80,7 @@ class FusionService(Service):
         self.fusing: set[tuple[str, int]] = set()               # (job, seq) of the frames being fused now
         self.replay: OrderedDict[tuple[str, int], bytes] = OrderedDict()   # (job, seq) -> its fused message, oldest first
         self.replay_bytes = 0
-        self.declare(self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control))
+        self.declare(self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control))
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame))
         self.announce()
 

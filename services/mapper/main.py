@@ -2,7 +2,8 @@
 
     python -m services.mapper.main
 
-Subscribes ``fusemap/jobs/*/fused`` and ``fusemap/jobs/*/control``; answers
+Subscribes ``fusemap/jobs/*/fused`` and ``fusemap/jobs/*/lifecycle`` (the coordinator's controls:
+start, end-of-stream, cancel, delete; a bridge's control never reaches it); answers
 ``fusemap/jobs/{job}/map`` with the current MapSnapshot (with the selector parameters
 ``provenance`` and ``trajectory``, also where each object came from and the camera poses:
 ``fusemap.runtime.wire.map_selector``); publishes MapUpdate on ``fusemap/jobs/{job}/map/updates``
@@ -18,7 +19,7 @@ Completion goes by seqs, not counts (the delivery protocol: ``Control.skip`` and
 end-of-stream control announces the seqs ``0 .. frames-1`` less its ``skip`` (frames that will
 never come); the map completes once every announced seq is integrated, or
 ``FUSEMAP_MAPPER_GRACE`` seconds after the last end-of-stream it received with the frames it has
-(a live bridge has nobody to re-send). An end-of-stream received again (the API's runner
+(a live bridge has nobody to re-send). An end-of-stream received again (the coordinator
 re-publishes it while it waits) replaces the expectation of an incomplete map and restarts the
 grace clock; a complete map ignores it. The expectation is not saved: a restarted mapper learns
 it from the next end-of-stream. The snapshot's ``missing`` is None before an end-of-stream;
@@ -90,7 +91,6 @@ class MapperService(Service):
         self._answers: dict[str, dict] = {}                  # job -> its last snapshots, encoded (_answer)
         self._load()
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused))
-        self.declare(self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control))
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control))
         self.declare(self.session.declare_queryable(keys.ALL_JOB_MAPS, self._on_map_query))
         self._failing: set[tuple[str, str]] = set()        # (loop, job) whose failure was logged

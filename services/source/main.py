@@ -2,7 +2,7 @@
 
     python -m services.source.main
 
-The API's job runner asks one instance, on ``fusemap/source/{instance}/open``, with a
+The job coordinator asks one instance, on ``fusemap/source/{instance}/open``, with a
 :class:`proto.SourceRequest`: a scene name (``office:2``, rendered once into the data root's
 ``cache/synthetic/`` folder) or a sequence path under the data root (any layout
 ``fusemap.sequence.open_sequence`` reads). The request is checked at once, before anything is
@@ -21,13 +21,14 @@ Resource cap: a job's frames x width x height may not exceed ``FUSEMAP_SOURCE_MA
 naming ``source``; the message states the cap and the variable.
 
 Then, on a thread of its own, the job's stream: the synthetic scene is rendered if it is not
-cached, the start control (mode and fusion options) is published on the job's control key, then
-the frames (uint16-millimetre depth) on ``fusemap/jobs/{job}/frames`` with back-pressure (at
-most ``window`` frames sent and not yet seen on ``fusemap/jobs/{job}/fused``), then the
-end-of-stream control with the number of frames sent. Frames carry ``seq`` 0..N-1, their
+cached, then the frames (uint16-millimetre depth) are published on ``fusemap/jobs/{job}/frames``
+with back-pressure (at most ``window`` frames sent and not yet seen on
+``fusemap/jobs/{job}/fused``), then the status ``ended`` with the number of frames sent. The
+source publishes no control: the coordinator publishes the job's start and its end-of-stream
+(from this status) on the job's lifecycle key, the only one fusion and the mapper obey. Frames carry ``seq`` 0..N-1, their
 position in the sequence (a recording's own numbers may have gaps; the delivery contract
 expects 0..N-1). The stream fails when no frame is fused for ``stall_timeout`` seconds while
-the window is full; a cancel control on the job's key stops it, also while the scene is being
+the window is full; a cancel control on the job's lifecycle key stops it, also while the scene is being
 rendered (the renderer is asked before each frame, so a cancel takes about one frame's render
 time; a cancelled or failed rendering leaves no ``sequence.json``, so it is never taken for a
 complete cache and the next job renders it again). Every change (opened, each frame sent,
@@ -37,7 +38,7 @@ which this service also answers as a queryable.
 Re-send (the delivery protocol, ``docs/architecture.md``): a SourceRequest with ``seqs`` asks
 for those frames of the job again, from the same source (the synthetic cache or the
 sequence). They are published with back-pressure (counting the fused messages of those seqs),
-with no start control and no end-of-stream; the job's stream keeps its state and
+and the job's stream keeps its state and
 ``frames_sent``, and its SourceStatus answers the query and is published again once the
 re-send is done. Any instance may be asked: one that never streamed the job (say, after a
 restart) opens the source then, checking it as for a new job, and reports the job ``ended``
@@ -72,7 +73,7 @@ from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import SourceServiceSettings
 from fusemap.runtime.wire import frame_message, job_control
 from fusemap.types.units import parse_size
-from proto import Control, ErrorReply, FrameError, FusedProgress, ProtoError, SourceRequest, SourceStatus, keys
+from proto import ErrorReply, FrameError, FusedProgress, ProtoError, SourceRequest, SourceStatus, keys
 
 SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time", "window", "fusion"}
 DEFAULT_SIZE = "320x240"         # a scene's frame size when the job names none
@@ -355,13 +356,10 @@ class SourceService(Service):
             stream.ground_truth = seq.ground_truth
             if stream.cancel.is_set():
                 raise Cancelled()
-            self._publish(keys.control(request.job),
-                          Control(request.job, "start", {"mode": request.mode, **request.options.get("fusion", {})}).encode())
             stream.state = "streaming"
             self._announce(stream)
             if not self._send_frames(stream, seq):
                 raise Cancelled()
-            self._publish(keys.control(request.job), Control(request.job, "end-of-stream", frames=stream.frames_sent).encode())
             self.metrics.inc("jobs_streamed_total", help="jobs streamed to their end")
             self._finish(stream, "ended")
         except Cancelled:

@@ -73,7 +73,7 @@ class StandInJobs:
         self.created.append((source, mode, options))
         job = Job(id="new1", source=source, source_kind=SourceKind.LIVE, mode=mode, options=options or {})
         self.records[job.id] = job
-        return job
+        return job, "a-bridge-token"
 
     def cancel(self, job_id):
         return self.get(job_id)

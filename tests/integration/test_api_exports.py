@@ -26,7 +26,8 @@ from tests.conftest import free_port
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes, publish, wait_for
 from fusemap.sim.world import World
 from fusemap.types import CLASS_LIST
-from proto import Control, FrameMessage, FusedDetections, keys
+from fusemap.runtime.bridge import LiveBridge
+from proto import FrameMessage, FusedDetections, keys
 from tests.conftest import view_of
 from tests.waiting import wait_until
 from services.api.app import create_app
@@ -168,22 +169,20 @@ def test_the_exports_take_the_objects_filters_and_errors(api, live_map):
 
 
 class Bridge(threading.Thread):
-    """A robot bridge for the live job ``fusemap job --source live`` creates: once a new job is
-    listed, it publishes three rendered office:5 frames and the end of the stream."""
+    """A robot bridge for the live job ``fusemap job --source live --bridge-token-file FILE``
+    creates: once the file holds the job's id and bridge token, it publishes three rendered
+    office:5 frames and the end of the stream (with the token)."""
 
-    def __init__(self, client: httpx.Client, session, n: int = 3):
+    def __init__(self, client: httpx.Client, session, token_file, n: int = 3):
         super().__init__(daemon=True)
-        self.client, self.session, self.n, self.job = client, session, n, None
-        self.before = self._ids()
-
-    def _ids(self) -> set[str]:
-        return {j["id"] for j in self.client.get("/jobs").json()["jobs"]}
+        self.client, self.session, self.token_file, self.n, self.job = client, session, token_file, n, None
 
     def run(self) -> None:
         from fusemap.runtime.wire import frame_message
 
-        assert wait_for(lambda: bool(self._ids() - self.before), 30)
-        (self.job,) = self._ids() - self.before
+        assert wait_for(self.token_file.exists, 30)
+        self.job, token = self.token_file.read_text().split()
+        bridge = LiveBridge(self.session, self.job, token)
         wait_until(lambda: mapper_heard_the_start(self.client, self.job), 30, what=f"the mapper's map of {self.job}")
         # the recorder is listening: a publisher of the job's map updates, whose one subscriber
         # here is the recorder (declared after its frames and fused ones), sees it matched
@@ -193,8 +192,8 @@ class Bridge(threading.Thread):
         finally:
             updates.undeclare()
         for frame in World.build(SCENE, 0, "day").frames(self.n, 64, 48):
-            publish(self.session, keys.frames(self.job), frame_message(self.job, frame).encode())
-        publish(self.session, keys.control(self.job), Control(self.job, "end-of-stream", frames=self.n).encode())
+            bridge.send(frame_message(self.job, frame))
+        bridge.end()
 
 
 def test_fusemap_job_writes_the_files_and_records_the_bus(api, tmp_path, monkeypatch, capsys):
@@ -205,13 +204,15 @@ def test_fusemap_job_writes_the_files_and_records_the_bus(api, tmp_path, monkeyp
     monkeypatch.setenv("FUSEMAP_ROUTER", api.router)
     out, rrd = tmp_path / "out", tmp_path / "job.rrd"
     with httpx.Client(base_url=str(api.base_url), timeout=30) as own:       # the bridge's own connection
-        bridge = Bridge(own, api.session)
+        token_file = tmp_path / "bridge-token"
+        bridge = Bridge(own, api.session, token_file)
         bridge.start()
         code = main(["job", "--api", str(api.base_url), "--source", "live", "--out", str(out), "--rerun", str(rrd),
-                     "--timeout", "120"])
+                     "--timeout", "120", "--bridge-token-file", str(token_file)])
         bridge.join(30)
     printed = capsys.readouterr()
     assert code == 0, printed.err
+    assert token_file.stat().st_mode & 0o777 == 0o600 and "bridge token" not in printed.err
     assert "no bus" not in printed.err
     assert f"wrote {rrd} (3 frames, 3 detection sets," in printed.out
     final = api.get(f"/jobs/{bridge.job}/map/objects").json()

@@ -131,7 +131,7 @@ def test_the_map_reader_decodes_a_snapshot_once_while_it_is_unchanged(bus_config
     session = bus()
     reader = MapReader(session, query_timeout=5.0, kept_timeout=1.0)
     try:
-        publish(session, keys.control("j1"), Control("j1", "start", {"mode": "3d"}).encode())
+        publish(session, keys.lifecycle("j1"), Control("j1", "start", {"mode": "3d"}).encode())
         publish(session, keys.fused("j1"), fused(0))
         first = wait_until(lambda: reader.map("j1") if "j1" in mapper.maps and mapper.maps["j1"].frames == 1 else None,
                            10, what="the mapper's map of j1 with frame 0")

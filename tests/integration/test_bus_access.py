@@ -2,9 +2,10 @@
 (deploy/zenoh/router.json5: user/password authentication, access control with default deny), on a
 free loopback port with freshly generated passwords: sessions without the right credentials
 cannot connect; the mapper, authenticated as its role, builds a map from fused frames a
-fusion-role session publishes; a session authenticated as another role (a detector worker) can
-connect, but its fused frames and end-of-stream controls never reach the mapper, while the same
-messages from the roles that own those keys, sent right after, do."""
+fusion-role session publishes; a session authenticated as another role (a detector worker, the
+API, the source) can connect, but its fused frames and end-of-stream controls never reach the
+mapper, while the same messages from the roles that own those keys (fusion, the coordinator),
+sent right after, do; a live job ends only by its own bridge's end-of-stream."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ import pytest
 from fusemap.runtime.access import ROLES, write_credentials
 from fusemap.runtime.bus import BusConfig, open_router, open_session, payload_bytes, wait_for
 from fusemap.runtime.settings import ServiceSettings, SettingsError
-from proto import Control, keys
+from proto import Control, JobCommand, JobReply, keys
+from services.coordinator.main import CoordinatorService
 from services.mapper.main import MapperService
 from tests.conftest import free_port, session_factory
 from tests.waiting import assert_stays
@@ -70,6 +72,7 @@ def test_only_the_roles_that_own_a_key_reach_the_mapper(secured, login, tmp_path
     mapper = MapperService(state_dir=tmp_path / "maps", mapper_grace=30, bus=as_role(secured, "mapper"), instance="m1")
     try:
         fusion, source, api, detector = login("fusion"), login("source"), login("api"), login("detector2d")
+        coordinator = login("coordinator")
         # the authorised flow: fused frames from the fusion role are integrated (the first put is
         # repeated until the router has learned the mapper's subscriber)
         assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or
@@ -82,11 +85,12 @@ def test_only_the_roles_that_own_a_key_reach_the_mapper(secured, login, tmp_path
         # another role's puts on keys it does not own: dropped by the router
         detector.put(keys.fused("job1"), _fused("job1", 2))
         detector.put(keys.fused("forged"), _fused("forged", 0))
-        detector.put(keys.control("job1"), Control("job1", "end-of-stream", frames=2).encode())
-        detector.put(keys.control("forged"), Control("forged", "end-of-stream", frames=0).encode())
-        detector.put(keys.control("forged"), Control("forged", "start").encode())
+        detector.put(keys.lifecycle("job1"), Control("job1", "end-of-stream", frames=2).encode())
+        detector.put(keys.lifecycle("forged"), Control("forged", "end-of-stream", frames=0).encode())
+        detector.put(keys.lifecycle("forged"), Control("forged", "start").encode())
         api.put(keys.fused("forged2"), _fused("forged2", 0))        # the API sends neither controls nor fused frames
-        api.put(keys.control("job1"), Control("job1", "end-of-stream", frames=2).encode())
+        api.put(keys.lifecycle("job1"), Control("job1", "end-of-stream", frames=2).encode())
+        source.put(keys.lifecycle("job1"), Control("job1", "end-of-stream", frames=2).encode())   # the coordinator's
         # what is tested is that nothing arrives: a dropped put leaves no trace to wait for, so the
         # mapper is watched for SETTLE seconds and must not change
         assert_stays(lambda: mapper.metrics.get("frames_integrated_total") == 2 and set(mapper.maps) == {"job1"}
@@ -99,7 +103,7 @@ def test_only_the_roles_that_own_a_key_reach_the_mapper(secured, login, tmp_path
         # the same messages from the roles that own the keys, right after, arrive
         fusion.put(keys.fused("job1"), _fused("job1", 2))
         assert wait_for(lambda: mapper.metrics.get("frames_integrated_total") == 3, 10)
-        source.put(keys.control("job1"), Control("job1", "end-of-stream", frames=3).encode())
+        coordinator.put(keys.lifecycle("job1"), Control("job1", "end-of-stream", frames=3).encode())
         assert wait_for(lambda: mapper.maps["job1"].complete, 10)
         snap = _snapshot(api, "job1")
         assert snap.complete and snap.frames == 3 and set(mapper.maps) == {"job1"}
@@ -174,18 +178,69 @@ def test_every_role_of_the_router_config_has_a_password_file(secured):
 def test_only_the_coordinator_cancels_or_deletes_a_job(secured, login, tmp_path):
     """Issue 30: a bridge's session could cancel any job and delete a completed job's map. Cancel
     and delete travel on a job's `lifecycle` key, which only the coordinator role may put on (the
-    router drops anyone else's), and the mapper obeys neither on the `control` key a bridge may
-    use (defence in depth)."""
+    router drops anyone else's); the mapper does not read the `control` key a bridge may use (the
+    coordinator alone does, and takes there only a live job's end-of-stream with its token)."""
     mapper = MapperService(state_dir=tmp_path / "maps", mapper_grace=30, bus=as_role(secured, "mapper"), instance="m1")
     try:
         fusion, bridge, coordinator = login("fusion"), login("bridge"), login("coordinator")
         assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or "job1" in mapper.maps, 10,
                         interval=0.3)
         bridge.put(keys.lifecycle("job1"), Control("job1", "delete").encode())      # dropped by the router
-        bridge.put(keys.control("job1"), Control("job1", "delete").encode())        # refused by the mapper
-        assert wait_for(lambda: mapper.metrics.get("bad_messages_total", key="control") == 1, 10)
+        bridge.put(keys.control("job1"), Control("job1", "delete").encode())        # the mapper does not read it
         assert_stays(lambda: "job1" in mapper.maps, SETTLE, what="job1's map kept despite the bridge's deletes")
         coordinator.put(keys.lifecycle("job1"), Control("job1", "delete").encode())
         assert wait_for(lambda: "job1" not in mapper.maps, 10)                       # its owner's delete arrives
     finally:
         mapper.close()
+
+
+def _create_live(api, mode: str = "3d") -> dict:
+    """A live job made as the API makes it (a JobCommand to the coordinator): its record, with
+    the bridge token only its creator is given."""
+    replies = []
+    assert wait_for(lambda: replies.extend(r for r in api.get(keys.COORDINATOR_JOBS, timeout=5, payload=JobCommand(
+        "create", source="live", mode=mode).encode()) if r.ok) or replies, 10)
+    (record,) = JobReply.decode(payload_bytes(replies[0].ok)).jobs
+    return record
+
+
+def test_only_its_own_bridge_ends_a_live_job(secured, login, tmp_path):
+    """Issue 30, failure 1 and per-job authority: any bridge session could end any job with one
+    end-of-stream on its control key (and a forged count made a truncated map). Now a job's
+    control key is read by the coordinator alone: a live job's end-of-stream counts only with the
+    job's bridge token (handed out once, to the job's creator) and a frame count that covers every
+    frame already fused; anything else is refused, counted and logged. The mapper hears an
+    end-of-stream only from the coordinator, on the job's lifecycle key."""
+    coordinator = CoordinatorService(bus=as_role(secured, "coordinator"), jobs_state_dir=tmp_path / "jobs",
+                                     delivery={"live_poll": 0.2})
+    mapper = MapperService(state_dir=tmp_path / "maps", mapper_grace=1.0, bus=as_role(secured, "mapper"),
+                           instance="m1")
+    try:
+        api, fusion, owner, other = login("api"), login("fusion"), login("bridge"), login("bridge")
+        record = _create_live(api)
+        job, token = record["id"], record["bridge_token"]
+        assert len(token) >= 32 and "bridge_token" not in coordinator.run(JobCommand("get", job)).jobs[0]
+        assert wait_for(lambda: fusion.put(keys.fused(job), _fused(job, 0)) or job in mapper.maps, 10, interval=0.3)
+        for seq in (1, 2, 3):
+            fusion.put(keys.fused(job), _fused(job, seq))
+        assert wait_for(lambda: mapper.maps[job].frames == 4, 10)
+
+        def refused(reason):
+            return coordinator.metrics.get("controls_refused_total", reason=reason)
+
+        other.put(keys.control(job), Control(job, "end-of-stream", frames=2).encode())                  # no token
+        other.put(keys.control(job), Control(job, "end-of-stream", frames=2, token="x" * 32).encode())  # not its token
+        other.put(keys.lifecycle(job), Control(job, "end-of-stream", frames=2).encode())   # dropped by the router
+        owner.put(keys.control(job), Control(job, "end-of-stream", frames=2, token=token).encode())  # seq 3 is fused
+        assert wait_for(lambda: refused("token") == 2 and refused("count") == 1, 10)
+        assert_stays(lambda: job not in mapper.expected and coordinator.coordinator.get(job).state == "running",
+                     SETTLE, what="the live job running, the mapper told no end-of-stream")
+
+        owner.put(keys.control(job), Control(job, "end-of-stream", frames=4, token=token).encode())
+        assert wait_for(lambda: coordinator.coordinator.get(job).ended, 15)
+        done = coordinator.coordinator.get(job)
+        assert (done.state, done.frames_integrated, done.error) == ("completed", 4, None)
+        assert mapper.maps[job].complete
+    finally:
+        mapper.close()
+        coordinator.close()

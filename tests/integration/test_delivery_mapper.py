@@ -38,7 +38,7 @@ def _fused(job: str, seq: int) -> bytes:
 
 
 def _eos(session, job: str, frames: int, skip=None) -> None:
-    publish(session, keys.control(job), Control(job, "end-of-stream", frames=frames,
+    publish(session, keys.lifecycle(job), Control(job, "end-of-stream", frames=frames,
                                                 skip=None if skip is None else np.array(skip, np.int64)).encode())
 
 
@@ -92,7 +92,7 @@ def test_a_killed_mapper_process_names_the_frames_it_lost_and_completes_when_the
     first = _mapper_process(router, tmp_path, "mp-1")
     try:
         assert isinstance(_ask_until_answered(client, job), ErrorReply)     # up, no map yet
-        publish(client, keys.control(job), Control(job, "start").encode())   # the start saves the (empty) map
+        publish(client, keys.lifecycle(job), Control(job, "start").encode())   # the start saves the (empty) map
         assert wait_for(lambda: isinstance(_ask(client, job), MapSnapshot), 10)
         for seq in range(6):
             publish(client, keys.fused(job), _fused(job, seq))
@@ -366,9 +366,9 @@ def test_a_control_whose_job_is_not_its_keys_is_refused(bus_config, bus, tmp_pat
         assert wait_for(lambda: _ask(client, "victim") is not None, 20)
         publish(client, keys.fused("victim"), _fused("victim", 0))
         assert wait_for(lambda: "victim" in mapper.maps and mapper.maps["victim"].frames == 1, 10)
-        publish(client, keys.control("other"), Control("victim", action, frames=1 if action == "end-of-stream"
+        publish(client, keys.lifecycle("other"), Control("victim", action, frames=1 if action == "end-of-stream"
                                                        else None).encode())
-        assert wait_for(lambda: mapper.metrics.get("bad_messages_total", key="control") == 1, 10)
+        assert wait_for(lambda: mapper.metrics.get("bad_messages_total", key="lifecycle") == 1, 10)
         assert "victim" not in mapper.expected and not mapper.maps["victim"].complete and "other" not in mapper.maps
     finally:
         mapper.close()

@@ -71,7 +71,7 @@ def _start(session, fusion: FusionService, job: str, mode: str, **options) -> No
     """Publish the job's start control (the mode and fusion ``options``) until fusion has it (its
     subscription may take a moment to reach the router)."""
     def started() -> bool:
-        publish(session, keys.control(job), Control(job, "start", {"mode": mode, **options}).encode())
+        publish(session, keys.lifecycle(job), Control(job, "start", {"mode": mode, **options}).encode())
         return wait_for(lambda: job in fusion.job_settings, 0.2)
 
     assert wait_for(started, 10)
@@ -137,7 +137,7 @@ def test_a_frame_that_overtakes_its_start_control_is_fused_in_the_jobs_mode(serv
 
     assert wait_for(sent, 10)                                 # fusion holds the frame, no start yet
     assert "early" not in services.job_settings and fused.seqs() == []
-    publish(session, keys.control("early"), Control("early", "start", {"mode": "3d"}).encode())
+    publish(session, keys.lifecycle("early"), Control("early", "start", {"mode": "3d"}).encode())
     assert wait_for(lambda: fused.seqs() == [frame.seq], 60), fused.seqs()
     _valid(fused.messages[0], "early", frame.seq, "3d")
     assert "detector2d" not in fused.messages[0].timings      # the 3d mode asks the 3D branch only

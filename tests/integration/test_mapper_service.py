@@ -41,7 +41,7 @@ def test_mapper_builds_serves_persists_and_survives_bad_messages(bus_config, bus
     updates = []
     client.declare_subscriber(keys.map_updates("job1"), lambda s: updates.append(MapUpdate.decode(payload_bytes(s))))
     try:
-        client.put(keys.control("job1"), Control("job1", "start").encode())
+        client.put(keys.lifecycle("job1"), Control("job1", "start").encode())
         client.put(keys.fused("job1"), b"\x00garbage")                          # malformed: skipped
         for seq in range(3):
             client.put(keys.fused("job1"), _fused("job1", seq))
@@ -56,7 +56,7 @@ def test_mapper_builds_serves_persists_and_survives_bad_messages(bus_config, bus
         snap = _snapshot(client, "job1")
         assert snap.frames == 5 and not snap.complete and len(snap.objects) == 2
         assert snap.missing is None                                             # no end-of-stream yet
-        client.put(keys.control("job1"), Control("job1", "end-of-stream", frames=5).encode())
+        client.put(keys.lifecycle("job1"), Control("job1", "end-of-stream", frames=5).encode())
         assert wait_for(lambda: _snapshot(client, "job1").complete, 10)
         snap = _snapshot(client, "job1")
         assert snap.missing.tolist() == []
@@ -95,7 +95,7 @@ def test_a_restarted_mapper_moves_old_json_maps_in_and_skips_damaged_rows(bus_co
         assert sorted(mapper.maps) == ["old1"]
         assert [o.id for o in _snapshot(client, "old1").objects] == sorted(old.objects)
         for job in ("job2", "job3"):
-            client.put(keys.control(job), Control(job, "start").encode())
+            client.put(keys.lifecycle(job), Control(job, "start").encode())
             for seq in range(4):
                 client.put(keys.fused(job), _fused(job, seq, at=(0.0, 0.0, 0.45)))
                 client.put(keys.fused(job), _fused(job, seq, "table", at=(3.0, 0.0, 0.4)))   # the same seq: ignored
@@ -146,7 +146,7 @@ def test_the_map_query_answers_the_kept_snapshot_until_the_map_changes(bus_confi
         assert wait_for(lambda: mapper.metrics.get("frames_integrated_total") == 2, 10)
         later = MapSnapshot.decode(raw(keys.map_("jobk")))
         assert later.frames == 2 and later.objects[0].observations == 2
-        client.put(keys.control("jobk"), Control("jobk", "end-of-stream", frames=2).encode())
+        client.put(keys.lifecycle("jobk"), Control("jobk", "end-of-stream", frames=2).encode())
         assert wait_for(lambda: MapSnapshot.decode(raw(keys.map_("jobk"))).complete, 10)
         client.put(keys.lifecycle("jobk"), Control("jobk", "delete").encode())
         assert wait_for(lambda: list(client.get(keys.map_("jobk"), timeout=5))[0].ok is None, 10)
@@ -163,10 +163,10 @@ def test_under_proposal_selection_the_map_drops_what_no_2d_proposal_ever_confirm
     jobs = {"seen": {}, "late": {"late": ["detector2d"]}, "fused": {"mode": "fused"}}
     try:
         for job, how in jobs.items():
-            client.put(keys.control(job), Control(job, "start").encode())
+            client.put(keys.lifecycle(job), Control(job, "start").encode())
             for seq in range(3):
                 client.put(keys.fused(job), _fused(job, seq, "table", branch="3d", **how))
-            client.put(keys.control(job), Control(job, "end-of-stream", frames=3).encode())
+            client.put(keys.lifecycle(job), Control(job, "end-of-stream", frames=3).encode())
         for job in jobs:
             assert wait_for(lambda: _snapshot(client, job).complete, 10)
         assert [len(_snapshot(client, job).objects) for job in jobs] == [0, 1, 1]

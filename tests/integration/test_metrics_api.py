@@ -72,7 +72,7 @@ def _run_frames(client_session, services, frames, job="m1") -> None:
     fusion, mapper = services["fusion"], services["mapper"]
 
     def started() -> bool:
-        publish(client_session, keys.control(job), Control(job, "start", {"mode": "fused"}).encode())
+        publish(client_session, keys.lifecycle(job), Control(job, "start", {"mode": "fused"}).encode())
         return wait_for(lambda: job in fusion.job_settings, 0.2)
 
     assert wait_for(started, 10)

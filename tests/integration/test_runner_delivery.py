@@ -23,6 +23,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes, publish, wait_for
+from fusemap.runtime.bridge import LiveBridge
 from fusemap.types.classes import CLASS_LIST
 from proto import Control, FrameError, FrameMessage, FusedDetections, keys
 from services.api.app import create_app
@@ -145,6 +146,7 @@ class Stack:
         """A real coordinator with FAST's waits (and ``delivery``'s), for the block."""
         service = CoordinatorService(bus=self.bus_config, delivery={**FAST, **(delivery or {})},
                                      job_stall_timeout=stall_timeout, map_query_timeout=2.0, **settings)
+        self.coordinator_service = service
         try:
             yield service.coordinator
         finally:
@@ -154,7 +156,7 @@ class Stack:
     def api(self, delivery=None, **settings):
         """The API (a TestClient) and a coordinator (``client.coordinator``) for the block."""
         with self.coordinator(delivery, **settings) as coordinator, TestClient(self.app()) as client:
-            client.coordinator = coordinator
+            client.coordinator, client.coordinator_service = coordinator, self.coordinator_service
             yield client
 
     def close(self) -> None:
@@ -400,25 +402,28 @@ def test_a_live_job_whose_map_completes_without_a_frame_is_degraded(bus_config, 
     try:
         session = bus()
         with stack.api() as client:
-            job = client.post("/jobs", json={"source": "live", "mode": "3d"}).json()["id"]
+            created = client.post("/jobs", json={"source": "live", "mode": "3d"}).json()
+            job = created["id"]
             assert wait_for(lambda: job in stack.mapper.maps, 10)
             for seq in (0, 1, 3):
                 publish(session, keys.fused(job), fused(job, seq))
             assert wait_for(lambda: integrated(stack.mapper, job) == 3, 10)
-            publish(session, keys.control(job), Control(job, "end-of-stream", frames=4).encode())
+            LiveBridge(session, job, created["bridge_token"]).end(4)
             body = wait_state(client, job, timeout=20)              # the mapper's grace: 1 s
         assert body["state"] == "degraded", body
-        assert body["error"] == ("1 frames are not in the map: 1 lost on the way and not recovered (a live job has no "
+        assert body["error"] == ("1 of 4 frames are not in the map: 1 lost on the way and not recovered (a live job has no "
                                  "source to re-send them from) (seqs 2)"), body
         assert body["frames"]["integrated"] == 3 and body["frames"]["missing_seqs"] == "2"
     finally:
         stack.close()
 
 
-def test_a_forged_end_of_stream_never_makes_a_truncated_map_completed(stack, bus):
+def test_a_forged_end_of_stream_is_refused_and_the_job_completes_whole(stack, bus):
     """Issue 30, failure 1: an end-of-stream announcing 3 frames, put by another session while 12
-    stream, has the mapper complete the map early; the job is not `completed`: the verdict counts
-    the frames integrated against those sent and names what the map lacks."""
+    stream, had the mapper complete the map early and the job end `completed` with 4 frames. Now
+    the mapper hears an end-of-stream from the coordinator alone (the job's lifecycle key); one on
+    the job's control key is the coordinator's to check, and a job that streams from its source
+    takes none from there: refused, counted and logged, and the job completes with every frame."""
     fusion = stack.with_fusion()
     fusion.hold_from(4)
     rogue = bus()
@@ -426,14 +431,15 @@ def test_a_forged_end_of_stream_never_makes_a_truncated_map_completed(stack, bus
         job = client.post("/jobs", json=job_body(12)).json()["id"]
         assert wait_for(lambda: integrated(stack.mapper, job) == 4, 30)
         publish(rogue, keys.control(job), Control(job, "end-of-stream", frames=3).encode())
-        assert wait_for(lambda: stack.mapper.maps[job].complete, 10)        # the mapper took it
+        service = client.coordinator_service
+        assert wait_for(lambda: service.metrics.get("controls_refused_total", reason="not-live") == 1, 10)
+        assert_stays(lambda: not stack.mapper.maps[job].complete and job not in stack.mapper.expected, 1.0,
+                     what="the mapper told no end-of-stream")
         fusion.hold_from(None)
         body = wait_state(client, job, timeout=60)
-    assert body["state"] == "degraded", body
+    assert body["state"] == "completed", body
     f = body["frames"]
-    assert (f["sent"], f["fused"], f["integrated"], f["missing"]) == (12, 12, 4, 8), f
-    assert body["error"] == ("8 of 12 frames are not in the map: 8 not integrated, though the map is complete "
-                             "(completed early: an end-of-stream announced fewer frames than were sent)"), body
+    assert (f["sent"], f["fused"], f["integrated"], f["missing"]) == (12, 12, 12, 0), f
 
 
 def test_a_live_job_nobody_feeds_ends_failed_saying_so_and_frees_its_slot(stack, monkeypatch):

@@ -39,6 +39,7 @@ class Bus:
         self.answer = True
         self.subs = [self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame),
                      self.session.declare_subscriber(keys.ALL_JOB_CONTROL, self._on_control),
+                     self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control),
                      self.session.declare_subscriber(keys.ALL_JOB_SOURCE, self._on_status)]
 
     def _on_frame(self, sample) -> None:
@@ -68,6 +69,10 @@ class Bus:
 
     def actions(self, job: str) -> list[str]:
         return [c.action for c in self.controls if c.job == job]
+
+    def ended(self, job: str) -> bool:
+        """The source said it sent the job's last frame (its status ``ended``)."""
+        return any(s.job == job and s.state == "ended" for _, s in self.statuses)
 
     def metric(self, name: str, instance: str = "src1") -> float:
         (reply,) = list(self.session.get(keys.metrics("source", instance), timeout=10))
@@ -231,7 +236,7 @@ def test_a_cancel_stops_the_rendering_of_a_scene_within_a_frame(bus_config, tmp_
         assert not renderer.is_alive()                                # rendering stopped ...
         assert lines() <= rendered + 3 and lines() < 60               # ... within about a frame
         assert not (cache / "sequence.json").exists()                 # the half-written cache is not complete
-        assert bus.seqs("jrender") == [] and "start" not in bus.actions("jrender")
+        assert bus.seqs("jrender") == [] and bus.actions("jrender") == ["cancel"]      # its own cancel; no start
     finally:
         bus.close()
         source.close()
@@ -242,9 +247,9 @@ def test_a_cancel_stops_the_rendering_of_a_scene_within_a_frame(bus_config, tmp_
 def _stream_to_the_end(setup, job: str, **kw) -> list[FrameMessage]:
     status = setup.bus.ask(seq_request(job, **kw))
     assert isinstance(status, SourceStatus), status
-    assert wait_for(lambda: "end-of-stream" in setup.bus.actions(job), 20)
+    assert wait_for(lambda: setup.bus.ended(job), 20)
     assert wait_for(lambda: setup.source.streams[job].state == "ended", 5)
-    # frames and controls reach the recorder on different keys: the last frames may still be on their way
+    # frames and statuses reach the recorder on different keys: the last frames may still be on their way
     sent = setup.source.streams[job].frames_sent
     wait_until(lambda: len(setup.bus.seqs(job)) == sent, 10, what=lambda: f"{job}'s {sent} frames recorded: "
                                                                           f"{setup.bus.seqs(job)}")
@@ -254,8 +259,7 @@ def _stream_to_the_end(setup, job: str, **kw) -> list[FrameMessage]:
 def test_a_resend_publishes_exactly_the_frames_asked_for_and_leaves_the_stream_ended(setup):
     first = _stream_to_the_end(setup, "jre")
     assert [f.seq for f in first] == list(range(6))                   # positions, not the recorded 0, 2, 4, ...
-    controls = list(setup.bus.actions("jre"))
-    assert controls == ["start", "end-of-stream"]
+    assert setup.bus.actions("jre") == []                  # the job's controls are the coordinator's, not the source's
     status = setup.bus.ask(seq_request("jre", seqs=[4, 1]))
     assert isinstance(status, SourceStatus) and status.state == "ended" and status.frames_sent == 6, status
     assert wait_for(lambda: len(setup.bus.seqs("jre")) == 8, 20)
@@ -266,7 +270,7 @@ def test_a_resend_publishes_exactly_the_frames_asked_for_and_leaves_the_stream_e
     assert [f.seq for f in again] == [1, 4]                           # exactly those, in order, once
     for f in again:
         assert np.array_equal(f.rgb, first[f.seq].rgb) and np.array_equal(f.depth, first[f.seq].depth)
-    assert setup.bus.actions("jre") == controls                       # no start, no end-of-stream
+    assert setup.bus.actions("jre") == []
     assert stream.state == "ended" and stream.frames_sent == 6
     assert wait_for(lambda: [s.state for _, s in setup.bus.statuses if s.job == "jre"][-1] == "ended", 5)
 
@@ -300,8 +304,8 @@ def test_a_frame_fusion_could_not_fuse_leaves_the_window(setup):
     try:                                                              # ...and says so for each frame
         t0 = time.monotonic()
         assert isinstance(setup.bus.ask(seq_request("jerr", window=2)), SourceStatus)
-        # frames and controls reach the recorder on different keys, in no fixed order between them
-        assert wait_for(lambda: "end-of-stream" in setup.bus.actions("jerr") and len(setup.bus.seqs("jerr")) >= 6, 10)
+        # frames and statuses reach the recorder on different keys, in no fixed order between them
+        assert wait_for(lambda: setup.bus.ended("jerr") and len(setup.bus.seqs("jerr")) >= 6, 10)
         assert setup.bus.seqs("jerr") == list(range(6)) and time.monotonic() - t0 < 5    # stall timeout: 10 s
         assert setup.source.streams["jerr"].state == "ended"
     finally:
@@ -320,7 +324,7 @@ def test_a_window_stalled_by_a_fusion_that_lost_its_frames_publishes_them_again(
     assert isinstance(setup.bus.ask(seq_request("jlost", window=2)), SourceStatus)
     assert wait_for(lambda: setup.bus.seqs("jlost") == [0, 1], 5)
     setup.bus.answer = True                                           # the restarted fusion fuses what comes
-    assert wait_for(lambda: "end-of-stream" in setup.bus.actions("jlost"), REPUBLISH_AFTER + 10)
+    assert wait_for(lambda: setup.bus.ended("jlost"), REPUBLISH_AFTER + 10)
     assert REPUBLISH_AFTER <= time.monotonic() - t0 < 10.0            # well before the stall timeout (10 s)
     assert setup.bus.seqs("jlost") == [0, 1, 0, 1, 2, 3, 4, 5]        # only the lost ones again, once
     assert setup.source.streams["jlost"].state == "ended"
@@ -347,7 +351,7 @@ def test_an_instance_that_never_streamed_the_job_resends_from_the_source(setup):
         assert wait_for(lambda: len(setup.bus.seqs("jmove")) == 8, 20)
         again = [f for f in setup.bus.frames if f.job == "jmove"][6:]
         assert [f.seq for f in again] == [3, 5] and np.array_equal(again[1].rgb, first[5].rgb)
-        assert setup.bus.actions("jmove") == ["start", "end-of-stream"]
+        assert setup.bus.actions("jmove") == []
         err = setup.bus.ask(seq_request("jnew", seqs=[7]), "src2")     # checked against the opened source
         assert err.field == "seqs" and "7" in err.message
         # a scene the instance never rendered: rendered into its cache, then re-sent

@@ -20,7 +20,8 @@ from fusemap.mapping import MapperSettings
 from fusemap.mapping.object_map import sharpen
 from fusemap.runtime.bus import BusConfig, wait_for
 from fusemap.types.classes import BACKGROUND, CLASS_IDS, CLASS_LIST
-from proto import Control, FusedDetections, keys
+from fusemap.runtime.bridge import LiveBridge
+from proto import FusedDetections, keys
 from services.api.app import create_app
 from services.api.routes import viewer
 from services.mapper.main import MapperService
@@ -59,8 +60,13 @@ def served(router, bus, tmp_path):
     mapper.close()
 
 
+TOKENS: dict[str, str] = {}          # the bridge token of each live job made here
+
+
 def live_job(client, session, frames=3):
-    job = client.post("/jobs", json={"source": "live"}).json()["id"]
+    created = client.post("/jobs", json={"source": "live"}).json()
+    job = created["id"]
+    TOKENS[job] = created["bridge_token"]
     for seq in range(frames):
         session.put(keys.fused(job), fused(job, seq))
     assert wait_for(lambda: client.get(f"/jobs/{job}/map").status_code == 200
@@ -190,7 +196,7 @@ def test_live_updates_stream_as_server_sent_events(served):
         assert len(snap["objects"]) == 3 and [p["seq"] for p in snap["trajectory"]] == [0, 1]
         assert all(o["provenance"]["branch_counts"] for o in snap["objects"])
         session.put(keys.fused(job), fused(job, 2))
-        session.put(keys.control(job), Control(job, "end-of-stream", frames=3).encode())
+        LiveBridge(session, job, TOKENS[job]).end(3)
         events = read_events(lines, "end")
     kinds = [e for e, _ in events]
     assert "update" in kinds and kinds[-1] == "end" and events[-1][1] == {"state": "completed"}

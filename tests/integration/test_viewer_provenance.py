@@ -185,7 +185,7 @@ def test_the_mapper_serves_provenance_and_the_trajectory_and_publishes_poses(bus
     updates = []
     client.declare_subscriber(keys.map_updates("j1"), lambda s: updates.append(MapUpdate.decode(payload_bytes(s))))
     try:
-        client.put(keys.control("j1"), Control("j1", "start").encode())
+        client.put(keys.lifecycle("j1"), Control("j1", "start").encode())
         for seq in range(4):
             client.put(keys.fused("j1"), _fused("j1", seq))
         assert wait_for(lambda: mapper.metrics.get("frames_integrated_total") == 4 and len(updates) >= 4, 10)
@@ -200,7 +200,7 @@ def test_the_mapper_serves_provenance_and_the_trajectory_and_publishes_poses(bus
         assert only.trajectory is not None and all(o.sightings is None for o in only.objects)
         u = next(u for u in updates if u.seq == 3)
         assert np.allclose(u.T_map_cam, pose(3)) and all(provenance_of(o) is not None for o in u.changed)
-        client.put(keys.control("j1"), Control("j1", "end-of-stream", frames=4).encode())
+        client.put(keys.lifecycle("j1"), Control("j1", "end-of-stream", frames=4).encode())
         assert wait_for(lambda: _snapshot(client, keys.map_("j1")).complete, 10)
         final = updates[-1]
         # fused+propsel: no 2D proposal ever confirmed the table, so the completed map drops it

@@ -18,12 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fusemap.runtime.bridge import LiveBridge
 from fusemap.runtime.bus import open_session, payload_bytes, publish, wait_for
 from fusemap.runtime.compose_plan import plan
 from fusemap.runtime.process_table import pid_alive, read_state
 from fusemap.runtime.stack import stack_bus
 from fusemap.runtime.wire import frame_message
-from proto import Control, ErrorReply, FrameMessage, keys
+from proto import ErrorReply, FrameMessage, keys
 from tests.conftest import JOB_ENDED, free_port
 from tests.waiting import assert_stays, wait_until
 
@@ -233,7 +234,7 @@ def test_a_live_job_maps_the_frames_a_robot_bridge_publishes(stack, api):
 
     r = api.post("/jobs", json={"source": "live", "mode": "fused+propsel"})
     assert r.status_code == 202
-    job = r.json()["id"]
+    job, token = r.json()["id"], r.json()["bridge_token"]
     assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "running", 10)
     world = World.build("apartment:5", 0, "day")
     bridge = stack.session("bridge")
@@ -245,7 +246,7 @@ def test_a_live_job_maps_the_frames_a_robot_bridge_publishes(stack, api):
             # the bridge's pace: the next frame once this one is fused (each frame mapped in turn)
             wait_until(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 60, interval=0.1,
                        what=lambda: f"live frame {n - 1} fused: {api.get(f'/jobs/{job}').json()['frames']}")
-        publish(bridge, keys.control(job), Control(job, "end-of-stream", frames=n).encode())
+        LiveBridge(bridge, job, token).end(n)
         assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "completed", 60)
     finally:
         bridge.close()

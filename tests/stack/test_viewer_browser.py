@@ -323,13 +323,15 @@ def test_ground_truth_toggle_and_provenance_of_a_clicked_object(stack, api, brow
 
 
 def test_a_live_job_updates_the_page_while_it_runs(stack, api, browser):
+    from fusemap.runtime.bridge import LiveBridge
     from fusemap.runtime.bus import open_session, publish, wait_for
     from fusemap.runtime.stack import stack_bus
     from fusemap.runtime.wire import frame_message
     from fusemap.sim.world import World
-    from proto import Control, keys
+    from proto import keys
 
-    job = api.post("/jobs", json={"source": "live", "mode": "fused+propsel"}).json()["id"]
+    created = api.post("/jobs", json={"source": "live", "mode": "fused+propsel"}).json()
+    job = created["id"]
     assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "running", 10)
     bridge = open_session(stack_bus(stack.router, "bridge"))             # a robot bridge's login
     try:
@@ -344,7 +346,7 @@ def test_a_live_job_updates_the_page_while_it_runs(stack, api, browser):
         assert api.get(f"/jobs/{job}").json()["state"] == "running"
         assert browser.wait("fusemapViewer.poses") >= 3
         assert wait_for(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 120)
-        publish(bridge, keys.control(job), Control(job, "end-of-stream", frames=n).encode())
+        LiveBridge(bridge, job, created["bridge_token"]).end(n)
         browser.wait("document.getElementById('job-state').textContent === 'completed'", 120)
     finally:
         bridge.close()

@@ -103,9 +103,11 @@ def test_every_compose_service_has_a_deployment_with_its_command_and_environment
 
 
 def test_every_variable_set_is_a_fusemap_setting():
+    """Every variable a Deployment sets is read by a settings class, but the router's RUST_LOG
+    (the eclipse/zenoh image's log filter: its refused logins, docs/security.md)."""
     known = {env_name(cls, f) for cls in SERVICE_SETTINGS.values() for f in cls.model_fields}
     for name, dep in of_kind("Deployment").items():
-        unknown = set(env_of(dep)) - known
+        unknown = set(env_of(dep)) - known - ({"RUST_LOG"} if name == "router" else set())
         assert not unknown, f"{name} sets {sorted(unknown)}, which no settings class reads"
 
 

@@ -32,15 +32,17 @@ def prefix_of(request: Request) -> str:
              responses=error_responses(400, 401, 403, 404, 422, 429))
 def create_job(req: JobRequest, jobs: JobsDep, request: Request) -> JobCreated:
     """Start a job: a synthetic scene, a recorded sequence under the data root, or ``live`` (a
-    robot bridge publishes the frames). It runs in the background; poll ``GET /jobs/{id}``.
+    robot bridge publishes the frames; the answer's ``bridge_token``, given only here, is what
+    its end-of-stream must carry). It runs in the background; poll ``GET /jobs/{id}``.
     429 (with ``Retry-After``) while ``FUSEMAP_JOBS_MAX_ACTIVE`` jobs are queued or running."""
     options = req.options.as_dict()
     fusion_mode = options.get("fusion", {}).get("mode")
     if fusion_mode is not None and fusion_mode != req.mode.value:
         raise BadRequest("options.fusion.mode", f"when given, must be the job's mode ({req.mode.value!r}), "
                                                 f"not {fusion_mode!r}")
-    job = jobs.create(req.source, req.mode.value, options)
-    return JobCreated(id=job.id, state=job.state, url=f"{prefix_of(request)}/jobs/{job.id}")
+    job, bridge_token = jobs.create(req.source, req.mode.value, options)
+    return JobCreated(id=job.id, state=job.state, url=f"{prefix_of(request)}/jobs/{job.id}",
+                      bridge_token=bridge_token or None)
 
 
 @router.get("", response_model=JobList, operation_id="list_jobs",

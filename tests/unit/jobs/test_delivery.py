@@ -14,6 +14,7 @@ import pytest
 from fusemap.jobs.delivery import (
     Delivery,
     End,
+    EndOfStreamRefused,
     GiveUp,
     Phase,
     PollSource,
@@ -620,6 +621,37 @@ def test_a_live_map_complete_without_naming_missing_frames_completes_the_job():
     d = Delivery(T, 0.0, live=True)
     assert d.snapshot(12, True, None, 3.0) == [COMPLETED]
     assert d.missing_unknown == 0
+
+
+def test_a_live_jobs_end_of_stream_from_its_bridge_goes_to_the_mapper_with_the_failed_seqs_skipped():
+    d = live()
+    for seq in (0, 1, 3):
+        d.fused(seq, 1.1)
+    d.failed(2, ERR, 1.1)
+    assert d.bridge_end(5, 1.2) == [eos(5, 2)]
+    assert d.frames_sent == 5 and d.phase is Phase.LIVE
+    # the mapper knows it (it names what is missing): no end-of-stream again, whatever the time
+    assert d.snapshot(3, False, [4], 9.0) == []
+    # a mapper that restarted knows no end-of-stream (missing None): it gets it again, but not more
+    # often than eos_interval (each one restarts its grace clock)
+    assert d.snapshot(3, False, None, 2.0) == []
+    assert d.snapshot(3, False, None, 9.5) == [eos(5, 2)]
+    assert d.snapshot(3, False, None, 10.0) == []
+    assert d.snapshot(4, True, [], 20.0)[0].state is JobState.DEGRADED        # seq 2 failed in fusion
+
+
+def test_a_bridges_end_of_stream_short_of_the_frames_fused_is_refused():
+    """Issue 30: an end-of-stream announcing fewer frames than have been fused would complete a
+    truncated map; the delivery refuses it and stays as it was."""
+    d = live()
+    for seq in range(6):
+        d.fused(seq, 1.1)
+    with pytest.raises(EndOfStreamRefused, match="it announces 3 frames, but seq 5 has already been fused"):
+        d.bridge_end(3, 1.2)
+    assert d.frames_sent == 0 and d.last_eos is None and d.phase is Phase.LIVE
+    assert d.bridge_end(6, 1.3) == [eos(6)]
+    with pytest.raises(EndOfStreamRefused, match="the job is mapping, not live"):
+        in_mapping(total=5).bridge_end(5, 1.0)
 
 
 # -- the verdict ---------------------------------------------------------------------------------------------------

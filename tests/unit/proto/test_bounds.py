@@ -10,6 +10,7 @@ import pytest
 from proto import (
     MAX_SEQ, Control, FrameError, FrameMessage, FusedDetections, MapSnapshot, MapUpdate, ProtoError, SourceRequest,
 )
+from proto.messages import MAX_TOKEN
 
 C = 31
 TOO_BIG = MAX_SEQ + 1
@@ -47,6 +48,9 @@ def test_seq_lists_and_counts_are_bounded_too():
     with pytest.raises(ProtoError) as e:
         Control.decode(Control("j1", "end-of-stream", frames=3, skip=np.array([1, TOO_BIG])).encode())
     assert e.value.field == "skip"
+    with pytest.raises(ProtoError) as e:
+        Control.decode(Control("j1", "end-of-stream", frames=3, token="t" * (MAX_TOKEN + 1)).encode())
+    assert e.value.field == "token" and str(MAX_TOKEN) in str(e.value)
     with pytest.raises(ProtoError) as e:
         SourceRequest.decode(SourceRequest("j1", "office:1", "synthetic", seqs=np.array([TOO_BIG])).encode())
     assert e.value.field == "seqs"

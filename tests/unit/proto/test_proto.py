@@ -64,6 +64,7 @@ def _messages(rng):
         proto.Detections2D("job-1", 8, 64, 48, []), proto.Detections3D("job-1", 8, np.zeros((0, 3)), np.zeros((0, 3)),
                                                                        np.zeros((0, C), np.float32), np.zeros(0, np.float32),
                                                                        np.zeros(0, np.int64)),
+        proto.Control("job-1", "end-of-stream", frames=8, token="a-bridge-token"),
     ]
 
 

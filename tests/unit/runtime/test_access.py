@@ -46,12 +46,16 @@ def test_the_k8s_config_map_holds_the_same_router_config():
 
 def test_the_rights_of_each_role():
     R = A.ROLES
-    # who may publish what the mapper takes in: fused frames only fusion (and admin), controls only
-    # the roles that start, end, cancel or delete jobs
+    # who may publish what the mapper takes in: fused frames only fusion (and admin); the controls
+    # the services obey (start, end-of-stream, cancel, delete) only the coordinator, on the
+    # lifecycle key; a bridge's end-of-stream goes on the control key, which only the coordinator reads
     putters = {k: sorted(n for n, r in R.items() if k in r.put) for k in (A.FUSED, A.CONTROL, A.FRAMES, A.MAP_UPDATES)}
-    assert putters == {A.FUSED: ["fusion"], A.CONTROL: ["bridge", "coordinator", "source"], A.FRAMES: ["bridge", "source"],
+    assert putters == {A.FUSED: ["fusion"], A.CONTROL: ["bridge"], A.FRAMES: ["bridge", "source"],
                        A.MAP_UPDATES: ["mapper"]}
-    assert sorted(n for n, r in R.items() if A.LIFECYCLE in r.put) == ["coordinator"]   # cancel, delete: its alone
+    assert sorted(n for n, r in R.items() if A.LIFECYCLE in r.put) == ["coordinator"]
+    assert sorted(n for n, r in R.items() if A.CONTROL in r.subscribe) == ["coordinator"]
+    assert sorted(n for n, r in R.items() if A.LIFECYCLE in r.subscribe) == ["fusion", "mapper", "source"]
+    assert A.FRAMES not in R["bridge"].subscribe            # no bridge reads another's frames
     assert "fusemap/**" in R["admin"].put
     for kind in ("detector2d", "detector3d"):
         assert R[kind].put == () and R[kind].subscribe == () and R[kind].query == ()
@@ -61,7 +65,7 @@ def test_the_rights_of_each_role():
         assert A.ALL_METRICS in R[name].answer_wildcards
     rules = {r["id"]: r for r in R["mapper"].rules()}
     assert rules["mapper-receive"] == {"id": "mapper-receive", "permission": "allow", "flows": ["egress"],
-                                       "messages": ["put"], "key_exprs": [A.FUSED, A.CONTROL, A.LIFECYCLE, A.ERRORS]}
+                                       "messages": ["put"], "key_exprs": [A.FUSED, A.LIFECYCLE, A.ERRORS]}
     assert rules["mapper-answer"]["messages"] == ["declare_queryable", "reply"]
 
 
