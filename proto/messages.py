@@ -54,14 +54,18 @@ class FrameMessage:
     K: np.ndarray                   # (3, 3)
     T_map_cam: np.ndarray           # (4, 4) rigid
     class_list: str = "benchbot"
+    token: str = ""                 # the job's token (its source's, or its bridge's): fusion checks it
     TYPE = "frame"
 
     def encode(self) -> bytes:
-        return encode({"type": self.TYPE, "job": self.job, "seq": int(self.seq), "stamp": float(self.stamp),
-                       "rgb": self.rgb, "depth": self.depth,
-                       "depth_unit": "mm" if self.depth.dtype == np.uint16 else "m",
-                       "K": np.asarray(self.K, np.float64), "T_map_cam": np.asarray(self.T_map_cam, np.float64),
-                       "class_list": self.class_list})
+        body = {"type": self.TYPE, "job": self.job, "seq": int(self.seq), "stamp": float(self.stamp),
+                "rgb": self.rgb, "depth": self.depth,
+                "depth_unit": "mm" if self.depth.dtype == np.uint16 else "m",
+                "K": np.asarray(self.K, np.float64), "T_map_cam": np.asarray(self.T_map_cam, np.float64),
+                "class_list": self.class_list}
+        if self.token:
+            body["token"] = self.token
+        return encode(body)
 
     @classmethod
     def decode(cls, payload: bytes) -> "FrameMessage":
@@ -76,7 +80,8 @@ class FrameMessage:
         T = f.array("T_map_cam", dtypes=[np.float64], shape=(4, 4), finite=True)
         check_intrinsics(K, "K")
         check_pose(T, "T_map_cam")
-        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), f.float("stamp"), rgb, depth, K, T, _class_list(f))
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), f.float("stamp"), rgb, depth, K, T, _class_list(f),
+                   f.str("token", optional=True, default="", check=_token))
 
 
 def pack_mask(mask: np.ndarray) -> dict:
@@ -628,6 +633,7 @@ class Control:
     frames: int | None = None                          # frames sent (end-of-stream): seqs 0 .. frames-1
     skip: np.ndarray | None = None                     # end-of-stream: seqs of those that will never come
     token: str = ""                                    # a bridge's end-of-stream: the job's bridge token
+    token_sha256: str = ""                             # start: the SHA-256 (hex) of the token the job's frames carry
     TYPE = "control"
 
     def encode(self) -> bytes:
@@ -638,6 +644,8 @@ class Control:
             body["skip"] = np.asarray(self.skip, np.int64).reshape(-1)
         if self.token:
             body["token"] = self.token
+        if self.token_sha256:
+            body["token_sha256"] = self.token_sha256
         return encode(body)
 
     @classmethod
@@ -647,7 +655,8 @@ class Control:
         return cls(_job(f), f.str("action", choices=CONTROL_ACTIONS), dict(opts.body) if opts else {},
                    f.int("frames", lo=0, hi=MAX_SEQ, optional=True),
                    f.array("skip", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True),
-                   f.str("token", optional=True, default="", check=_token))
+                   f.str("token", optional=True, default="", check=_token),
+                   f.str("token_sha256", optional=True, default="", check=_token))
 
 
 def _token(value: str) -> None:
@@ -687,7 +696,8 @@ class SourceRequest:
     options: dict = field(default_factory=dict)        # the job's options (seed, frames, size, time, fusion)
     window: int = 4                                    # frames sent but not yet fused, at most
     stall_timeout: float = 120.0                       # seconds without a fused frame (window full) before failing
-    seqs: np.ndarray | None = None                     # a re-send: only these frames (no start, no end-of-stream)
+    seqs: np.ndarray | None = None                     # a re-send: only these frames
+    token: str = ""                                    # the job's token, for its frames (FrameMessage.token)
     TYPE = "source_request"
 
     def encode(self) -> bytes:
@@ -695,6 +705,8 @@ class SourceRequest:
                 "options": self.options, "window": int(self.window), "stall_timeout": float(self.stall_timeout)}
         if self.seqs is not None:
             body["seqs"] = np.asarray(self.seqs, np.int64).reshape(-1)
+        if self.token:
+            body["token"] = self.token
         return encode(body)
 
     @classmethod
@@ -704,7 +716,8 @@ class SourceRequest:
         return cls(_job(f), f.str("source"), f.str("kind", choices=SOURCE_KINDS), f.str("mode"),
                    dict(opts.body) if opts else {}, f.int("window", lo=1, hi=64),
                    f.float("stall_timeout", lo=1e-3),
-                   f.array("seqs", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True))
+                   f.array("seqs", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True),
+                   f.str("token", optional=True, default="", check=_token))
 
 
 @dataclass

@@ -12,10 +12,12 @@ For a scene or a sequence it asks a live instance of the source service (round r
 :class:`proto.SourceRequest`; the source's refusal (a path outside its data root, no such
 sequence, a broken one) is the request's error. It publishes every job's controls (``start``,
 ``end-of-stream``, ``cancel``, ``delete``) on the job's lifecycle key, which no other role may put
-on. A ``live`` job gets a bridge token, handed to its creator once: the bridge's end-of-stream on
-the job's control key counts only with it (compared in constant time) and with a frame count
-that covers every frame already fused; any other is refused, counted
-(``controls_refused_total``, by reason) and logged. At most ``max_active_jobs`` jobs are queued or running at once;
+on. Every job gets a token: its frames must carry it (the source gets it in its SourceRequest;
+fusion checks the SHA-256 that the start control, and the job's record, give). A ``live`` job's
+is handed to its creator once, as the bridge token: the bridge's end-of-stream on the job's
+control key counts only with it (compared in constant time) and with a frame count that covers
+every frame already fused; any other is refused, counted (``controls_refused_total``, by
+reason) and logged. At most ``max_active_jobs`` jobs are queued or running at once;
 ended jobs beyond the newest ``retain_jobs``, or ``retain_seconds`` after they ended, are deleted
 with their maps. A restarted coordinator has every job of its store; one that had not ended comes
 back ``failed`` (:data:`RESTARTED`) and its cancel control is published.
@@ -24,6 +26,7 @@ back ``failed`` (:data:`RESTARTED`) and its cancel control is published.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import hmac
 import logging
 import secrets
@@ -70,7 +73,8 @@ class Entry:
     polling: bool = False                       # a source poll is in flight
     busy: set = field(default_factory=set)    # kinds of blocking work in flight (map, poll, resend-N)
     pending: list = field(default_factory=list)   # actions that came while the job was being opened
-    bridge_token: str = ""                      # a live job's: its bridge's end-of-stream must carry it
+    token: str = ""                             # the job's: its frames carry it (fusion checks its SHA-256), and
+                                                # a live job's bridge its end-of-stream too (the bridge token)
 
 
 def source_error(reply: ErrorReply, source: str) -> Exception:
@@ -131,11 +135,12 @@ class JobCoordinator:
         opened (the source service's refusal raised as its error)."""
         options = dict(options or {})
         kind = check_request(source, mode, options)
-        job = Job(id=uuid.uuid4().hex[:12], source=source, source_kind=kind, mode=mode, options=options)
-        entry = Entry(job, Delivery(self.timing, time.monotonic(), live=kind is SourceKind.LIVE))
+        token = secrets.token_urlsafe(32)
+        job = Job(id=uuid.uuid4().hex[:12], source=source, source_kind=kind, mode=mode, options=options,
+                  token_sha256=hashlib.sha256(token.encode()).hexdigest())
+        entry = Entry(job, Delivery(self.timing, time.monotonic(), live=kind is SourceKind.LIVE), token=token)
         self._reserve(entry)
         if kind is SourceKind.LIVE:
-            entry.bridge_token = secrets.token_urlsafe(32)
             job.state, job.started = JobState.RUNNING, time.time()
             self._add(entry)
             self._publish_start(job)
@@ -156,7 +161,8 @@ class JobCoordinator:
         """The bridge token of a live job ("" for any other): for its creator, once."""
         with self.lock:
             entry = self.entries.get(job_id)
-            return entry.bridge_token if entry is not None else ""
+            live = entry is not None and entry.job.source_kind is SourceKind.LIVE
+            return entry.token if live else ""
 
     def get(self, job_id: str) -> Job:
         """A job, also while its source is being opened (a fusion asking for its settings may
@@ -252,7 +258,7 @@ class JobCoordinator:
         if instance is None:
             return self._fail_at_once(job, NO_SOURCE)
         job.source_instance = entry.delivery.source_instance = instance
-        for reply in self._ask_source(instance, self._source_request(job)):
+        for reply in self._ask_source(instance, self._source_request(entry)):
             if reply.ok is not None:
                 self._apply_status(entry, SourceStatus.decode(payload_bytes(reply.ok)))
                 return
@@ -266,10 +272,11 @@ class JobCoordinator:
             raise error
         self._fail_at_once(job, f"the source service {instance} did not answer")
 
-    def _source_request(self, job: Job, seqs=None) -> SourceRequest:
+    def _source_request(self, entry: Entry, seqs=None) -> SourceRequest:
+        job = entry.job
         return SourceRequest(job.id, job.source, job.source_kind.value, job.mode, job.options,
                              window=job.options.get("window", self.window), stall_timeout=self.timing.stall_timeout,
-                             seqs=None if seqs is None else np.asarray(sorted(seqs), np.int64))
+                             seqs=None if seqs is None else np.asarray(sorted(seqs), np.int64), token=entry.token)
 
     def _ask_source(self, instance: str, request: SourceRequest) -> list:
         """The replies of one source instance; a get with no reply at all (its token up before
@@ -346,7 +353,7 @@ class JobCoordinator:
             if not entry.delivery.live:
                 return self._refuse(msg.job, "not-live", "the job streams from its source, whose end-of-stream is "
                                                          "the coordinator's own")
-            if not hmac.compare_digest(msg.token.encode(), entry.bridge_token.encode()):
+            if not hmac.compare_digest(msg.token.encode(), entry.token.encode()):
                 return self._refuse(msg.job, "token", "it does not carry the job's bridge token")
             try:
                 actions = entry.delivery.bridge_end(msg.frames or 0, time.monotonic())
@@ -512,7 +519,7 @@ class JobCoordinator:
             log_event(log, logging.WARNING, "no source service to re-send frames from", job=job.id,
                       seqs=compact_ranges(a.seqs or a.unsent), round=a.round)
             return
-        request = self._source_request(job, a.seqs)
+        request = self._source_request(entry, a.seqs)
         log_event(log, logging.INFO, "frames re-sent", job=job.id, seqs=compact_ranges(a.seqs), round=a.round,
                   instance=instance)
 
@@ -628,7 +635,7 @@ class JobCoordinator:
 
     def _publish_start(self, job: Job) -> None:
         options = {"mode": job.mode, **job.options.get("fusion", {})}
-        self._publish(keys.lifecycle(job.id), Control(job.id, "start", options).encode())
+        self._publish(keys.lifecycle(job.id), Control(job.id, "start", options, token_sha256=job.token_sha256).encode())
 
     def close(self) -> None:
         """Stop following the jobs (a job still running comes back failed when the coordinator

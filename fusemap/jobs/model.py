@@ -79,6 +79,7 @@ class Job:
     ground_truth: dict | None = None
     source_instance: str | None = None          # the source-service instance streaming the job
     source_state: str | None = None             # its last proto.SourceStatus state
+    token_sha256: str = ""                      # SHA-256 (hex) of the token its frames carry (fusion checks it)
 
     @property
     def ended(self) -> bool:

@@ -2,8 +2,9 @@
 
 A live job is made with ``POST /jobs {"source": "live", ...}``; the answer's ``bridge_token`` is
 the job's alone and is given only there. The bridge (a session logged in as the ``bridge`` role)
-publishes the job's frames on ``fusemap/jobs/{job}/frames`` and, when it is done, one
-end-of-stream carrying that token on ``fusemap/jobs/{job}/control``. The coordinator alone reads
+publishes the job's frames on ``fusemap/jobs/{job}/frames``, each carrying that token (fusion
+fuses no frame of the job without it), and, when it is done, one end-of-stream carrying it on
+``fusemap/jobs/{job}/control``. The coordinator alone reads
 that key: it takes the end-of-stream only with the job's token and a frame count that covers
 every frame already fused, and passes it on to the mapper (docs/security.md). Every put blocks
 rather than drops when a queue is full (:func:`fusemap.runtime.bus.publish`).
@@ -15,6 +16,8 @@ rather than drops when a queue is full (:func:`fusemap.runtime.bus.publish`).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from fusemap.runtime.bus import publish
 from proto import Control, FrameMessage, keys
@@ -29,10 +32,11 @@ class LiveBridge:
         self.frames = 0                          # seqs 0 .. frames-1 cover every frame sent so far
 
     def send(self, frame: FrameMessage) -> None:
-        """Publish one frame of the job (ValueError for a frame of another job)."""
+        """Publish one frame of the job, with the job's token (fusion fuses no frame of the job
+        without it); ValueError for a frame of another job."""
         if frame.job != self.job:
             raise ValueError(f"a frame of job {frame.job!r}, not of {self.job!r}")
-        publish(self.session, keys.frames(self.job), frame.encode())
+        publish(self.session, keys.frames(self.job), dataclasses.replace(frame, token=self.token).encode())
         self.frames = max(self.frames, int(frame.seq) + 1)
 
     def end(self, frames: int | None = None) -> None:

@@ -45,9 +45,10 @@ def _over(class_list: tuple[str, ...], msg, field: str, probs) -> None:
 
 
 # -- frames ---------------------------------------------------------------------------------------
-def frame_message(job: str, frame: Frame) -> FrameMessage:
-    """A frame as it travels: depth in uint16 millimetres."""
-    return FrameMessage(job, frame.seq, frame.stamp, frame.rgb, frame.depth_mm(), frame.K, frame.T_map_cam)
+def frame_message(job: str, frame: Frame, token: str = "") -> FrameMessage:
+    """A frame as it travels: depth in uint16 millimetres; ``token`` the job's (fusion checks it)."""
+    return FrameMessage(job, frame.seq, frame.stamp, frame.rgb, frame.depth_mm(), frame.K, frame.T_map_cam,
+                        token=token)
 
 
 def frame_from_message(msg: FrameMessage) -> Frame:

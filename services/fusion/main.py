@@ -19,6 +19,11 @@ replay cache (``frames_replayed_total``; the newest fused messages, at most
 message was evicted, is fused again. So a re-sent frame always yields a fused message or a
 FrameError.
 
+A frame must carry its job's token: the job's start control (from the coordinator) and the
+coordinator's answer about a job give the token's SHA-256, and a frame whose token does not hash
+to it is dropped (``frames_refused_total``, logged once per job), so a peer that may put frames
+cannot put them into another's job.
+
 Algorithm 1 reuses the depth segmentation the 3D branch's reply carries (rebuilt on the frame);
 only when that reply is late, failed or carries none does the fusion segment the frame itself.
 
@@ -26,6 +31,8 @@ only when that reply is late, failed or carries none does the fusion segment the
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import threading
 import time
@@ -75,9 +82,12 @@ class FusionService(Service):
         self.lock = threading.Lock()
         self.started = threading.Condition(self.lock)         # a job's start control arrived
         self.job_settings: dict[str, FusionSettings] = {}
+        self.frame_keys: dict[str, str] = {}                   # job -> SHA-256 (hex) of the token its frames carry
+        self.refusals_logged: OrderedDict[str, None] = OrderedDict()   # jobs whose refused frame was logged
         self.stopping = threading.Event()                       # close() has begun: no frame is failed now
         self.unknown_jobs: OrderedDict[str, None] = OrderedDict()   # jobs the coordinator does not know
         self.fusing: set[tuple[str, int]] = set()               # (job, seq) of the frames being fused now
+        self.learning: set[tuple[str, int]] = set()             # (job, seq) of frames waiting for their job's settings
         self.replay: OrderedDict[tuple[str, int], bytes] = OrderedDict()   # (job, seq) -> its fused message, oldest first
         self.replay_bytes = 0
         self.declare(self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control))
@@ -92,6 +102,8 @@ class FusionService(Service):
                 settings = FusionSettings.from_options(msg.options)
                 with self.lock:
                     self.job_settings[msg.job] = settings
+                    if msg.token_sha256:
+                        self.frame_keys[msg.job] = msg.token_sha256
                     self.unknown_jobs.pop(msg.job, None)
                     self.started.notify_all()
         except (ProtoError, ValueError) as e:
@@ -105,6 +117,36 @@ class FusionService(Service):
         except (ProtoError, ValueError) as e:
             self.bad_message(key, e)
             return
+        with self.lock:
+            settings = self.job_settings.get(frame.job)
+        if settings is None:        # a job this fusion knows nothing of yet: asked on a fusion thread
+            self.pool.submit(self._learn_then_admit, frame, payload)
+        else:
+            self._admit(frame, payload, settings, self.pool.submit)
+
+    def _learn_then_admit(self, frame: FrameMessage, payload: bytes) -> None:
+        """A frame of a job whose settings (and key) this fusion has not got: ask for them, then
+        admit the frame; a job nobody knows gets its FrameError at once."""
+        with self.lock:
+            self.learning.add((frame.job, frame.seq))
+        try:
+            settings = self._job_settings(frame.job)
+        except Exception as e:      # UnknownJob; a closed session while stopping
+            self._failed(frame, e)
+            return
+        finally:
+            with self.lock:
+                self.learning.discard((frame.job, frame.seq))
+        self._admit(frame, payload, settings, lambda fn, *args: fn(*args))
+
+    def _admit(self, frame: FrameMessage, payload: bytes, settings: FusionSettings, run) -> None:
+        """A frame of a job whose settings are known: refused without its job's token; skipped
+        while the same frame is being fused; answered from the replay cache once fused; else
+        fused (``run(self._process, ...)``: on the pool, or on this thread when already there).
+        Only an authentic frame counts as the job's (job, seq), so another's frame never holds up
+        the job's own."""
+        if not self._authentic(frame):
+            return
         ident = (frame.job, frame.seq)
         with self.lock:
             if ident in self.fusing:
@@ -113,13 +155,33 @@ class FusionService(Service):
             fused = self.replay.get(ident)
             if fused is None:
                 self.fusing.add(ident)
-                settings = self.job_settings.get(frame.job)
         if fused is not None:
             publish(self.session, keys.fused(frame.job), fused)
             self.metrics.inc("frames_replayed_total", help="frames received again whose fused message was published again")
             return
         self.metrics.inc("frames_received_total", help="frames received")
-        self.pool.submit(self._process, frame, payload, settings)
+        run(self._process, frame, payload, settings)
+
+    def _authentic(self, frame: FrameMessage) -> bool:
+        """Whether the frame carries its job's token (its SHA-256 is the one the job's start, or
+        the coordinator, gave; a job that has none, a start from a test harness, takes any). A
+        frame without it is dropped, counted (``frames_refused_total``)
+        and logged once per job; no FrameError, which would count the job's own frame of that seq
+        as failed."""
+        with self.lock:
+            key = self.frame_keys.get(frame.job)
+        if key is None or hmac.compare_digest(hashlib.sha256(frame.token.encode()).hexdigest(), key):
+            return True
+        self.metrics.inc("frames_refused_total", help="frames that did not carry their job's token, dropped")
+        with self.lock:
+            first = frame.job not in self.refusals_logged
+            self.refusals_logged[frame.job] = None
+            while len(self.refusals_logged) > UNKNOWN_KEPT:
+                self.refusals_logged.popitem(last=False)
+        if first:
+            log_event(self.log, logging.WARNING, "frame refused: it does not carry its job's token (later ones of "
+                                                 "the job are only counted)", job=frame.job, seq=frame.seq)
+        return False
 
     def _keep(self, ident: tuple[str, int], fused: bytes | None) -> None:
         """The frame is fused (``fused``: its encoded message, kept for a replay) or failed
@@ -175,20 +237,23 @@ class FusionService(Service):
             try:
                 if reply.ok is not None:
                     (record,) = JobReply.decode(reply.ok.payload.to_bytes()).jobs
-                    return FusionSettings.from_options({"mode": record["mode"], **record["options"].get("fusion", {})})
+                    settings = FusionSettings.from_options({"mode": record["mode"], **record["options"].get("fusion", {})})
+                    if record.get("token_sha256"):
+                        with self.lock:
+                            self.frame_keys[job] = str(record["token_sha256"])
+                    return settings
                 if ErrorReply.decode(reply.err.payload.to_bytes()).code == "not_found":
                     return "unknown"
             except (ProtoError, ValueError, KeyError, TypeError) as e:
                 log_event(self.log, logging.WARNING, "the coordinator's answer did not read", job=job, error=str(e))
         return None
 
-    def _process(self, message: FrameMessage, payload: bytes, settings: FusionSettings | None) -> None:
+    def _process(self, message: FrameMessage, payload: bytes, settings: FusionSettings) -> None:
         """Fuse one frame and publish its FusedDetections (kept for a replay), or, when anything
         on the way fails, its FrameError."""
         t0 = time.perf_counter()
         ident = (message.job, message.seq)
         try:
-            settings = settings or self._job_settings(message.job)
             instances, proposals, det3, late, timings = self._branches(message, payload, settings)
             timings["wait"] = time.perf_counter() - t0
             fused = self._fuse(message, settings, instances, proposals, late, timings, det3)
@@ -294,6 +359,8 @@ class FusionService(Service):
             self.metrics.set("dispatch_in_flight", sum(d.in_flight().values()), kind=kind)
         with self.lock:
             self.metrics.set("replay_bytes", self.replay_bytes, help="bytes of fused messages kept for a replay")
+            self.metrics.set("frames_learning", len(self.learning),
+                             help="frames waiting for their job's settings (asked of the coordinator)")
 
     def close(self) -> None:
         self.stopping.set()

@@ -417,7 +417,7 @@ class SourceService(Service):
                 self._republish(stream, in_flight)
             if stream.cancel.is_set():
                 return False
-            in_flight[i] = self._publish_frame(stream.job, i, frame)
+            in_flight[i] = self._publish_frame(stream.request, i, frame)
             with stream.changed:
                 for q in [q for q in in_flight if q in stream.fused]:
                     del in_flight[q]
@@ -426,12 +426,13 @@ class SourceService(Service):
             self._announce(stream, progress=True)
         return True
 
-    def _publish_frame(self, job: str, position: int, frame) -> bytes:
-        """A frame on the job's frames key, numbered by its position in the sequence; its payload."""
-        msg = frame_message(job, frame)
+    def _publish_frame(self, request: SourceRequest, position: int, frame) -> bytes:
+        """A frame of the request's job on its frames key, numbered by its position in the sequence,
+        with the job's token (fusion fuses no frame without it); its payload."""
+        msg = frame_message(request.job, frame, token=request.token)
         msg.seq = int(position)
         payload = msg.encode()
-        self._publish(keys.frames(job), payload)
+        self._publish(keys.frames(request.job), payload)
         return payload
 
     def _republish(self, stream: Stream, in_flight: dict[int, bytes]) -> None:
@@ -498,7 +499,7 @@ class SourceService(Service):
                                   request.window, request.stall_timeout, resend.cancel, progress)
                 if resend.cancel.is_set():
                     break
-                self._publish_frame(stream.job, int(s), seq.frame(int(s)))
+                self._publish_frame(request, int(s), seq.frame(int(s)))
                 sent += 1
                 self.metrics.inc("frames_resent_total", help="frames published again on a re-send request")
             log_event(self.log, logging.INFO, "re-send done", job=stream.job, frames=sent, asked=len(resend.seqs),

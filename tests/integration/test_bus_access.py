@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from fusemap.runtime.access import ROLES, write_credentials
-from fusemap.runtime.bus import BusConfig, open_router, open_session, payload_bytes, wait_for
+from fusemap.runtime.bus import BusConfig, open_router, open_session, payload_bytes, publish, wait_for
 from fusemap.runtime.settings import ServiceSettings, SettingsError
 from proto import Control, JobCommand, JobReply, keys
 from services.coordinator.main import CoordinatorService
@@ -243,4 +243,37 @@ def test_only_its_own_bridge_ends_a_live_job(secured, login, tmp_path):
         assert mapper.maps[job].complete
     finally:
         mapper.close()
+        coordinator.close()
+
+
+def test_a_bridge_puts_no_frame_into_a_job_it_does_not_own(secured, login, tmp_path):
+    """Per-job authority on frames: a bridge session may put frames for any job id, but fusion
+    fuses only those that carry the job's token (its SHA-256 comes with the job's start control,
+    or from the coordinator for a fusion that missed it); another's are dropped and counted, with
+    no FrameError that would fail the owner's frame of that seq."""
+    from fusemap.sim.world import World
+    from fusemap.runtime.bridge import LiveBridge
+    from fusemap.runtime.wire import frame_message
+    from services.fusion.main import FusionService
+
+    coordinator = CoordinatorService(bus=as_role(secured, "coordinator"), jobs_state_dir=tmp_path / "jobs")
+    fusion = None
+    try:
+        api, owner, other = login("api"), login("bridge"), login("bridge")
+        before = _create_live(api)                              # fusion is not up: it missed this start
+        fusion = FusionService(bus=as_role(secured, "fusion"), instance="f1", branch_deadline=0.2)
+        after = _create_live(api)
+        assert wait_for(lambda: after["id"] in fusion.job_settings, 10)       # this start it heard
+        frame = next(iter(World.build("miniroom:1", 0, "day").frames(1, 32, 24)))
+        for n, record in enumerate((before, after), start=1):
+            job = record["id"]
+            for token in ("", "x" * 43):                        # none, and not the job's
+                publish(other, keys.frames(job), frame_message(job, frame, token=token).encode())
+            LiveBridge(owner, job, record["bridge_token"]).send(frame_message(job, frame))
+            assert wait_for(lambda: fusion.metrics.get("frames_refused_total") == 2 * n
+                            and fusion.metrics.get("frames_received_total") == n, 15), (
+                fusion.metrics.get("frames_refused_total"), fusion.metrics.get("frames_received_total"))
+    finally:
+        if fusion is not None:
+            fusion.close()
         coordinator.close()

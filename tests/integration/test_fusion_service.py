@@ -133,7 +133,7 @@ def test_a_frame_that_overtakes_its_start_control_is_fused_in_the_jobs_mode(serv
 
     def sent() -> bool:
         publish(session, keys.frames("early"), frame_message("early", frame).encode())
-        return wait_for(lambda: ("early", frame.seq) in services.fusing, 0.2)
+        return wait_for(lambda: ("early", frame.seq) in services.learning, 0.2)
 
     assert wait_for(sent, 10)                                 # fusion holds the frame, no start yet
     assert "early" not in services.job_settings and fused.seqs() == []

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from fusemap.runtime.bridge import LiveBridge
-from fusemap.runtime.bus import open_session, payload_bytes, publish, wait_for
+from fusemap.runtime.bus import open_session, payload_bytes, wait_for
 from fusemap.runtime.compose_plan import plan
 from fusemap.runtime.process_table import pid_alive, read_state
 from fusemap.runtime.stack import stack_bus
@@ -238,15 +238,16 @@ def test_a_live_job_maps_the_frames_a_robot_bridge_publishes(stack, api):
     assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "running", 10)
     world = World.build("apartment:5", 0, "day")
     bridge = stack.session("bridge")
+    live = LiveBridge(bridge, job, token)
     try:
         n = 0
         for f in world.frames(10, 320, 240):
-            publish(bridge, keys.frames(job), frame_message(job, f).encode())   # BLOCK, as a bridge must
+            live.send(frame_message(job, f))       # with the job's token; BLOCK, as a bridge must
             n += 1
             # the bridge's pace: the next frame once this one is fused (each frame mapped in turn)
             wait_until(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 60, interval=0.1,
                        what=lambda: f"live frame {n - 1} fused: {api.get(f'/jobs/{job}').json()['frames']}")
-        LiveBridge(bridge, job, token).end(n)
+        live.end(n)
         assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "completed", 60)
     finally:
         bridge.close()

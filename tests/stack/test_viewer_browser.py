@@ -324,29 +324,29 @@ def test_ground_truth_toggle_and_provenance_of_a_clicked_object(stack, api, brow
 
 def test_a_live_job_updates_the_page_while_it_runs(stack, api, browser):
     from fusemap.runtime.bridge import LiveBridge
-    from fusemap.runtime.bus import open_session, publish, wait_for
+    from fusemap.runtime.bus import open_session, wait_for
     from fusemap.runtime.stack import stack_bus
     from fusemap.runtime.wire import frame_message
     from fusemap.sim.world import World
-    from proto import keys
 
     created = api.post("/jobs", json={"source": "live", "mode": "fused+propsel"}).json()
     job = created["id"]
     assert wait_for(lambda: api.get(f"/jobs/{job}").json()["state"] == "running", 10)
     bridge = open_session(stack_bus(stack.router, "bridge"))             # a robot bridge's login
+    live = LiveBridge(bridge, job, created["bridge_token"])
     try:
         open_viewer(browser, stack, job)
         assert browser.js("fusemapViewer.drawn") == 0
         n = 0
         for f in World.build("apartment:5", 0, "day").frames(5, 320, 240):
-            publish(bridge, keys.frames(job), frame_message(job, f).encode())   # BLOCK, as a bridge must
+            live.send(frame_message(job, f))       # with the job's token; BLOCK, as a bridge must
             n += 1
         # the page hears the mapper's updates while the job runs: objects and camera poses arrive
         browser.wait("fusemapViewer.updates >= 3 && fusemapViewer.total > 0", 120)
         assert api.get(f"/jobs/{job}").json()["state"] == "running"
         assert browser.wait("fusemapViewer.poses") >= 3
         assert wait_for(lambda: api.get(f"/jobs/{job}").json()["frames"]["fused"] == n, 120)
-        LiveBridge(bridge, job, created["bridge_token"]).end(n)
+        live.end(n)
         browser.wait("document.getElementById('job-state').textContent === 'completed'", 120)
     finally:
         bridge.close()

@@ -3,6 +3,8 @@ error naming the bad field."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import zlib
 
 import msgpack
@@ -65,6 +67,9 @@ def _messages(rng):
                                                                        np.zeros((0, C), np.float32), np.zeros(0, np.float32),
                                                                        np.zeros(0, np.int64)),
         proto.Control("job-1", "end-of-stream", frames=8, token="a-bridge-token"),
+        proto.Control("job-1", "start", {"mode": "3d"}, token_sha256="ab" * 32),
+        proto.SourceRequest("job-1", "office:2", "synthetic", token="a-job-token"),
+        dataclasses.replace(_frame(rng), token="a-job-token"),
     ]
 
 
