@@ -42,7 +42,7 @@ import numpy as np
 from fusemap.jobs import delivery as dv
 from fusemap.jobs.delivery import Delivery, Timing
 from fusemap.jobs.errors import (
-    BadRequest, BadSequence, JobConflict, JobNotFound, SourceNotFound, SourceRefused, TooManyJobs,
+    BadRequest, BadSequence, JobConflict, JobNotFound, SourceNotFound, SourceRefused, StoreUnavailable, TooManyJobs,
 )
 from fusemap.jobs.model import Job, JobState, SourceKind, job_from_record, job_record
 from fusemap.jobs.options import check_request
@@ -99,7 +99,7 @@ class JobCoordinator:
     def __init__(self, session, state_dir: str | Path | None = None, window: int = 4, timing: Timing | None = None,
                  source_wait: float = 5.0, source_timeout: float = 30.0, max_active_jobs: int = 4,
                  retain_jobs: int = 0, retain_seconds: float = 0.0, map_query_timeout: float = 5.0,
-                 metrics=None):
+                 metrics=None, store_timeout: float = 10.0):
         self.session = session
         self.metrics = metrics                  # fusemap.runtime.metrics.Metrics of the service, or None
         self.window, self.timing = window, timing or Timing()
@@ -113,7 +113,8 @@ class JobCoordinator:
         self._housekeeping_busy = threading.Event()
         self._dirty: set[str] = set()
         self._next_source = 0
-        self.store = JobStore(state_dir) if state_dir is not None else None
+        self.store = JobStore(state_dir, busy_timeout=store_timeout) if state_dir is not None else None
+        self._store_failing = False              # the last background write failed (logged once)
         # what blocks, each kind on its own pool so that none starves another: map queries; source
         # polls and re-send requests; retention and deletion checks
         self.map_pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator-maps")
@@ -140,6 +141,12 @@ class JobCoordinator:
                   token_sha256=hashlib.sha256(token.encode()).hexdigest())
         entry = Entry(job, Delivery(self.timing, time.monotonic(), live=kind is SourceKind.LIVE), token=token)
         self._reserve(entry)
+        try:                                # written before anything is started: a store that cannot be
+            if self.store is not None:      # written refuses the job (StoreUnavailable) with nothing begun
+                self.store.put(job_record(job))
+        except StoreUnavailable:
+            self._unreserve(job.id)
+            raise
         if kind is SourceKind.LIVE:
             job.state, job.started = JobState.RUNNING, time.time()
             self._add(entry)
@@ -148,8 +155,8 @@ class JobCoordinator:
         try:
             self._open_source(entry)
         except BaseException:               # refused: it was never a job
-            with self.lock:
-                self._opening.pop(job.id, None)
+            self._unreserve(job.id)
+            self._forget(job.id)
             raise
         if not job.ended:
             self._publish_start(job)            # fusion asks for the settings of a frame that overtakes it
@@ -197,17 +204,21 @@ class JobCoordinator:
 
     def delete(self, job_id: str) -> Job:
         """Forget an ended job (JobConflict while it is queued or running: cancel it first) and
-        have the mapper drop its map (a ``delete`` control, sent again until the mapper confirms)."""
+        have the mapper drop its map (a ``delete`` control, sent again until the mapper confirms).
+        All or nothing: a store that cannot be written (StoreUnavailable) leaves the job as it was."""
         with self.lock:
             entry = self.entries.get(job_id)
             if entry is None:
                 raise JobNotFound(job_id)
             if not entry.job.ended:
                 raise JobConflict(job_id, entry.job.state)
-            del self.entries[job_id]
-            self._dirty.discard(job_id)
         if self.store is not None:
             self.store.delete(job_id)
+        with self.lock:
+            if self.entries.get(job_id) is not entry:          # deleted meanwhile (retention)
+                raise JobNotFound(job_id)
+            del self.entries[job_id]
+            self._dirty.discard(job_id)
         self._publish(keys.lifecycle(job_id), Control(job_id, "delete").encode())
         log_event(log, logging.INFO, "job deleted", job=job_id)
         return entry.job
@@ -224,6 +235,20 @@ class JobCoordinator:
             if active >= self.max_active_jobs:
                 raise TooManyJobs(active, self.max_active_jobs)
             self._opening[entry.job.id] = entry
+
+    def _unreserve(self, job_id: str) -> None:
+        with self.lock:
+            self._opening.pop(job_id, None)
+
+    def _forget(self, job_id: str) -> None:
+        """Remove a refused job's row (written before its source was asked)."""
+        if self.store is None:
+            return
+        try:
+            self.store.forget(job_id)
+        except StoreUnavailable as e:       # it comes back failed after a restart: said so there
+            log_event(log, logging.ERROR, "could not remove a refused job from the store", job=job_id,
+                      error=str(e))
 
     def _add(self, entry: Entry) -> None:
         with self.lock:
@@ -578,7 +603,19 @@ class JobCoordinator:
                 return
             record = job_record(job)
             self._dirty.discard(job.id)
-        self.store.put(record)
+        try:
+            self.store.put(record)
+        except StoreUnavailable as e:       # written again by the next flush; said once until it works
+            with self.lock:
+                self._dirty.add(job.id)
+                first, self._store_failing = not self._store_failing, True
+            if first:
+                log_event(log, logging.ERROR, "could not write a job to the store; trying again", job=job.id,
+                          error=str(e))
+            return
+        if self._store_failing:
+            self._store_failing = False
+            log_event(log, logging.INFO, "the job store is written again", job=job.id)
 
     def _flush(self, final: bool = False) -> None:
         with self.lock:

@@ -106,9 +106,23 @@ class CoordinatorDown(RequestError):
         super().__init__(problem)
 
 
-# the error of each wire code the coordinator answers with
+class StoreUnavailable(RequestError):
+    """The coordinator's job store cannot be written (a full disk, a lock held elsewhere, a
+    read-only volume): the request changed nothing; try again later."""
+
+    field = "jobs"
+    code = "store_unavailable"
+
+    def __init__(self, problem: str, retry_after: int = 5):
+        self.headers = {"Retry-After": str(retry_after)}
+        super().__init__(f"the job store cannot be written ({problem}; FUSEMAP_JOBS_STATE_DIR): nothing was "
+                         f"changed, try again")
+
+
+# the error of each wire code the coordinator answers with, and the Retry-After its answer carries
 _BY_CODE = {c.code: c for c in (JobNotFound, JobConflict, SourceRefused, SourceNotFound, BadSequence, TooManyJobs,
-                                CoordinatorDown)}
+                                CoordinatorDown, StoreUnavailable)}
+_RETRY_AFTER = {TooManyJobs: "10", CoordinatorDown: "2", StoreUnavailable: "5"}
 
 
 def error_of_reply(code: str, field: str, message: str) -> RequestError:
@@ -116,6 +130,6 @@ def error_of_reply(code: str, field: str, message: str) -> RequestError:
     cls = _BY_CODE.get(code)
     err = RequestError.__new__(cls) if cls is not None else BadRequest.__new__(BadRequest)
     RequestError.__init__(err, message, field)
-    if cls is TooManyJobs or cls is CoordinatorDown:
-        err.headers = {"Retry-After": "10" if cls is TooManyJobs else "2"}
+    if cls in _RETRY_AFTER:
+        err.headers = {"Retry-After": _RETRY_AFTER[cls]}
     return err

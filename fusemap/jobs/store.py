@@ -1,5 +1,8 @@
 """The jobs on disk: one JSON row each (:func:`fusemap.jobs.model.job_record`) in
-``<folder>/jobs.sqlite3``, and the deletions the mapper has not confirmed yet."""
+``<folder>/jobs.sqlite3``, and the deletions the mapper has not confirmed yet. A write that
+cannot be made (SQLite's lock held elsewhere for ``busy_timeout`` seconds, a full disk, a
+read-only file) raises :class:`~fusemap.jobs.errors.StoreUnavailable` and changes nothing: each
+write is one transaction."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+from fusemap.jobs.errors import StoreUnavailable
 from fusemap.runtime.logs import log_event
 
 log = logging.getLogger("fusemap.jobs.store")
@@ -22,12 +26,12 @@ class JobStore:
     FILE = "jobs.sqlite3"
     SCHEMA = 1
 
-    def __init__(self, folder: str | Path):
+    def __init__(self, folder: str | Path, busy_timeout: float = 10.0):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.path = self.folder / self.FILE
         self.lock = threading.Lock()
-        self.db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10)
+        self.db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=busy_timeout)
         with self.lock:
             version = self.db.execute("PRAGMA user_version").fetchone()[0]
             if version > self.SCHEMA:
@@ -38,11 +42,28 @@ class JobStore:
             self.db.execute("CREATE TABLE IF NOT EXISTS deleted (id TEXT PRIMARY KEY, at REAL NOT NULL)")
             self.db.execute(f"PRAGMA user_version = {self.SCHEMA}")
 
-    def put(self, record: dict) -> None:
-        text = json.dumps(record)
+    def _write(self, *statements: tuple[str, tuple]) -> None:
+        """The statements in one transaction: all of them, or (StoreUnavailable) none."""
         with self.lock:
-            self.db.execute("INSERT OR REPLACE INTO jobs (id, created, record) VALUES (?, ?, ?)",
-                            (record["id"], record["created"], text))
+            try:
+                self.db.execute("BEGIN IMMEDIATE")
+                try:
+                    for sql, args in statements:
+                        self.db.execute(sql, args)
+                    self.db.execute("COMMIT")
+                except BaseException:
+                    self.db.execute("ROLLBACK")
+                    raise
+            except (sqlite3.Error, OSError) as e:
+                raise StoreUnavailable(f"{self.path.name}: {e}") from None
+
+    def put(self, record: dict) -> None:
+        self._write(("INSERT OR REPLACE INTO jobs (id, created, record) VALUES (?, ?, ?)",
+                     (record["id"], record["created"], json.dumps(record))))
+
+    def forget(self, job_id: str) -> None:
+        """Remove a job that never was one (its request was refused after it was written)."""
+        self._write(("DELETE FROM jobs WHERE id = ?", (job_id,)))
 
     def load(self) -> list[dict]:
         """Every job's record, oldest first; a damaged row is logged and skipped."""
@@ -61,17 +82,15 @@ class JobStore:
 
     def delete(self, job_id: str) -> None:
         """Forget a job; its deletion waits in the table until the mapper confirms it."""
-        with self.lock:
-            self.db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
-            self.db.execute("INSERT OR REPLACE INTO deleted (id, at) VALUES (?, ?)", (job_id, time.time()))
+        self._write(("DELETE FROM jobs WHERE id = ?", (job_id,)),
+                    ("INSERT OR REPLACE INTO deleted (id, at) VALUES (?, ?)", (job_id, time.time())))
 
     def pending_deletions(self) -> list[str]:
         with self.lock:
             return [r[0] for r in self.db.execute("SELECT id FROM deleted ORDER BY at").fetchall()]
 
     def deletion_done(self, job_id: str) -> None:
-        with self.lock:
-            self.db.execute("DELETE FROM deleted WHERE id = ?", (job_id,))
+        self._write(("DELETE FROM deleted WHERE id = ?", (job_id,)))
 
     def close(self) -> None:
         with self.lock:

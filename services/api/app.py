@@ -57,7 +57,7 @@ from services.api.deps import Liveness
 from services.api.coordinator_client import CoordinatorClient
 from services.api.errors import (
     BadRequest, BadSequence, CoordinatorDown, JobConflict, JobNotFound, MapperBusy, MapperDown, MapUnavailable,
-    NoGroundTruth, RequestError, SourceNotFound, SourceRefused, TooManyJobs, Unauthorised,
+    NoGroundTruth, RequestError, SourceNotFound, SourceRefused, StoreUnavailable, TooManyJobs, Unauthorised,
 )
 from services.api.hosts import host_of, is_trusted, refusal
 from services.api.maps import MapReader
@@ -86,6 +86,7 @@ STATUS: dict[type[RequestError], int] = {
     MapperDown: 503,
     MapperBusy: 503,
     CoordinatorDown: 503,
+    StoreUnavailable: 503,
 }
 # Path parameters as the error body names them (a bad job id is "no such job").
 PATH_FIELDS = {"job_id": "job"}

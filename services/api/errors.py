@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from fusemap.jobs.errors import (  # noqa: F401  (the routes raise and the app maps them from here)
     BadRequest, BadSequence, CoordinatorDown, JobConflict, JobNotFound, RequestError, SourceNotFound, SourceRefused,
-    TooManyJobs,
+    StoreUnavailable, TooManyJobs,
 )
 
 

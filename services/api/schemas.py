@@ -63,9 +63,15 @@ RETRY_AFTER = {"Retry-After": {"description": "seconds after which trying again 
 HEADERS = {429: RETRY_AFTER, 503: RETRY_AFTER}       # the headers an error status may carry
 
 
-def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` for error statuses, all answered with :class:`ErrorBody`."""
-    return {s: {"model": ErrorBody, "description": ERROR_DESCRIPTIONS[s], **({"headers": HEADERS[s]} if s in HEADERS else {})}
+JOBS_UNAVAILABLE = ("no job coordinator is up, or its job store cannot be written (nothing was changed); try again "
+                    "after Retry-After seconds")
+
+
+def error_responses(*statuses: int, descriptions: dict[int, str] | None = None) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for error statuses, all answered with :class:`ErrorBody`
+    (``descriptions``: this operation's words for some of them)."""
+    words = {**ERROR_DESCRIPTIONS, **(descriptions or {})}
+    return {s: {"model": ErrorBody, "description": words[s], **({"headers": HEADERS[s]} if s in HEADERS else {})}
             for s in statuses}
 
 

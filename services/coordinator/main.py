@@ -26,7 +26,7 @@ from proto import ErrorReply, JobCommand, JobReply, ProtoError, keys
 class CoordinatorService(Service):
     """The job coordinator on the bus. ``delivery`` replaces waits of the delivery's
     :class:`~fusemap.jobs.delivery.Timing` (``{"resend_wait": 1.0}``) and ``source_wait``,
-    ``source_timeout``, ``map_query_timeout`` are the coordinator's own (tests); other keyword
+    ``source_timeout``, ``map_query_timeout``, ``store_timeout`` are the coordinator's own (tests); other keyword
     arguments override the settings (``jobs_state_dir=...``, ``instance="c1"``)."""
 
     name = "coordinator"
@@ -34,8 +34,8 @@ class CoordinatorService(Service):
 
     def __init__(self, settings: CoordinatorSettings | None = None, bus=None, delivery: dict | None = None,
                  **overrides):
-        coordinator_options = {k: overrides.pop(k) for k in ("source_wait", "source_timeout", "map_query_timeout")
-                               if k in overrides}
+        own = ("source_wait", "source_timeout", "map_query_timeout", "store_timeout")
+        coordinator_options = {k: overrides.pop(k) for k in own if k in overrides}
         super().__init__(settings, bus=bus, **overrides)
         s: CoordinatorSettings = self.settings
         timing = dataclasses.replace(Timing(stall_timeout=s.job_stall_timeout, live_idle=s.job_live_idle_timeout),

@@ -14,7 +14,7 @@ from services.api import deps, errors
 from services.api.app import STATUS, create_app, status_of
 from services.api.errors import (
     BadRequest, BadSequence, CoordinatorDown, JobConflict, JobNotFound, MapperBusy, MapperDown, MapUnavailable,
-    NoGroundTruth, RequestError, SourceNotFound, SourceRefused, TooManyJobs, Unauthorised,
+    NoGroundTruth, RequestError, SourceNotFound, SourceRefused, StoreUnavailable, TooManyJobs, Unauthorised,
 )
 
 CASES = [
@@ -33,8 +33,10 @@ CASES = [
     (MapperBusy(1.5), 503, "map", "the mapper is up but busy: it did not answer within 1.5 s and no earlier map of "
                                   "this job is kept; try again in 2 s"),
     (CoordinatorDown(), 503, "jobs", "no job coordinator is up to answer (is the coordinator service running?)"),
+    (StoreUnavailable("jobs.sqlite3: database is locked"), 503, "jobs", "the job store cannot be written "
+     "(jobs.sqlite3: database is locked; FUSEMAP_JOBS_STATE_DIR): nothing was changed, try again"),
 ]
-RETRY_AFTER = {TooManyJobs: "10", MapperBusy: "2", CoordinatorDown: "2"}      # the errors that say when to try again
+RETRY_AFTER = {TooManyJobs: "10", MapperBusy: "2", CoordinatorDown: "2", StoreUnavailable: "5"}      # the errors that say when to try again
 
 
 class Client:

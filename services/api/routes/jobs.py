@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from services.api.deps import JobsDep, LivenessDep, MapsDep, require_token
 from services.api.errors import BadRequest
 from services.api.schemas import (
-    JobCancelled, JobCreated, JobDetail, JobList, JobRequest, JobState, error_responses, job_detail, job_summary,
+    JOBS_UNAVAILABLE, JobCancelled, JobCreated, JobDetail, JobList, JobRequest, JobState, error_responses, job_detail, job_summary,
     page_bounds,
 )
 
@@ -29,7 +29,7 @@ def prefix_of(request: Request) -> str:
 
 @router.post("", status_code=202, response_model=JobCreated, dependencies=GUARDED, operation_id="create_job",
              summary="Start a job",
-             responses=error_responses(400, 401, 403, 404, 422, 429))
+             responses=error_responses(400, 401, 403, 404, 422, 429, 503, descriptions={503: JOBS_UNAVAILABLE}))
 def create_job(req: JobRequest, jobs: JobsDep, request: Request) -> JobCreated:
     """Start a job: a synthetic scene, a recorded sequence under the data root, or ``live`` (a
     robot bridge publishes the frames; the answer's ``bridge_token``, given only here, is what
@@ -46,7 +46,7 @@ def create_job(req: JobRequest, jobs: JobsDep, request: Request) -> JobCreated:
 
 
 @router.get("", response_model=JobList, operation_id="list_jobs",
-            summary="List the jobs", responses=error_responses(400))
+            summary="List the jobs", responses=error_responses(400, 503, descriptions={503: JOBS_UNAVAILABLE}))
 def list_jobs(jobs: JobsDep,
               state: Annotated[JobState | None, Query(description="only the jobs in this state")] = None,
               offset: Annotated[int, Query(ge=0, le=10**9, description="jobs to skip")] = 0,
@@ -58,7 +58,7 @@ def list_jobs(jobs: JobsDep,
 
 
 @router.get("/{job_id}", response_model=JobDetail, operation_id="get_job",
-            summary="A job's state and progress", responses=error_responses(404))
+            summary="A job's state and progress", responses=error_responses(404, 503, descriptions={503: JOBS_UNAVAILABLE}))
 def get_job(job_id: JobId, jobs: JobsDep, liveness: LivenessDep) -> JobDetail:
     """A job's state, its frames (total, sent, fused, failed, integrated, resent, missing, and the
     failed and missing seqs), seconds per frame in each stage, late branches, its error (for a
@@ -67,7 +67,8 @@ def get_job(job_id: JobId, jobs: JobsDep, liveness: LivenessDep) -> JobDetail:
 
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=JobCancelled, dependencies=GUARDED,
-             operation_id="cancel_job", summary="Cancel a job", responses=error_responses(401, 404, 409))
+             operation_id="cancel_job", summary="Cancel a job",
+             responses=error_responses(401, 404, 409, 503, descriptions={503: JOBS_UNAVAILABLE}))
 def cancel_job(job_id: JobId, jobs: JobsDep) -> JobCancelled:
     """Stop a job that has not ended (409 when it has)."""
     job = jobs.cancel(job_id)
@@ -76,7 +77,7 @@ def cancel_job(job_id: JobId, jobs: JobsDep) -> JobCancelled:
 
 @router.delete("/{job_id}", status_code=204, response_class=Response, dependencies=GUARDED,
                operation_id="delete_job", summary="Delete an ended job and its map",
-               responses={204: {"description": "the job and its map are gone"}, **error_responses(401, 404, 409)})
+               responses={204: {"description": "the job and its map are gone"}, **error_responses(401, 404, 409, 503, descriptions={503: JOBS_UNAVAILABLE})})
 def delete_job(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> Response:
     """Forget a job that has ended, and have the mapper drop its map (409 while it runs: cancel it
     first)."""

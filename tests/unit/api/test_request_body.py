@@ -61,5 +61,6 @@ def test_a_body_that_is_not_utf8_text_is_422_naming_the_body(app):
 
 def test_the_openapi_document_of_post_jobs_lists_its_statuses_and_the_nesting(app):
     op = app.openapi()["paths"]["/v1/jobs"]["post"]
-    assert sorted(op["responses"]) == ["202", "400", "401", "403", "404", "413", "422", "429", "500"]
+    assert sorted(op["responses"]) == ["202", "400", "401", "403", "404", "413", "422", "429", "500", "503"]
+    assert "job store cannot be written" in op["responses"]["503"]["description"]
     assert "nested too deeply" in op["responses"]["422"]["description"]
