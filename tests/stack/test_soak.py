@@ -1,7 +1,11 @@
 """A small soak (bench/bench_soak.py, its main run in-process) on the stack the real ``fusemap up``
-starts: jobs run while the mapper, the 3D detector and the router are SIGKILLed every few seconds;
-no frame is lost silently (a failure is reported as a degraded or failed job with its error),
-every job ends, the kills happened and the supervisor started every killed process again."""
+starts: jobs run while the mapper, the 3D detector and the router are SIGKILLed every few seconds
+and a lying peer (real ``bridge``, ``api`` and ``source`` credentials) puts forged controls and
+out-of-range frames for the running jobs; no frame is lost silently (a failure is reported as a
+degraded or failed job with its error), every job ends, no job is cancelled, the kills happened
+and the supervisor started every killed process again. With the liar and no kills, every job
+completes with all its frames: a lie changes no job's result, and the services' refusal counters
+show the lies were seen."""
 
 from __future__ import annotations
 
@@ -23,7 +27,8 @@ def test_a_small_soak_loses_no_frame_silently_and_every_killed_process_comes_bac
                             "--targets", "mapper", "detector3d", "router", "--kill-every", "2", "4",
                             "--min-kills", "3", "--seed", "1", "--sample-every", "1", "--job-timeout", "150",
                             "--dir", str(tmp_path / "stack"), "--json", str(out), "--plot", str(tmp_path / "soak.png"),
-                            "--env", "FUSEMAP_JOB_STALL_TIMEOUT=20", "--env", "FUSEMAP_MAPPER_GRACE=10"])
+                            "--env", "FUSEMAP_JOB_STALL_TIMEOUT=20", "--env", "FUSEMAP_MAPPER_GRACE=10",
+                            "--liars", "1", "--lie-every", "0.3", "0.8"])
     printed = capsys.readouterr().out
     print(printed)
     r = json.loads(out.read_text())
@@ -48,3 +53,41 @@ def test_a_small_soak_loses_no_frame_silently_and_every_killed_process_comes_bac
     assert r["state_bytes"]["mapper"]["end"] > 0 and r["state_bytes"]["coordinator"]["end"] > 0, r["state_bytes"]
     assert (tmp_path / "soak.png").stat().st_size > 5000
     assert "frames lost SILENTLY: 0" in printed and "machine:" in printed
+    assert sum(r["lies"]["by_kind"].values()) >= 5 and not r["changed_by_lies"], r["lies"]
+
+
+def test_a_lying_peer_changes_no_jobs_result_and_every_lie_is_refused(tmp_path, capsys):
+    out = tmp_path / "soak.json"
+    code = bench_soak.main(["--jobs", "3", "--frames", "80", "--size", "64x48", "--concurrent", "2",
+                            "--targets", "--liars", "1", "--lie-every", "0.1", "0.2", "--seed", "2",
+                            "--job-timeout", "120", "--dir", str(tmp_path / "stack"), "--json", str(out)])
+    printed = capsys.readouterr().out
+    print(printed)
+    r = json.loads(out.read_text())
+    assert code == 0, printed
+    assert r["kills"] == 0 and r["by_state"] == {"completed": 3}, r["by_state"]
+    for job in r["jobs_detail"]:            # all its frames, each one fused and in the map
+        f = job["frames"]
+        assert (f["total"], f["sent"], f["fused"], job["map_frames"], job["map_complete"]) == (80, 80, 80, 80, True), job
+        assert f["missing"] == f["failed"] == 0, job
+    assert r["lost_silently"] == 0 and not r["changed_by_lies"], r["changed_by_lies"]
+    lies = r["lies"]
+    assert set(lies["by_kind"]) == set(bench_soak.LIES), lies
+    assert min(lies["by_kind"].values()) >= 2, lies["by_kind"]
+    assert set(lies["by_role"]) == set(bench_soak.LIAR_ROLES), lies["by_role"]
+    # fusion answered every frame of a made-up job at once with a FrameError, and stalled on none
+    unknown = lies["unknown_job_frames"]
+    assert unknown["sent"] >= 1 and unknown["answered"] == unknown["sent"], unknown
+    assert unknown["max_answer_s"] < 5.0, unknown
+    # every lie the router let through was refused and counted, by reason and key (nothing killed:
+    # no counter started again); the rest the router dropped (lifecycle, fused: not these roles' keys)
+    through, refused = lies["reached_services"], r["refusals"]
+    assert through["eos-lifecycle"] == through["cancel-lifecycle"] == through["delete-lifecycle"] == 0, through
+    assert through["fused-seq-2^63"] == 0, through
+    not_live = through["eos-no-token"] + through["eos-wrong-token"] + through["eos-short"]
+    malformed = through["eos-count-2^63"] + through["cancel-control"] + through["delete-control"] + through["control-other-job"]
+    assert not_live > 0 and malformed > 0 and through["frame-seq-2^63"] > 0, through
+    assert refused["controls_refused_total"] == {"coordinator": {"not-live": not_live, "malformed": malformed}}, refused
+    assert refused["bad_messages_total"] == {"fusion": {"frames": through["frame-seq-2^63"]}}, refused
+    assert refused["frame_errors_total"] == {"fusion": {"frames": unknown["sent"]}}, refused
+    assert "lies sent:" in printed and "refused (services' counters):" in printed
