@@ -24,7 +24,8 @@ puts one lie (:data:`LIES`) for a job the API lists as running: forged end-of-st
 token, a wrong one, a count short of the frames sent, a count of 2**63) on the job's ``control``
 key and on its ``lifecycle`` key (the coordinator's alone), forged ``cancel`` and ``delete`` on
 both, a control naming another job, a frame and a fused message with ``seq = 2**63`` (msgpack by
-hand), and frames of jobs nobody knows (fusion must answer each at once with a FrameError). The
+hand), frames of jobs nobody knows (fusion must answer each at once with a FrameError), and
+frames of a running job that do not carry its token (fusion drops them). The
 docs/security.md section "A peer with credentials that lies" gives the rules no lie may break.
 
 At the end it prints the machine, the jobs by final state, frames sent and integrated, frames
@@ -46,6 +47,7 @@ lie changed a job; 0 otherwise (failures that were reported are not losses).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -98,6 +100,7 @@ LIES = (
     "frame-seq-2^63",       # frames key: a frame with seq = 2**63
     "fused-seq-2^63",       # fused key: a fused message with seq = 2**63
     "frame-unknown-job",    # frames key of a job nobody knows (no running job needed): a valid frame
+    "frame-wrong-token",    # frames key of a running job: a valid frame of one of its seqs, not carrying its token
 )
 LIST_EVERY = 0.5             # seconds a liar's list of the running jobs is used before it asks the API again
 HUGE = 2**63                 # past proto.MAX_SEQ (2**53 - 1) and past int64: msgpack's uint64
@@ -316,6 +319,9 @@ class Liar(threading.Thread):
             return keys.frames(job), repacked(tiny_frame(job).encode(), seq=HUGE), None
         if kind == "fused-seq-2^63":
             return keys.fused(job), repacked(tiny_fused(job).encode(), seq=HUGE), None
+        if kind == "frame-wrong-token":
+            seq = self.rng.randrange(max(total, 1))
+            return keys.frames(job), dataclasses.replace(tiny_frame(job, seq), token=wrong).encode(), None
         raise ValueError(f"no such lie: {kind!r}")
 
     def _on_error(self, sample) -> None:
@@ -371,6 +377,7 @@ REFUSAL_COUNTERS = {                        # counter: the label that says what 
     "fusemap_controls_refused_total": "reason",
     "fusemap_bad_messages_total": "key",
     "fusemap_frame_errors_total": None,
+    "fusemap_frames_refused_total": None,
 }
 
 

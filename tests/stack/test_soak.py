@@ -90,4 +90,6 @@ def test_a_lying_peer_changes_no_jobs_result_and_every_lie_is_refused(tmp_path, 
     assert refused["controls_refused_total"] == {"coordinator": {"not-live": not_live, "malformed": malformed}}, refused
     assert refused["bad_messages_total"] == {"fusion": {"frames": through["frame-seq-2^63"]}}, refused
     assert refused["frame_errors_total"] == {"fusion": {"frames": unknown["sent"]}}, refused
+    assert through["frame-wrong-token"] > 0, through               # another's frames: dropped, never fused
+    assert refused["frames_refused_total"] == {"fusion": {"frames": through["frame-wrong-token"]}}, refused
     assert "lies sent:" in printed and "refused (services' counters):" in printed
