@@ -1,11 +1,14 @@
 """``fusemap sequence``: inspect and verify a recorded sequence from the command line.
 
     fusemap sequence info PATH [--check] [--objects] [--json] [--layout L] [--camera C]
-                              [--intrinsics FX FY CX CY]
+                              [--intrinsics FX FY CX CY] [--rgb-topic T] [--depth-topic T]
+                              [--info-topic T] [--pose-topic T] [--camera-frame F] [--world-frame F]
 
 Prints the layout, name, size, intrinsics and frame count. ``--check`` also reads every frame
 (decoding every image), so a broken file is found before a long run. ``--camera`` and
-``--intrinsics`` choose the camera of a TUM RGB-D folder whose name does not say it.
+``--intrinsics`` choose the camera of a TUM RGB-D folder whose name does not say it. PATH may be
+a ROS bag (a ``.bag`` file, a ROS 2 bag folder, a ``.mcap`` or ``.db3`` file); ``--rgb-topic``
+and the other bag options name its topics and tf frames where the bag has several candidates.
 ``--objects`` adds the ground-truth map as a table (class, id, centroid, extent and, for
 synthetic sequences, how many pixels of the object the sequence shows).
 
@@ -26,6 +29,10 @@ __all__ = ["register", "run"]
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
+#: the ROS bag reader's options, each a command-line option of its own (``--rgb-topic``)
+BAG_OPTIONS = {"rgb_topic": "the colour image topic", "depth_topic": "the depth image topic",
+               "info_topic": "the CameraInfo topic", "pose_topic": "the pose topic (PoseStamped, Odometry or /tf)",
+               "camera_frame": "the camera's tf frame", "world_frame": "the tf frame of the map"}
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -34,14 +41,16 @@ def register(subparsers) -> argparse.ArgumentParser:
                               description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="sequence_command", required=True, metavar="ACTION")
     info = sub.add_parser("info", help="describe a sequence (and with --check, read it all)")
-    info.add_argument("path", help="sequence folder (FuseMap, ScanNet export or TUM RGB-D)")
+    info.add_argument("path", help="sequence folder (FuseMap, ScanNet export or TUM RGB-D) or ROS bag")
     info.add_argument("--check", action="store_true", help="read and validate every frame")
     info.add_argument("--json", action="store_true", help="print one JSON object")
     info.add_argument("--objects", action="store_true", help="also list the ground-truth objects")
-    info.add_argument("--layout", choices=["native", "scannet", "tum"], help="skip detection")
+    info.add_argument("--layout", choices=["native", "rosbag", "scannet", "tum"], help="skip detection")
     info.add_argument("--camera", help="TUM camera: freiburg1, freiburg2, freiburg3, ros_default")
     info.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
                       help="TUM intrinsics override")
+    for option, what in BAG_OPTIONS.items():
+        info.add_argument(f"--{option.replace('_', '-')}", dest=option, metavar="NAME", help=f"ROS bag: {what}")
     info.set_defaults(func=run)
     return p
 
@@ -52,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         options["camera"] = args.camera
     if args.intrinsics:
         options["intrinsics"] = intrinsics(*args.intrinsics)
+    options.update({k: getattr(args, k) for k in BAG_OPTIONS if getattr(args, k, None) is not None})
     try:
         seq = open_sequence(args.path, layout=args.layout, **options)
         checked = seq.check() if args.check else None

@@ -1,0 +1,603 @@
+"""ROS bags as sequences: a ROS 1 ``.bag`` file, a ROS 2 bag folder (``metadata.yaml`` with
+SQLite 3 or MCAP storage) or a ROS 2 storage file alone (``.mcap``, ``.db3``), read with
+``rosbags`` (pure Python; no ROS installation).
+
+What is read::
+
+    colour   sensor_msgs/msg/Image, encoding rgb8, bgr8, rgba8, bgra8 or mono8, or
+             sensor_msgs/msg/CompressedImage, JPEG or PNG (not compressedDepth)
+    depth    sensor_msgs/msg/Image, 16UC1 (millimetres) or 32FC1 (metres; NaN = no return),
+             registered to the colour image (same size and K)
+    camera   sensor_msgs/msg/CameraInfo: K of its first message
+    pose     geometry_msgs/msg/PoseStamped or nav_msgs/msg/Odometry (the camera's optical frame in
+             the map), or tf (tf2_msgs/msg/TFMessage on /tf and /tf_static, ROS 1's
+             tf/msg/tfMessage too): the chain from ``world_frame`` to ``camera_frame``
+
+Topics are named by the options ``rgb_topic``, ``depth_topic``, ``info_topic`` and
+``pose_topic``, or detected when the bag has exactly one candidate of a kind (an Image topic is
+a colour or a depth candidate by its first message's encoding, a CompressedImage topic a colour
+one unless its format says compressedDepth; of several CameraInfo topics the
+one beside the colour topic, ``<namespace>/camera_info``, is taken). Poses come from tf when
+``pose_topic`` names a tf topic, when ``camera_frame`` or ``world_frame`` is given, or when the
+bag has /tf and no PoseStamped or Odometry topic. ``camera_frame`` defaults to the colour
+images' ``header.frame_id``, ``world_frame`` to the root of the tf tree above it.
+
+Every stamp is the message's ``header.stamp`` (the bag's receive time where a header stamp is
+0). Colour and depth are paired as TUM's ``associate.py`` pairs them (:func:`associate`,
+``max_difference`` 0.02 s); each pose is interpolated at the colour stamp (translation linearly,
+rotation by slerp; every tf edge on the chain separately, /tf_static edges constant). Colour
+frames without a depth image within ``max_difference`` or outside the pose stamps' span (no
+extrapolation) are dropped (``dropped`` counts them).
+
+Opening reads the bag once (every message of the chosen topics is decoded, the images then
+forgotten) so that a bad message is found before a long run; frames are read one at a time
+afterwards, each by its place in the bag.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import posixpath
+import tempfile
+import threading
+import weakref
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose
+from fusemap.sequence.base import Sequence, as_within
+from fusemap.sequence.errors import SequenceError
+from fusemap.sequence.images import JPEG_SIGNATURE, PNG_SIGNATURE, read_rgb
+from fusemap.sequence.tum import MAX_DIFFERENCE, associate
+from fusemap.types.classes import CLASS_LIST
+from fusemap.types.frame import Frame
+from fusemap.types.units import depth_to_m
+
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+ODOMETRY = "nav_msgs/msg/Odometry"
+TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
+POSE_TYPES = (POSE_STAMPED, ODOMETRY)
+#: colour encodings: (channels, the channel order that gives RGB)
+COLOUR_ENCODINGS = {"rgb8": (3, [0, 1, 2]), "bgr8": (3, [2, 1, 0]), "rgba8": (4, [0, 1, 2]),
+                    "bgra8": (4, [2, 1, 0]), "mono8": (1, [0, 0, 0])}
+DEPTH_ENCODINGS = {"16UC1": np.dtype("<u2"), "32FC1": np.dtype("<f4")}
+#: a CompressedImage's format names its codec: "jpeg", "png", "rgb8; jpeg compressed bgr8"
+CODECS = ("jpeg", "png")
+METADATA_FILE = "metadata.yaml"
+#: the files that are bags by themselves: ROS 1, and ROS 2's storage without its metadata.yaml
+BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+
+
+def frame_name(frame_id: str) -> str:
+    """A tf frame id without ROS 1's leading slash."""
+    return frame_id.lstrip("/")
+
+
+@dataclass
+class _Image:
+    stamp: float
+    time: int          # the bag's receive time, ns: where the message is
+    nth: int           # which message of its topic at that receive time
+    width: int         # a CompressedImage's: its topic's first image's (decoded at open)
+    height: int
+    encoding: str      # an Image's encoding; "compressed" for a CompressedImage
+
+
+def _codec(msg) -> str | None:
+    """"jpeg" or "png" for a CompressedImage whose format names one (not compressedDepth)."""
+    fmt = str(msg.format).lower()
+    if "compresseddepth" in fmt:
+        return None
+    return next((c for c in CODECS if c in fmt), None)
+
+
+@contextlib.contextmanager
+def _bag_errors(path: Path, doing: str):
+    """rosbags' (and its storage libraries') errors as one SequenceError naming the bag."""
+    try:
+        yield
+    except SequenceError:
+        raise
+    except Exception as e:          # rosbags raises ReaderError, AnyReaderError, SerdeError, apsw's and zstd's own
+        text = str(e)               # which may name the bag's files by their full paths: a server's own
+        for folder in {str(path.parent), str(path.resolve().parent)}:
+            text = text.replace(folder.rstrip(os.sep) + os.sep, "")
+        raise SequenceError(path, f"cannot read the bag ({doing}): {type(e).__name__}: {text}") from None
+
+
+def _stamp(msg, time_ns: int) -> float:
+    s = msg.header.stamp
+    stamp = int(s.sec) + int(s.nanosec) * 1e-9
+    return stamp if stamp != 0 else time_ns * 1e-9
+
+
+def _quat(q) -> list[float]:
+    return [float(q.x), float(q.y), float(q.z), float(q.w)]
+
+
+def _xyz(v) -> list[float]:
+    return [float(v.x), float(v.y), float(v.z)]
+
+
+class PoseTrack:
+    """Poses sampled at stamps, interpolated between them (translation linear, rotation slerp).
+
+    ``stamps`` (n,) seconds, ``t`` (n, 3), ``q`` (n, 4) quaternions x, y, z, w; samples with the
+    same stamp keep the last. ``static`` tracks hold one pose for every stamp.
+    """
+
+    def __init__(self, stamps, t, q, where: str, static: bool = False):
+        from scipy.spatial.transform import Rotation, Slerp  # lazy: scipy, only bags interpolate poses
+
+        stamps = np.asarray(stamps, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+        q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+        bad = ~np.isfinite(q).all(1) | (np.linalg.norm(q, axis=1) < 1e-6) | ~np.isfinite(t).all(1)
+        if bad.any():
+            raise SequenceError(None, f"{where}: pose {int(np.argmax(bad))} has a zero or non-finite "
+                                      "quaternion or translation")
+        order = np.argsort(stamps, kind="stable")
+        stamps, t, q = stamps[order], t[order], q[order]
+        last = np.append(stamps[1:] != stamps[:-1], True)      # the last sample of each stamp
+        self.stamps, self.t = stamps[last], t[last]
+        self.rotations = Rotation.from_quat(q[last])
+        self.static = static
+        self._slerp = Slerp(self.stamps, self.rotations) if len(self.stamps) > 1 else None
+
+    def at(self, stamps) -> tuple[np.ndarray, np.ndarray]:
+        """(poses (m, 4, 4), valid (m,)): the pose at each stamp, valid inside the samples' span."""
+        s = np.asarray(stamps, dtype=np.float64)
+        T = np.tile(np.eye(4), (len(s), 1, 1))
+        if self.static:
+            T[:, :3, :3] = self.rotations[-1].as_matrix()
+            T[:, :3, 3] = self.t[-1]
+            return T, np.ones(len(s), dtype=bool)
+        valid = (s >= self.stamps[0]) & (s <= self.stamps[-1])
+        inside = s[valid]
+        if len(inside):
+            if self._slerp is None:
+                R = np.tile(self.rotations.as_matrix()[0], (len(inside), 1, 1))
+            else:
+                R = self._slerp(inside).as_matrix()
+            T[valid, :3, :3] = R
+            T[valid, :3, 3] = np.stack([np.interp(inside, self.stamps, self.t[:, k]) for k in range(3)], 1)
+        return T, valid
+
+
+class TfTree:
+    """tf edges (parent -> child), each a :class:`PoseTrack` of the child frame in its parent."""
+
+    def __init__(self, edges: dict[tuple[str, str], PoseTrack], where: str):
+        self.edges = edges
+        self.where = where
+        self.parent: dict[str, str] = {}
+        for parent, child in edges:
+            if child in self.parent and self.parent[child] != parent:
+                raise SequenceError(None, f"{where}: frame {child!r} has two parents, "
+                                          f"{self.parent[child]!r} and {parent!r}")
+            self.parent[child] = parent
+
+    def frames(self) -> set[str]:
+        return set(self.parent) | set(self.parent.values())
+
+    def up(self, frame: str) -> list[str]:
+        """``frame`` and its ancestors up to the root."""
+        path, seen = [frame], {frame}
+        while path[-1] in self.parent:
+            nxt = self.parent[path[-1]]
+            if nxt in seen:
+                raise SequenceError(None, f"{self.where}: tf has a loop through {nxt!r}")
+            path.append(nxt)
+            seen.add(nxt)
+        return path
+
+    def root(self, frame: str) -> str:
+        return self.up(frame)[-1]
+
+    def chain(self, world: str, camera: str, stamps) -> tuple[np.ndarray, np.ndarray]:
+        """(T_world_camera (m, 4, 4), valid (m,)) at each stamp, every edge interpolated."""
+        known = self.frames()
+        for name, frame in (("camera_frame", camera), ("world_frame", world)):
+            if frame not in known:
+                raise SequenceError(None, f"{self.where}: tf has no frame {frame!r} ({name}); its frames: "
+                                          f"{', '.join(sorted(known)) or 'none'}")
+        cam_up, world_up = self.up(camera), self.up(world)
+        common = next((f for f in cam_up if f in world_up), None)
+        if common is None:
+            raise SequenceError(None, f"{self.where}: the tf chain from {world!r} to {camera!r} never "
+                                      f"connects ({camera!r} reaches {' -> '.join(cam_up)}; {world!r} "
+                                      f"reaches {' -> '.join(world_up)})")
+        n = len(np.asarray(stamps))
+        valid = np.ones(n, dtype=bool)
+
+        def down(path: list[str]) -> np.ndarray:      # T_common_frame along path[0] .. common
+            nonlocal valid
+            T = np.tile(np.eye(4), (n, 1, 1))
+            for child in path[:path.index(common)]:
+                E, ok = self.edges[(self.parent[child], child)].at(stamps)
+                T = E @ T
+                valid &= ok
+            return T
+
+        T_common_cam, T_common_world = down(cam_up), down(world_up)
+        return np.linalg.inv(T_common_world) @ T_common_cam, valid
+
+
+class RosbagSequence(Sequence):
+    """A ROS 1 bag file or ROS 2 bag folder (see the module docstring). ``within`` (a folder)
+    refuses a bag any of whose files resolves outside it (symbolic links followed)."""
+
+    layout = "rosbag"
+
+    def __init__(self, path: str | Path, rgb_topic: str | None = None, depth_topic: str | None = None,
+                 info_topic: str | None = None, pose_topic: str | None = None, camera_frame: str | None = None,
+                 world_frame: str | None = None, max_difference: float = MAX_DIFFERENCE, name: str | None = None,
+                 class_list=CLASS_LIST, within=None):
+        from rosbags.highlevel import AnyReader  # lazy: rosbags, only the source service and the CLI read bags
+
+        root = Path(path)
+        self.within = guard = as_within(within)
+        if not root.exists():
+            raise SequenceError(root, "no such bag")
+        if root.is_file():
+            guard.check_now(root, "bag file")
+        else:                      # rosbags reads the files metadata.yaml names, by name, in the folder
+            guard.folder(root, "bag folder")
+            with _bag_errors(root, "listing its folder"):
+                names = sorted(p.name for p in root.iterdir())
+            for n in names:
+                guard.check_now(root / n, "bag file")
+        with _bag_errors(root, "opening it"):
+            reader = AnyReader([root])
+            reader.open()
+        self._reader, self._lock = reader, threading.Lock()
+        self._finalizer = weakref.finalize(self, _close_quietly, reader)
+        try:
+            self._open(root, rgb_topic, depth_topic, info_topic, pose_topic, camera_frame, world_frame,
+                       max_difference, name, class_list)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- opening --------------------------------------------------------------------------------
+
+    def _open(self, root, rgb_topic, depth_topic, info_topic, pose_topic, camera_frame, world_frame,
+              max_difference, name, class_list):
+        self.bag = root
+        self._firsts: dict[str, object] = {}
+        with _bag_errors(root, "listing its topics"):
+            self._topics = {t: info for t, info in self._reader.topics.items()}
+        rgb_topic = self._pick_image("colour", "rgb_topic", rgb_topic, COLOUR_ENCODINGS)
+        depth_topic = self._pick_image("depth", "depth_topic", depth_topic, DEPTH_ENCODINGS)
+        if depth_topic == rgb_topic:
+            raise SequenceError(root, f"topic {rgb_topic} is both the colour and the depth topic: name the other "
+                                      "one with rgb_topic or depth_topic")
+        info_topic = self._pick_info(info_topic, rgb_topic)
+        pose_kind, pose_topics = self._pick_pose(pose_topic, camera_frame, world_frame)
+        self.topics = {"rgb": rgb_topic, "depth": depth_topic, "info": info_topic,
+                       "pose": ",".join(pose_topics)}
+
+        rgb, depth, infos, poses, tf_msgs = [], [], [], [], []
+        by_topic = {rgb_topic: rgb, depth_topic: depth, info_topic: infos}
+        by_topic.update({t: (tf_msgs if pose_kind == "tf" else poses) for t in pose_topics})
+        counts: dict[tuple[str, int], int] = {}
+        compressed_size = (0, 0)
+        connections = [c for t in by_topic for c in self._topics[t].connections]
+        with _bag_errors(root, "reading its messages"):
+            for conn, time_ns, raw in self._reader.messages(connections=connections):
+                topic = conn.topic
+                try:
+                    msg = self._reader.deserialize(raw, conn.msgtype)
+                except Exception as e:
+                    raise SequenceError(root, f"topic {topic}: message {len(by_topic[topic])} cannot be "
+                                              f"decoded: {e}") from None
+                if topic in (rgb_topic, depth_topic):
+                    key = (topic, time_ns)
+                    nth = counts[key] = counts.get(key, -1) + 1
+                    if conn.msgtype == COMPRESSED:
+                        if _codec(msg) is None:
+                            raise SequenceError(root, f"topic {topic}: message {len(by_topic[topic])} has "
+                                                      f"format {msg.format!r}; jpeg or png is read")
+                        if not by_topic[topic]:
+                            compressed_size = self._decode(msg, topic, "its first message").shape[1::-1]
+                        image = _Image(_stamp(msg, time_ns), time_ns, nth, *compressed_size, "compressed")
+                    else:
+                        image = _Image(_stamp(msg, time_ns), time_ns, nth, int(msg.width), int(msg.height),
+                                       str(msg.encoding))
+                    by_topic[topic].append(image)
+                elif topic == info_topic:
+                    if not infos:
+                        infos.append(msg)
+                elif pose_kind == "tf":
+                    tf_msgs.append((topic, msg))
+                else:
+                    pose = msg.pose.pose if conn.msgtype == ODOMETRY else msg.pose
+                    poses.append((_stamp(msg, time_ns), _xyz(pose.position), _quat(pose.orientation)))
+        colour_encodings = {**COLOUR_ENCODINGS, "compressed": None}
+        for topic, images, encodings in ((rgb_topic, rgb, colour_encodings), (depth_topic, depth, DEPTH_ENCODINGS)):
+            if not images:
+                raise SequenceError(root, f"topic {topic}: holds no messages")
+            for k, im in enumerate(images):
+                if im.encoding not in encodings:
+                    raise SequenceError(root, f"topic {topic}: message {k} has image encoding {im.encoding!r}; "
+                                              f"one of {', '.join(e for e in encodings if e != 'compressed')} "
+                                              "is read")
+        if not infos:
+            raise SequenceError(root, f"topic {info_topic}: holds no CameraInfo message")
+        K, width, height = self._intrinsics(infos[0], info_topic, rgb)
+
+        rgb_stamps = np.array([im.stamp for im in rgb])
+        pairs = associate(rgb_stamps, np.array([im.stamp for im in depth]), 0.0, max_difference)
+        if not pairs:
+            raise SequenceError(root, f"no colour image on {rgb_topic} has a depth image on {depth_topic} "
+                                      f"within {max_difference} s")
+        stamps = rgb_stamps[[i for i, _ in pairs]]
+        if pose_kind == "tf":
+            T, valid, frames = self._tf_poses(tf_msgs, pose_topics, camera_frame, world_frame, rgb[pairs[0][0]],
+                                              rgb_topic, stamps)
+        else:
+            if not poses:
+                raise SequenceError(root, f"topic {pose_topics[0]}: holds no poses")
+            try:
+                track = PoseTrack(*zip(*poses), where=f"topic {pose_topics[0]}")
+            except SequenceError as e:
+                raise SequenceError(root, e.problem) from None
+            T, valid = track.at(stamps)
+            frames = {}
+        keep = [k for k in range(len(pairs)) if valid[k]]
+        if not keep:
+            raise SequenceError(root, f"no colour image on {rgb_topic} lies inside the span of the poses "
+                                      f"({self.topics['pose']})")
+        self._rgb, self._depth, self._stamps, poses_out = [], [], [], []
+        for k in keep:
+            i, j = pairs[k]
+            c, d = rgb[i], depth[j]
+            if (c.width, c.height) != (width, height):
+                raise SequenceError(root, f"topic {rgb_topic}: message {i} is {c.width}x{c.height}, its "
+                                          f"CameraInfo ({info_topic}) says {width}x{height}")
+            if (d.width, d.height) != (c.width, c.height):
+                raise SequenceError(root, f"topic {depth_topic}: message {j} is {d.width}x{d.height}, the "
+                                          f"colour image it pairs with ({rgb_topic} message {i}) is "
+                                          f"{c.width}x{c.height}; depth must be registered to colour")
+            try:
+                poses_out.append(check_pose(T[k]))
+            except GeometryError as e:
+                raise SequenceError(root, f"pose at {c.stamp:.6f} ({self.topics['pose']}): {e}") from None
+            self._rgb.append(c)
+            self._depth.append(d)
+            self._stamps.append(c.stamp)
+        self._T = np.asarray(poses_out)
+        self.dropped = len(rgb) - len(keep)
+        self._conn = {t: self._topics[t].connections for t in (rgb_topic, depth_topic)}
+        metadata = {"source": "rosbag", "ros": 1 if root.suffix == ".bag" else 2, "topics": dict(self.topics),
+                    "dropped": self.dropped, **frames}
+        default = root.stem if root.is_file() else root.resolve().name
+        super().__init__(root, name or default, width, height, K, class_list, metadata)
+
+    def _of_type(self, types) -> list[str]:
+        return sorted(t for t, info in self._topics.items() if info.msgtype in types)
+
+    def _named(self, option: str, topic: str, types) -> str:
+        if topic not in self._topics:
+            raise SequenceError(self.bag, f"{option} {topic!r}: no such topic in the bag; its topics: "
+                                          f"{', '.join(sorted(self._topics)) or 'none'}")
+        msgtype = self._topics[topic].msgtype
+        if msgtype not in types:
+            raise SequenceError(self.bag, f"{option} {topic!r}: its messages are {msgtype}, not "
+                                          f"{' or '.join(types)}")
+        return topic
+
+    def _first(self, topic: str):
+        """The topic's first message (decoded once), or None."""
+        if topic not in self._firsts:
+            self._firsts[topic] = None
+            with _bag_errors(self.bag, f"reading topic {topic}"):
+                for conn, _, raw in self._reader.messages(connections=self._topics[topic].connections):
+                    self._firsts[topic] = self._reader.deserialize(raw, conn.msgtype)
+                    break
+        return self._firsts[topic]
+
+    def _pick_image(self, kind: str, option: str, topic: str | None, encodings) -> str:
+        colour = kind == "colour"
+        types = (IMAGE, COMPRESSED) if colour else (IMAGE,)
+        if topic is not None:
+            return self._named(option, topic, types)
+        candidates, others = [], []
+        for t in self._of_type(types):
+            first = self._first(t)
+            if first is None:
+                continue
+            if self._topics[t].msgtype == COMPRESSED:
+                if colour and _codec(first) is not None:
+                    candidates.append(t)
+                else:
+                    others.append(f"{t} ({first.format})")
+            elif str(first.encoding) in encodings:
+                candidates.append(t)
+            else:
+                others.append(f"{t} ({first.encoding})")
+        if len(candidates) == 1:
+            return candidates[0]
+        if not candidates:
+            raise SequenceError(self.bag, f"no {kind} image topic: no {IMAGE} topic with encoding "
+                                          f"{', '.join(encodings)}" + (f" and no {COMPRESSED} topic in jpeg or png"
+                                                                      if colour else "")
+                                          + (f" (the bag has {', '.join(others)})" if others else ""))
+        raise SequenceError(self.bag, f"several {kind} image topics ({', '.join(candidates)}): name one "
+                                      f"with {option}")
+
+    def _pick_info(self, topic: str | None, rgb_topic: str) -> str:
+        if topic is not None:
+            return self._named("info_topic", topic, (CAMERA_INFO,))
+        candidates = self._of_type((CAMERA_INFO,))
+        if len(candidates) == 1:
+            return candidates[0]
+        if not candidates:
+            raise SequenceError(self.bag, f"no {CAMERA_INFO} topic: the intrinsics come from one "
+                                          "(name it with info_topic)")
+        beside = posixpath.join(posixpath.dirname(rgb_topic), "camera_info")
+        if beside in candidates:
+            return beside
+        raise SequenceError(self.bag, f"several {CAMERA_INFO} topics ({', '.join(candidates)}) and none "
+                                      f"is {beside}: name one with info_topic")
+
+    def _pick_pose(self, topic, camera_frame, world_frame) -> tuple[str, list[str]]:
+        tf_topics = self._of_type(TF_TYPES)
+        static = [t for t in tf_topics if t == "/tf_static"]
+        if topic is not None:
+            self._named("pose_topic", topic, POSE_TYPES + TF_TYPES)
+            if self._topics[topic].msgtype in TF_TYPES:
+                return "tf", sorted({topic, *static})
+            return "pose", [topic]
+        candidates = self._of_type(POSE_TYPES)
+        dynamic = "/tf" in tf_topics
+        if camera_frame is not None or world_frame is not None:
+            if not dynamic and not static:
+                raise SequenceError(self.bag, "camera_frame/world_frame name tf frames, but the bag has no /tf "
+                                              "or /tf_static topic")
+            return "tf", [t for t in ("/tf", "/tf_static") if t in tf_topics]
+        if len(candidates) == 1:
+            return "pose", candidates
+        if len(candidates) > 1:
+            raise SequenceError(self.bag, f"several pose topics ({', '.join(candidates)}): name one with "
+                                          "pose_topic")
+        if dynamic:
+            return "tf", [t for t in ("/tf", "/tf_static") if t in tf_topics]
+        raise SequenceError(self.bag, f"no pose source: no {POSE_STAMPED} or {ODOMETRY} topic and no /tf "
+                                      "(name one with pose_topic)")
+
+    def _intrinsics(self, info, topic: str, rgb: list[_Image]):
+        k = getattr(info, "k", None)
+        k = getattr(info, "K", None) if k is None else k
+        try:
+            K = check_intrinsics(np.asarray(k, dtype=np.float64).reshape(3, 3))
+        except (GeometryError, ValueError, TypeError) as e:
+            raise SequenceError(self.bag, f"topic {topic}: CameraInfo K is not a camera matrix: {e}") from None
+        width, height = int(info.width), int(info.height)
+        if width == 0 or height == 0:                 # not filled in: the colour images' size
+            width, height = rgb[0].width, rgb[0].height
+        return K, width, height
+
+    def _tf_poses(self, messages, topics, camera_frame, world_frame, first_rgb: _Image, rgb_topic, stamps):
+        where = f"tf ({', '.join(topics)})"
+        samples: dict[tuple[str, str], tuple[list, list, list, bool]] = {}
+        for topic, msg in messages:
+            for tr in msg.transforms:
+                key = (frame_name(str(tr.header.frame_id)), frame_name(str(tr.child_frame_id)))
+                entry = samples.setdefault(key, ([], [], [], topic == "/tf_static"))
+                s = tr.header.stamp
+                entry[0].append(int(s.sec) + int(s.nanosec) * 1e-9)
+                entry[1].append(_xyz(tr.transform.translation))
+                entry[2].append(_quat(tr.transform.rotation))
+        if not samples:
+            raise SequenceError(self.bag, f"{where}: holds no transforms")
+        edges = {}
+        for (parent, child), (s, t, q, static) in samples.items():
+            try:
+                edges[(parent, child)] = PoseTrack(s, t, q, f"{where} {parent} -> {child}", static=static)
+            except SequenceError as e:
+                raise SequenceError(self.bag, e.problem) from None
+        try:
+            tree = TfTree(edges, where)
+            if camera_frame is None:
+                camera_frame = frame_name(self._first(rgb_topic).header.frame_id)
+                if not camera_frame:
+                    raise SequenceError(None, f"topic {rgb_topic}: the images carry no frame_id; name the "
+                                              "camera's tf frame with camera_frame")
+            camera = frame_name(camera_frame)
+            world = frame_name(world_frame) if world_frame is not None else (
+                tree.root(camera) if camera in tree.frames() else camera)
+            T, valid = tree.chain(world, camera, stamps)
+        except SequenceError as e:
+            raise SequenceError(self.bag, e.problem) from None
+        return T, valid, {"camera_frame": camera, "world_frame": world}
+
+    # -- frames ---------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self._rgb)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return np.asarray(self._stamps)
+
+    def close(self) -> None:
+        """Close the bag (frames cannot be read afterwards)."""
+        self._finalizer()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _message(self, topic: str, image: _Image, index: int):
+        if not self._finalizer.alive:
+            raise SequenceError(self.bag, "the bag is closed")
+        found = -1
+        with self._lock, _bag_errors(self.bag, f"reading topic {topic} for frame {index}"):
+            for conn, _, raw in self._reader.messages(connections=self._conn[topic], start=image.time,
+                                                      stop=image.time + 1):
+                found += 1
+                if found == image.nth:
+                    return self._reader.deserialize(raw, conn.msgtype)
+        raise SequenceError(self.bag, f"topic {topic}: the message of frame {index} is gone from the bag")
+
+    def _decode(self, msg, topic: str, which: str) -> np.ndarray:
+        """A CompressedImage's (H, W, 3) uint8 RGB (decoded by open3d, as the images of a folder)."""
+        data = np.asarray(msg.data, dtype=np.uint8).tobytes()
+        suffix = ".png" if data.startswith(PNG_SIGNATURE) else ".jpg" if data.startswith(JPEG_SIGNATURE) else None
+        if suffix is None:
+            raise SequenceError(self.bag, f"topic {topic}: {which} holds no PNG or JPEG image")
+        with tempfile.TemporaryDirectory(prefix="fusemap-bag-") as folder:
+            path = Path(folder) / f"image{suffix}"
+            path.write_bytes(data)
+            try:
+                return read_rgb(path)
+            except SequenceError as e:
+                raise SequenceError(self.bag, f"topic {topic}: {which}: {e.problem}") from None
+
+    def _pixels(self, msg, topic: str, index: int, dtype: np.dtype, channels: int) -> np.ndarray:
+        h, w, step = int(msg.height), int(msg.width), int(msg.step)
+        row = w * channels * dtype.itemsize
+        data = np.asarray(msg.data, dtype=np.uint8)
+        if step < row or data.size < step * (h - 1) + row:
+            raise SequenceError(self.bag, f"topic {topic}: the message of frame {index} holds {data.size} bytes, "
+                                          f"too few for {w}x{h} {msg.encoding} with step {step}")
+        rows = np.lib.stride_tricks.as_strided(data, (h, row), (step, 1))
+        if dtype.itemsize > 1 and msg.is_bigendian:
+            dtype = dtype.newbyteorder(">")
+        return np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels).astype(dtype.newbyteorder("="))
+
+    def _read_frame(self, i: int) -> Frame:
+        c, d = self._rgb[i], self._depth[i]
+        rgb_topic, depth_topic = self.topics["rgb"], self.topics["depth"]
+        cm = self._message(rgb_topic, c, i)
+        if c.encoding == "compressed":
+            rgb = self._decode(cm, rgb_topic, f"the message of frame {i}")
+            if rgb.shape[:2] != (self.height, self.width):
+                raise SequenceError(self.bag, f"topic {rgb_topic}: the image of frame {i} is {rgb.shape[1]}x"
+                                              f"{rgb.shape[0]}, the topic's first is {self.width}x{self.height}")
+        else:
+            channels, order = COLOUR_ENCODINGS[c.encoding]
+            px = self._pixels(cm, rgb_topic, i, np.dtype(np.uint8), channels)
+            rgb = np.ascontiguousarray(px[:, :, order])
+        dm = self._message(depth_topic, d, i)
+        raw = self._pixels(dm, depth_topic, i, DEPTH_ENCODINGS[d.encoding], 1)[:, :, 0]
+        if d.encoding == "16UC1":
+            depth = depth_to_m(raw, 1000.0)
+        else:
+            depth = np.where(np.isfinite(raw) & (raw > 0), raw, 0).astype(np.float32)
+        return Frame(seq=i, stamp=self._stamps[i], rgb=rgb, depth=depth, K=np.array(self.K),
+                     T_map_cam=self._T[i].copy())
+
+
+def _close_quietly(reader) -> None:
+    with contextlib.suppress(Exception):
+        reader.close()
