@@ -1,7 +1,8 @@
 """How the mapper scales with the length of a job and the size of its map.
 
     python bench/bench_mapper.py [--frames 1000] [--objects 80] [--query-objects 1000] [--queries 300] [--seed 0]
-                                 [--skip stream,big,query] [--baseline DIR]
+                                 [--building 2000] [--building-frames 0]
+                                 [--skip stream,big,building,query] [--baseline DIR]
 
 A synthetic stream shaped like a real job: a 10 x 8 x 3 m room with ``--objects`` boxes, each a
 cloud of surface points; a camera (160 x 120 subsampled depth, 90 degrees wide) going round the
@@ -17,6 +18,9 @@ measured in one run on this machine:
   store's incremental save after one frame (the rows that frame changed);
 - a map built to ``--query-objects`` objects by integrating distinct objects (25 a frame): the
   integrate time of its last frames;
+- ``--building N``: a 300 m corridor lined with N boxes (default 2000), walked end to end (1986
+  frames), each frame seeing the few dozen nearest (8 m depth range): the per-frame integrate
+  time of the first and of the last 100 frames, and the end-of-stream (``finish``) time;
 - the latency (p50, p99) of ``GET /v1/jobs/{id}/map/objects`` through the real stack path: a real
   zenoh router, the real mapper service holding that map (its frames published as fused messages
   on the bus), the real API app on uvicorn, an HTTP client; and of the mapper's queryable alone.
@@ -86,6 +90,9 @@ def box_surface(c: np.ndarray, e: np.ndarray, rng, spacing: float = 0.02, cap: i
 class Room:
     """Boxes on the floor of a room, away from the camera's path, each a cloud of surface points."""
 
+    size = ROOM                              # the room's box, from the origin, metres
+    max_range = np.inf                       # metres: farther depth has no return
+
     def __init__(self, n: int, rng):
         self.rng = rng
         self.centroids, self.extents, self.classes, self.points, self.normals = [], [], [], [], []
@@ -123,7 +130,7 @@ class Room:
         rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
         rays = rays_cam @ R.T
         with np.errstate(divide="ignore", invalid="ignore"):
-            tt = np.where(rays > 0, (ROOM - t) / rays, np.where(rays < 0, -t / rays, np.inf))
+            tt = np.where(rays > 0, (self.size - t) / rays, np.where(rays < 0, -t / rays, np.inf))
         depth = (tt.min(axis=-1) * 1.0).astype(np.float32)                  # ray length with z_cam = 1
         cam = (self.all_points - t) @ R
         z = cam[:, 2]
@@ -135,6 +142,7 @@ class Room:
             for dv in (0, 1):
                 uu, vv = np.clip(pu[ok] + du, 0, VIEW_W - 1), np.clip(pv[ok] + dv, 0, VIEW_H - 1)
                 np.minimum.at(depth, (vv, uu), z[ok].astype(np.float32))
+        depth[depth > self.max_range] = FAR
         return depth, pu, pv, np.where(ok, z, np.inf)
 
     def frame(self, seq: int, n_true: int = 20, n_false: int = 5) -> tuple[Cuboids, np.ndarray, DepthView]:
@@ -165,6 +173,8 @@ class Room:
         T_inv_K = np.linalg.inv(K)
         for _ in range(n_false):
             u, v = rng.integers(0, VIEW_W), rng.integers(0, VIEW_H)
+            while depth[v, u] == FAR and np.any(depth != FAR):          # on what the depth shows (a sensor of short range)
+                u, v = rng.integers(0, VIEW_W), rng.integers(0, VIEW_H)
             d = depth[v, u] * rng.uniform(0.5, 1.0)
             c = T[:3, :3] @ (T_inv_K @ np.array([u, v, 1.0]) * d) + T[:3, 3]
             e = rng.uniform(0.1, 0.5, 3)
@@ -185,6 +195,55 @@ class Room:
         p = np.full(C, (1 - conf) / (C - 1))
         p[cls] = conf
         return p
+
+
+CORRIDOR = np.array([300.0, 4.0, 3.0])
+
+
+class Corridor(Room):
+    """A building-sized job: a ``CORRIDOR`` (300 x 4 x 3 m) lined with boxes along both walls, two
+    rows a side, each a sparser cloud of surface points than the room's; a camera walking down its
+    middle (0.15 m a frame, 1.4 m up) looking ahead and sweeping from side to side, with a depth
+    sensor of 8 m range, so each frame sees the few dozen boxes nearest it. A frame is the room's
+    (:meth:`Room.frame`) over the boxes within reach of the camera."""
+
+    size = CORRIDOR
+    max_range = 8.0
+    step = 0.15
+
+    def __init__(self, n: int, rng):
+        self.rng = rng
+        rows = 4
+        per_row = int(np.ceil(n / rows))
+        pitch = (CORRIDOR[0] - 2.0) / per_row
+        cents, exts = [], []
+        for k in range(n):
+            row, j = k % rows, k // rows
+            e = rng.uniform([0.2, 0.2, 0.2], [min(0.8 * pitch, 0.6), 0.5, 1.0])
+            y = [0.05 + e[1] / 2, 0.65 + e[1] / 2, CORRIDOR[1] - 0.65 - e[1] / 2, CORRIDOR[1] - 0.05 - e[1] / 2][row]
+            cents.append([1.0 + (j + 0.5) * pitch + rng.uniform(-0.05, 0.05), y, e[2] / 2])
+            exts.append(e)
+        self.centroids, self.extents = np.array(cents), np.array(exts)
+        self.classes = [int(rng.choice(FOREGROUND)) for _ in range(n)]
+        self.points, self.normals = zip(*(box_surface(c, e, rng, 0.03, 600) for c, e in zip(self.centroids, self.extents)))
+        self.frames = int((CORRIDOR[0] - 2.0) / self.step)
+
+    def pose(self, frame: int) -> np.ndarray:
+        position = np.array([1.0 + self.step * frame, CORRIDOR[1] / 2, 1.4])
+        return look(position, 0.6 * np.sin(2 * np.pi * frame / 60))
+
+    def frame(self, seq: int, n_true: int = 20, n_false: int = 5) -> tuple[Cuboids, np.ndarray, DepthView]:
+        T = self.pose(seq)
+        near = np.flatnonzero(np.abs(self.centroids[:, 0] - T[0, 3]) < self.max_range + 1.0)
+        local = Room.__new__(Room)
+        local.rng, local.size, local.max_range = self.rng, self.size, self.max_range
+        local.centroids, local.extents = self.centroids[near], self.extents[near]
+        local.classes = [self.classes[i] for i in near]
+        local.points, local.normals = [self.points[i] for i in near], [self.normals[i] for i in near]
+        local.owner = np.repeat(np.arange(len(near)), [len(p) for p in local.points])
+        local.all_points = np.concatenate(local.points)
+        local.pose = lambda _: T
+        return Room.frame(local, seq, n_true, n_false)
 
 
 def distinct_frames(n_objects: int, per_frame: int, rng):
@@ -280,6 +339,34 @@ def stream(args) -> None:
                       f"({t_finish / np.mean(times[-50:]):.1f} frames' worth)")
                 print(f"             {save_costs(m, tmp)}{incremental_cost(room, m, 10 ** 6 + seq * 100, tmp)}")
         print(f"detections a frame: {np.mean(det_counts):.1f} mean")
+
+
+def building(args) -> None:
+    """``--building N``: a :class:`Corridor` of N boxes walked end to end; the per-frame integrate
+    time of the first and the last 100 frames, the end-of-stream time, the objects in the map."""
+    rng = np.random.default_rng(args.seed + 2)
+    corridor = Corridor(args.building, rng)
+    frames = args.building_frames or corridor.frames
+    m = ObjectMap("building")
+    times, held, det_counts = [], [], []
+    for seq in range(frames):
+        det, T, view = corridor.frame(seq)
+        det_counts.append(len(det))
+        t0 = time.perf_counter()
+        m.integrate(seq, det, pose=T, view=view)
+        times.append(time.perf_counter() - t0)
+        held.append(len(m.objects))
+    t0 = time.perf_counter()
+    gone = m.finish()
+    t_finish = time.perf_counter() - t0
+    early, late = np.array(times[:100]) * 1000, np.array(times[-100:]) * 1000
+    print(f"building: a {CORRIDOR[0]:.0f} x {CORRIDOR[1]:.0f} m corridor of {args.building} boxes, {frames} frames "
+          f"({corridor.step} m apart, {corridor.max_range:.0f} m depth range), {np.mean(det_counts):.1f} detections a frame")
+    print(f"  first 100 frames: integrate {early.mean():6.1f} ms mean, {np.percentile(early, 95):6.1f} ms p95 "
+          f"(map {held[min(99, frames - 1)]} objects)")
+    print(f"  last 100 frames:  integrate {late.mean():6.1f} ms mean, {np.percentile(late, 95):6.1f} ms p95 "
+          f"(map {held[-1]} objects); late / early {late.mean() / early.mean():.2f}")
+    print(f"  end of stream: finish {t_finish * 1000:.0f} ms, {len(m.objects)} objects after it ({len(gone)} gone)")
 
 
 def big_map(args) -> ObjectMap:
@@ -450,7 +537,11 @@ def main() -> int:
     ap.add_argument("--query-objects", type=int, default=1000)
     ap.add_argument("--queries", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--skip", default="", help="comma-separated parts to skip: stream, big, query")
+    ap.add_argument("--building", type=int, default=2000, metavar="N",
+                    help="boxes along the building part's corridor")
+    ap.add_argument("--building-frames", type=int, default=0,
+                    help="frames of the building part (0: the corridor walked end to end)")
+    ap.add_argument("--skip", default="", help="comma-separated parts to skip: stream, big, building, query")
     ap.add_argument("--baseline", default="", metavar="DIR",
                     help="an older tree (git archive <commit> | tar -x -C DIR): its map query measured alongside")
     ap.add_argument("--tree", default="", help=argparse.SUPPRESS)         # the tree imported (--serve-query)
@@ -465,6 +556,8 @@ def main() -> int:
         stream(args)
     if "big" not in skip:
         big_map(args)
+    if "building" not in skip:
+        building(args)
     if "query" not in skip:
         query_latency(args)
     return 0

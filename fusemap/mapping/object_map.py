@@ -25,8 +25,10 @@ announced frames it completed without, :attr:`ObjectMap.missing`. The reported d
 object puts its non-existence share on ``background``: ``e * p' + (1 - e) * background``, where
 ``p'`` is its class distribution sharpened by ``label_sharpness`` (:func:`sharpen`).
 
-State is bounded per object (voxels, recent boxes, sightings), so the map, its saved file and
-the work per frame grow with the number of objects, not with the number of frames. A frame
+State is bounded per object (voxels, recent boxes, sightings), so the map and its saved file
+grow with the number of objects, not with the number of frames; the work per frame grows with
+the objects near the frame's detections and view, not with the map: each step looks only at what
+a spatial index of the objects' boxes returns (:mod:`fusemap.mapping.spatial`). A frame
 integrated twice (same seq) counts once. The map depends a little on the order frames arrive in
 (several workers, re-sent frames); the frames' seqs, not their arrival, decide provenance order.
 
@@ -47,6 +49,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fusemap.mapping.evidence import MapperSettings, SizeRule, TrackedObject, box_grid
+from fusemap.mapping.spatial import BoxIndex, frustum_bounds
 from fusemap.mapping.visibility import seen_objects, visible_points
 from fusemap.ops.assignment import linear_sum_assignment
 from fusemap.ops.geometry import cuboid_volume, intersection_volume, iou_matrix, voxel_keys
@@ -164,7 +167,15 @@ def _detections(det: Cuboids, s: MapperSettings, T_map_cam: np.ndarray | None = 
 
 
 class ObjectMap:
-    """The map of one job. Feed it each frame's detections with :meth:`integrate`."""
+    """The map of one job. Feed it each frame's detections with :meth:`integrate`.
+
+    Each per-frame step looks only at the objects a :class:`BoxIndex` over their boxes (the
+    cuboid and the visibility sample's bounds) returns for the frame's detections, its view's
+    frustum or a merge candidate's neighbourhood: a prefilter that drops only pairs the exact
+    gates would refuse, so the map is the same as comparing every pair (``use_index = False``
+    does that, for the tests that prove it)."""
+
+    use_index = True                       # False: every step looks at every object (the reference)
 
     def __init__(self, job: str, class_list=CLASS_LIST, settings: MapperSettings | None = None):
         self.job = job
@@ -180,6 +191,9 @@ class ObjectMap:
         self._background = self.class_list.index("background") if "background" in self.class_list else None
         self.geometry = SizeRule(self.class_list)      # whose points make an object's box
         self._changes: set[int] = set()    # ids of objects added, changed or removed since mark_saved()
+        self._index = BoxIndex()             # the objects' boxes, for the steps that look near something
+        self._stale: set[int] = set()        # ids whose box may have changed since indexed
+        self._unsure: set[int] = set()       # ids whose existence may have changed since the last drop
 
     # -- updates -----------------------------------------------------------------------------
     def integrate(self, seq: int, detections: Cuboids, pose=None, view: DepthView | None = None,
@@ -198,6 +212,7 @@ class ObjectMap:
             return MapChange([], [], [])
         self.seqs.add(int(seq))
         self.frames += 1
+        self._sync()
         if pose is not None:
             self._add_pose(int(seq), pose)
         camera = np.asarray(pose, np.float64) if pose is not None else view.camera.T_map_cam if view is not None else None
@@ -212,6 +227,49 @@ class ObjectMap:
         self._changes.update(touched, missed, removed)
         changed = sorted((set(changed) | set(missed)) - set(removed) - set(new))
         return MapChange(changed, sorted(set(new) - set(removed)), sorted(set(removed)))
+
+    # -- the spatial index -------------------------------------------------------------------
+    def _sync(self) -> None:
+        """Index the objects the map gained and forget those it lost other than by its own steps
+        (a load, a store, a caller's edit): a set difference of the ids, only when the index
+        holds another number of objects than the map."""
+        self._flush()
+        if len(self._index) == len(self.objects):
+            return
+        for i in self._index.ids() - self.objects.keys():
+            self._index.discard(i)
+        new = self.objects.keys() - self._index.ids()
+        self._stale |= new
+        self._unsure |= new
+
+    def _flush(self) -> None:
+        """Re-index the objects whose evidence changed since they were indexed."""
+        for i in self._stale:
+            if i in self.objects:
+                self._index.put(i, *self._reach(self.objects[i]))
+            else:
+                self._index.discard(i)
+        self._stale.clear()
+
+    def _touch(self, i: int) -> None:
+        """Object ``i``'s evidence changed: its box and its existence may have."""
+        self._stale.add(i)
+        self._unsure.add(i)
+
+    def _near(self, lo: np.ndarray, hi: np.ndarray) -> list[int]:
+        """The ids, ascending (the map's order: ids only grow), of the objects whose indexed box
+        (:meth:`_reach`) meets ``lo``..``hi``."""
+        self._flush()
+        return self._index.query(lo, hi)
+
+    def _reach(self, obj: TrackedObject) -> tuple[np.ndarray, np.ndarray]:
+        """The box around an object's cuboid and the points a view's visibility check samples."""
+        c, e = obj.cuboid(self.settings)
+        lo, hi = c - e / 2.0, c + e / 2.0
+        P = obj.sample(self.settings)
+        if len(P):
+            lo, hi = np.minimum(lo, P.min(axis=0)), np.maximum(hi, P.max(axis=0))
+        return lo, hi
 
     def _add_pose(self, seq: int, pose) -> None:
         T = np.asarray(pose, np.float64)
@@ -239,7 +297,10 @@ class ObjectMap:
         """Match the detections to objects (new ones for the rest); returns the ids changed,
         the ids new and, per object, the points this frame gave it."""
         s = self.settings
-        ids = list(self.objects)
+        if self.use_index and dets:                         # only an object a detection's box meets can pass
+            ids = sorted(set().union(*(self._near(d.centroid - d.extent / 2, d.centroid + d.extent / 2) for d in dets)))
+        else:
+            ids = list(self.objects)
         matched: dict[int, int] = {}                        # detection -> object id
         if ids and dets:
             mc, me = self._cuboids(ids)
@@ -294,6 +355,7 @@ class ObjectMap:
 
     def _observe(self, obj: TrackedObject, seq: int, d: _Detection) -> None:
         s = self.settings
+        self._touch(obj.id)
         obj.add_points(d.points, s, branch=self._geometry_of(d) if d.has_points else None, sigma=d.sigma)
         obj.measured = obj.measured or d.has_points
         obj.add_box(d.centroid - d.extent / 2, d.centroid + d.extent / 2, s)
@@ -318,10 +380,18 @@ class ObjectMap:
         return d.branch if d.branch in ("3d", "2d") else None
 
     def _count_misses(self, seq: int, view: DepthView, detected: set) -> list[int]:
-        others = [o for i, o in self.objects.items() if i not in detected and o.last_hit != seq]
+        """The objects the frame saw and did not detect count a miss; only one whose sampled
+        points meet the view's frustum (:func:`frustum_bounds`) can have been seen."""
+        if self.use_index:
+            bounds = frustum_bounds(view, self.settings.occlusion_margin)
+            near = [] if bounds is None else self._near(*bounds)
+            others = [o for o in map(self.objects.__getitem__, near) if o.id not in detected and o.last_hit != seq]
+        else:
+            others = [o for i, o in self.objects.items() if i not in detected and o.last_hit != seq]
         missed = [o for o, seen in zip(others, seen_objects(others, view, self.settings)) if seen]
         for o in missed:
             o.misses += 1
+            self._unsure.add(o.id)
         return [o.id for o in missed]
 
     def _sighted(self, obj: TrackedObject, sightings: list) -> None:
@@ -371,6 +441,8 @@ class ObjectMap:
         pass over every object's cuboid): the same merges, in the same order, as checking each
         candidate against a fresh list of the others."""
         removed: list[int] = []
+        if self.use_index:
+            return self._merge_near(candidates)
         order = list(self.objects)                          # the map's order; merging only deletes
         if len(order) < 2:
             return removed
@@ -408,10 +480,55 @@ class ObjectMap:
                     break
         return removed
 
+    def _merge_near(self, candidates) -> list[int]:
+        """:meth:`_merge` over the objects the index returns near each candidate (its box grown
+        by ``piece_gap``, the reach of the widest gate): the same merges in the same order, each
+        candidate's neighbours taken in the map's order from their current cuboids (which are
+        the ones :meth:`_merge` keeps updated)."""
+        removed: list[int] = []
+        s = self.settings
+        gap = s.piece_gap
+        for i in candidates:
+            if len(self.objects) < 2:
+                break
+            if i not in self.objects:
+                continue
+            a = self.objects[i]
+            ca, ea = a.cuboid(s)
+            ids = [j for j in self._near(ca - ea / 2 - gap, ca + ea / 2 + gap) if j != i]
+            if not ids:
+                continue
+            oc, oe = self._cuboids(ids)
+            geo = overlap(ca[None], ea[None], oc, oe)[0]
+            near = intersection_volume(ca[None], ea[None] + gap, oc, oe + gap)[0]
+            for k in np.flatnonzero(near > 0):
+                b = self.objects.get(ids[k])
+                if b is None or i not in self.objects or not self._mergeable(self.objects[i], b, geo[k]):
+                    continue
+                keep, gone = (self.objects[i], b) if self.objects[i].observations >= b.observations else (b, self.objects[i])
+                keep.absorb(gone, s)
+                self._sighted(keep, [list(x) for x in gone.sightings])
+                del self.objects[gone.id]
+                self._index.discard(gone.id)
+                removed.append(gone.id)
+                self._changes.update((keep.id, gone.id))
+                self._touch(keep.id)
+                if gone.id == i:
+                    break
+        return removed
+
     def _drop_dead(self) -> list[int]:
-        dead = [i for i, o in self.objects.items() if o.existence(self.settings) < self.settings.drop_existence]
+        """Remove the objects whose existence fell below ``drop_existence``; with the index, only
+        those whose existence changed since the last check (the others passed it then)."""
+        if self.use_index:
+            unsure = [i for i in sorted(self._unsure) if i in self.objects]
+            self._unsure.clear()
+        else:
+            unsure = list(self.objects)
+        dead = [i for i in unsure if self.objects[i].existence(self.settings) < self.settings.drop_existence]
         for i in dead:
             del self.objects[i]
+            self._index.discard(i)
         return dead
 
     def finish(self, missing=None) -> list[int]:
@@ -423,6 +540,7 @@ class ObjectMap:
         ``missing``: the announced seqs the map completes without (kept, ascending, in
         :attr:`missing`; None when not known)."""
         before = set(self.objects)
+        self._sync()
         self._merge(sorted(self.objects, key=lambda i: -self.objects[i].observations))
         for i in [i for i, o in self.objects.items()
                   if o.existence(self.settings) < self.settings.min_existence or o.never_confirmed]:
