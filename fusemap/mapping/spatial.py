@@ -7,7 +7,9 @@ that only touch are returned too). It is a prefilter: the caller still applies i
 to what it returns, so the index may return more than needed but never less. Insert, move and
 remove cost the cells a box covers; a query costs the cells the query covers (or, when it covers
 more cells than hold boxes, the occupied cells), and the boxes in them: neither grows with the
-objects elsewhere in the map. Numpy only, no state besides the boxes.
+objects elsewhere in the map. A box wider than :data:`WIDE` cells (a bad detection's) is kept
+in no cell and checked by every query, so one such box cannot fill the grid. Numpy only, no
+state besides the boxes.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 PAD = 1e-6        # metres a query box grows by, so rounding never drops a box that meets it
+WIDE = 1024       # cells a box may cover; a wider one (a bad detection's) is checked by every query instead
 
 
 class BoxIndex:
@@ -23,6 +26,7 @@ class BoxIndex:
     def __init__(self, cell: float = 1.0):
         self.cell = float(cell)
         self._cells: dict[tuple[int, int], set[int]] = {}
+        self._wide: set[int] = set()          # boxes over WIDE cells: in no cell, in every query's candidates
         self._boxes: dict[int, tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]] = {}
 
     def __len__(self) -> int:
@@ -52,15 +56,21 @@ class BoxIndex:
             return
         self.discard(i)
         x0, y0, x1, y1 = span
+        self._boxes[i] = (lo, hi, span)
+        if (x1 - x0 + 1) * (y1 - y0 + 1) > WIDE:
+            self._wide.add(i)
+            return
         for x in range(x0, x1 + 1):
             for y in range(y0, y1 + 1):
                 self._cells.setdefault((x, y), set()).add(i)
-        self._boxes[i] = (lo, hi, span)
 
     def discard(self, i: int) -> None:
         """Forget box ``i`` (nothing when it is not indexed)."""
         old = self._boxes.pop(i, None)
         if old is None:
+            return
+        if i in self._wide:
+            self._wide.discard(i)
             return
         x0, y0, x1, y1 = old[2]
         for x in range(x0, x1 + 1):
@@ -76,7 +86,7 @@ class BoxIndex:
         if np.any(hi < lo) or not self._boxes:
             return []
         a, b = np.floor(lo[:2] / self.cell), np.floor(hi[:2] / self.cell)     # may be infinite
-        found: set[int] = set()
+        found: set[int] = set(self._wide)
         if np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.prod(b - a + 1) <= len(self._cells):
             x0, y0, x1, y1 = int(a[0]), int(a[1]), int(b[0]), int(b[1])
             for x in range(x0, x1 + 1):

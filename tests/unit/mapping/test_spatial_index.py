@@ -125,6 +125,22 @@ def test_box_index_returns_every_box_that_meets_a_query():
     assert index.query(np.array([1.0, 1, 1]), np.array([0.0, 0, 0])) == []
 
 
+def test_a_box_too_wide_for_the_grid_is_found_without_filling_it():
+    """A bad detection's box a kilometre wide is in no cell (it would be a million of them), yet
+    every query that meets it returns it, and it moves and goes like any other."""
+    index = BoxIndex(cell=1.0)
+    index.put(1, np.array([0.1, 0.1, 0]), np.array([0.9, 0.9, 1]))
+    index.put(2, np.array([-500.0, -500, 0]), np.array([500.0, 500, 2]))
+    assert len(index._cells) == 1
+    assert index.query(np.array([300.0, 300, 1]), np.array([301.0, 301, 1])) == [2]
+    assert index.query(np.array([0.5, 0.5, 0.5]), np.array([0.6, 0.6, 0.6])) == [1, 2]
+    assert index.query(np.array([0.5, 0.5, 5.0]), np.array([0.6, 0.6, 6.0])) == []      # above it
+    index.put(2, np.array([10.1, 10.1, 0]), np.array([10.9, 10.9, 1]))               # now a small one
+    assert index.query(np.array([300.0, 300, 1]), np.array([301.0, 301, 1])) == [] and len(index._cells) == 2
+    index.discard(2)
+    assert index.query(np.full(3, -np.inf), np.full(3, np.inf)) == [1]
+
+
 def test_frustum_bounds_hold_every_point_a_view_can_see():
     rng = np.random.default_rng(1)
     K = intrinsics_for_fov(160, 120, 90.0)
