@@ -365,30 +365,12 @@ def test_a_bag_under_the_data_root_opens_and_one_outside_is_refused(tum, tmp_pat
         open_sequence(root / "r2", within=root)
 
 
-def test_the_source_service_opens_a_bag_under_its_data_root_and_a_job_takes_one_as_a_sequence(tum, tmp_path):
-    from types import SimpleNamespace
-
+def test_a_job_takes_a_bag_as_a_sequence_source():
     from fusemap.jobs.model import SourceKind
     from fusemap.jobs.options import check_request
-    from services.source.main import Refused, SourceService
 
-    seq, frames = tum
-    root = tmp_path / "data"
-    (root / "runs").mkdir(parents=True)
-    write_tum_layout(root / "runs" / "tum.bag", frames[:2], seq.K, seq.width, seq.height)
-    write_posed(root / "runs" / "r2", frames[:2], seq.K, seq.width, seq.height, storage="mcap")
-    service = SimpleNamespace(data_root=root.resolve())
-    for source in ("runs/tum.bag", "runs/r2"):
+    for source in ("runs/tum.bag", "runs/r2", "tum.bag"):
         assert check_request(source, "3d", {}) is SourceKind.SEQUENCE
-        opened = SourceService._open_sequence(service, SourceService._resolve(service, source))
-        assert opened.layout == "rosbag" and len(opened) == 2
-    assert check_request("tum.bag", "3d", {}) is SourceKind.SEQUENCE
-    (root / "runs" / "cut.bag").write_bytes((root / "runs" / "tum.bag").read_bytes()[:5000])
-    with pytest.raises(Refused) as refused:
-        SourceService._open_sequence(service, SourceService._resolve(service, "runs/cut.bag"))
-    assert refused.value.code == "bad_sequence"
-    assert refused.value.problem.startswith("runs/cut.bag: cannot read the bag")
-    assert str(tmp_path) not in refused.value.problem
 
 
 # -- the map --------------------------------------------------------------------------------------

@@ -1,0 +1,35 @@
+"""The source service streams a ROS bag under its data root as it streams a sequence folder (a
+real service and a real SourceRequest on the test router): a ROS 1 bag in TUM's layout and a
+ROS 2 MCAP bag are opened and their frames published; a truncated bag is refused as a bad
+sequence, named relative to the data root, before any frame."""
+
+from __future__ import annotations
+
+from fusemap.runtime.bus import wait_for
+from proto import ErrorReply, SourceStatus
+from services.source.main import SourceService
+from tests.integration.test_source_service import Bus, seq_request
+from tests.unit.sequence.test_rosbag import tum, write_posed, write_tum_layout  # noqa: F401  (the fixture)
+
+
+def test_the_source_service_streams_a_bag_and_refuses_a_truncated_one(tum, bus_config, tmp_path):  # noqa: F811
+    seq, frames = tum
+    root = tmp_path / "data"
+    (root / "runs").mkdir(parents=True)
+    write_tum_layout(root / "runs" / "tum.bag", frames[:2], seq.K, seq.width, seq.height)
+    write_posed(root / "runs" / "r2", frames[:2], seq.K, seq.width, seq.height, storage="mcap")
+    (root / "runs" / "cut.bag").write_bytes((root / "runs" / "tum.bag").read_bytes()[:5000])
+    source = SourceService(bus=bus_config, data_root=root, instance="src1")
+    bus = Bus(bus_config)
+    try:
+        for job, path in (("jbag1", "runs/tum.bag"), ("jbag2", "runs/r2")):
+            status = bus.ask(seq_request(job, path))
+            assert isinstance(status, SourceStatus) and status.frames_total == 2, status
+            assert wait_for(lambda: bus.seqs(job) == [0, 1] and bus.ended(job), 20), (job, bus.seqs(job))
+        err = bus.ask(seq_request("jcut", "runs/cut.bag"))
+        assert isinstance(err, ErrorReply) and err.code == "bad_sequence", err
+        assert err.message.startswith("runs/cut.bag: cannot read the bag") and str(tmp_path) not in err.message
+        assert bus.seqs("jcut") == []
+    finally:
+        bus.close()
+        source.close()
