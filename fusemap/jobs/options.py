@@ -12,6 +12,7 @@ field); a value of the wrong JSON type keeps pydantic's error (422). What depend
 from __future__ import annotations
 
 import enum
+import math
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -135,6 +136,57 @@ class FusionOptions(_Request):
         return self
 
 
+ROS_NAME = r"^[A-Za-z0-9_~/][A-Za-z0-9_/]{0,254}$"          # a ROS topic, as a bag names it
+TF_FRAME = r"^[A-Za-z0-9_/.-]{1,255}$"                     # a tf frame id
+
+
+def _positive_quad(value):
+    if not (isinstance(value, list) and len(value) == 4 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+            and value[0] > 0 and value[1] > 0 and value[2] >= 0 and value[3] >= 0):
+        raise bad_value("must be [fx, fy, cx, cy]: four finite numbers, fx and fy above 0, cx and cy at least 0")
+    return [float(v) for v in value]
+
+
+class ReaderOptions(_Request):
+    """How a recorded sequence is read (a sequence source only). Each layout takes some of them
+    (the source service refuses one the sequence's layout does not take, naming it): TUM
+    ``camera``, ``intrinsics``, ``depth_scale``, ``max_difference``; ROS bags the topics, the tf
+    frames and ``max_difference``."""
+
+    camera: Annotated[Literal["freiburg1", "freiburg2", "freiburg3", "ros_default"],
+                      rule("must be one of freiburg1, freiburg2, freiburg3, ros_default")] = Field(
+        None, description="TUM: the camera whose calibration to use (default: read off the folder's name)")
+    intrinsics: Annotated[list, BeforeValidator(_positive_quad)] = Field(
+        None, description="TUM: the colour camera's [fx, fy, cx, cy] in pixels (wins over camera)")
+    depth_scale: Annotated[float, Field(strict=True, gt=0, le=100_000, allow_inf_nan=False),
+                           rule("must be a number in (0, 100000]")] = Field(
+        None, description="TUM: depth image units per metre (5000)")
+    max_difference: Annotated[float, Field(strict=True, gt=0, le=1, allow_inf_nan=False),
+                              rule("must be a number of seconds in (0, 1]")] = Field(
+        None, description="TUM, ROS bags: the most a colour and a depth stamp may differ to pair (0.02)")
+    rgb_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+        None, description="ROS bags: the colour image topic (default: the one there is)")
+    depth_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+        None, description="ROS bags: the depth image topic")
+    info_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+        None, description="ROS bags: the CameraInfo topic")
+    pose_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+        None, description="ROS bags: a PoseStamped or Odometry topic (else /tf)")
+    camera_frame: Annotated[StrictStr, Field(pattern=TF_FRAME), rule("must be a tf frame id")] = Field(
+        None, description="ROS bags: the camera's optical frame in /tf (default: the images' frame_id)")
+    world_frame: Annotated[StrictStr, Field(pattern=TF_FRAME), rule("must be a tf frame id")] = Field(
+        None, description="ROS bags: the map frame in /tf (default: the root above the camera)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data):
+        unknown = unknown_keys(cls, data)
+        if unknown:
+            raise bad_value(f"unknown reader option {unknown[0]!r}; known: {sorted(cls.model_fields)}")
+        return data
+
+
 # WIDTHxHEIGHT, 16 to 1920 by 16 to 1440
 SIZE_PATTERN = (r"^(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-8][0-9]{2}|19[01][0-9]|1920)"
                 r"x(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-3][0-9]{2}|14[0-3][0-9]|1440)$")
@@ -147,6 +199,7 @@ class JobOptions(_Request):
     window: json_int(1, 64, "must be an integer from 1 to 64 (frames in flight)") = Field(
         None, description="frames in flight (sent, not yet fused); default FUSEMAP_JOB_WINDOW")
     fusion: FusionOptions = Field(None, description="fusion settings")
+    reader: ReaderOptions = Field(None, description="recorded sequence: how it is read (its layout's options)")
     seed: json_int(0, 2**31 - 1, "must be an integer from 0 to 2147483647") = Field(
         None, description="synthetic scene: the seed of its layout and noise (0)")
     frames: json_int(1, 2000, "must be an integer from 1 to 2000") = Field(
@@ -170,7 +223,8 @@ class JobOptions(_Request):
         return self.model_dump(mode="json", exclude_unset=True)
 
 
-SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time"}     # what only a synthetic scene takes
+SYNTHETIC_OPTIONS = frozenset({"seed", "frames", "size", "time"})     # what only a synthetic scene takes
+SEQUENCE_OPTIONS = frozenset({"reader"})                              # what only a recorded sequence takes
 SOURCE_HELP = "must be a scene name (office:2), a sequence path under the data root, or 'live'"
 
 
@@ -212,9 +266,10 @@ def check_request(source: str, mode: str, options: dict) -> SourceKind:
     fusion_mode = options.get("fusion", {}).get("mode")
     if fusion_mode is not None and fusion_mode != mode:
         raise BadRequest("options.fusion.mode", f"when given, must be the job's mode ({mode!r}), not {fusion_mode!r}")
-    if kind is not SourceKind.SYNTHETIC:
-        given = sorted(SYNTHETIC_OPTIONS & set(checked.model_fields_set))
-        if given:
-            raise BadRequest("options", f"unknown option(s) {given}; {kind.value} sources take "
-                                        f"{sorted(set(JobOptions.model_fields) - SYNTHETIC_OPTIONS)}")
+    foreign = ((SEQUENCE_OPTIONS if kind is not SourceKind.SEQUENCE else frozenset())
+               | (SYNTHETIC_OPTIONS if kind is not SourceKind.SYNTHETIC else frozenset()))
+    given = sorted(foreign & set(checked.model_fields_set))
+    if given:
+        raise BadRequest("options", f"unknown option(s) {given}; {kind.value} sources take "
+                                    f"{sorted(set(JobOptions.model_fields) - foreign)}")
     return kind

@@ -17,10 +17,11 @@ interface and raise :class:`SequenceError` (a ``ValueError``) naming the bad fil
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
 from fusemap.sequence.base import Sequence, Within, as_within
-from fusemap.sequence.errors import OutsideRoot, SequenceError
+from fusemap.sequence.errors import OutsideRoot, SequenceError, UnknownReaderOption
 from fusemap.sequence.native import FORMAT, FRAMES_FILE, SEQUENCE_FILE, VERSION, NativeSequence
 from fusemap.sequence.rosbag import BAG_SUFFIXES, METADATA_FILE, RosbagSequence
 from fusemap.sequence.scannet import ScanNetSequence, looks_like_scannet
@@ -31,8 +32,8 @@ LAYOUTS = {"native": NativeSequence, "tum": TumSequence, "scannet": ScanNetSeque
 
 __all__ = [
     "FORMAT", "LAYOUTS", "NativeSequence", "OutsideRoot", "RosbagSequence", "ScanNetSequence", "Sequence",
-    "SequenceError", "SequenceWriter", "TUM_CAMERAS", "TumSequence", "VERSION", "Within", "detect_layout",
-    "open_sequence",
+    "SequenceError", "SequenceWriter", "TUM_CAMERAS", "TumSequence", "UnknownReaderOption", "VERSION", "Within",
+    "detect_layout", "open_sequence", "reader_options",
 ]
 
 
@@ -81,4 +82,13 @@ def open_sequence(path: str | Path, layout: str | None = None, within: str | Pat
         layout = detect_layout(root)
     elif layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; one of {sorted(LAYOUTS)}")
+    takes = reader_options(layout)
+    for option in sorted(options):
+        if option not in takes:
+            raise UnknownReaderOption(option, layout, takes)
     return LAYOUTS[layout](root, within=guard, **options)
+
+
+def reader_options(layout: str) -> set[str]:
+    """The options the reader of ``layout`` takes (its keyword arguments but the path and ``within``)."""
+    return set(inspect.signature(LAYOUTS[layout]).parameters) - {"path", "within"}

@@ -53,3 +53,12 @@ class OutsideRoot(SequenceError):
 def strerror(e: OSError) -> str:
     """An OSError's reason without its file name (which may be a server's absolute path)."""
     return e.strerror or type(e).__name__
+
+
+class UnknownReaderOption(ValueError):
+    """A reader option the sequence's layout does not take (``option``; ``takes``: those it does)."""
+
+    def __init__(self, option: str, layout: str, takes):
+        self.option, self.layout, self.takes = option, layout, sorted(takes)
+        super().__init__(f"a {layout} sequence does not take the reader option {option!r}; it takes "
+                         f"{', '.join(self.takes) if self.takes else 'none'}")

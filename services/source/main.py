@@ -65,7 +65,7 @@ import numpy as np
 
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
-from fusemap.sequence import OutsideRoot, SequenceError, open_sequence
+from fusemap.sequence import OutsideRoot, SequenceError, UnknownReaderOption, open_sequence
 from fusemap.sim.generate import GenerationCancelled, generate_sequence
 from fusemap.sim.scenes import parse_scene
 from fusemap.sim.world import World
@@ -278,16 +278,24 @@ class SourceService(Service):
             stream.frames_total, _ = check_synthetic(request, self.max_pixels)
             return stream
         stream.path = self._resolve(request.source)
-        stream.sequence = self._open_sequence(stream.path)
+        stream.sequence = self._open_sequence(stream.path, request.options.get("reader"))
         stream.frames_total = len(stream.sequence)
         check_pixels(stream.frames_total, stream.sequence.width, stream.sequence.height, self.max_pixels,
                      "source", request.source)
         return stream
 
-    def _open_sequence(self, path: Path):
-        """The sequence at ``path``, every file of it inside the data root; Refused otherwise."""
+    def _open_sequence(self, path: Path, reader: dict | None = None):
+        """The sequence at ``path``, every file of it inside the data root, read with the job's
+        reader options (``options.reader``: checked by the coordinator; ``intrinsics`` as
+        [fx, fy, cx, cy]); Refused otherwise, an option its layout does not take naming it."""
+        options = dict(reader or {})
+        if "intrinsics" in options:
+            fx, fy, cx, cy = (float(v) for v in options["intrinsics"])
+            options["intrinsics"] = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         try:
-            return open_sequence(path, within=self.data_root)
+            return open_sequence(path, within=self.data_root, **options)
+        except UnknownReaderOption as e:
+            raise Refused("bad_request", f"options.reader.{e.option}", str(e)) from None
         except OutsideRoot as e:
             raise Refused("refused", "source", e.relative_to(self.data_root)) from None
         except SequenceError as e:
@@ -485,7 +493,7 @@ class SourceService(Service):
         if request.kind == "synthetic":
             path = self._synthetic(request, lambda: resend.cancel.is_set() or self.stopped.is_set())
             return open_sequence(path, within=self.data_root)
-        return self._open_sequence(self._resolve(request.source))
+        return self._open_sequence(self._resolve(request.source), request.options.get("reader"))
 
     def _run_resend(self, stream: Stream, resend: Resend) -> None:
         request, sent = resend.request, 0

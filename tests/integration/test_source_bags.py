@@ -26,6 +26,12 @@ def test_the_source_service_streams_a_bag_and_refuses_a_truncated_one(tum, bus_c
             status = bus.ask(seq_request(job, path))
             assert isinstance(status, SourceStatus) and status.frames_total == 2, status
             assert wait_for(lambda: bus.seqs(job) == [0, 1] and bus.ended(job), 20), (job, bus.seqs(job))
+        # a bag's reader options (the job's options.reader): its topics, not a TUM folder's camera
+        status = bus.ask(seq_request("jbag3", "runs/tum.bag", reader={"rgb_topic": "/camera/rgb/image_color"}))
+        assert isinstance(status, SourceStatus) and status.frames_total == 2, status
+        err = bus.ask(seq_request("jbag4", "runs/tum.bag", reader={"camera": "freiburg1"}))
+        assert isinstance(err, ErrorReply) and (err.code, err.field) == ("bad_request", "options.reader.camera"), err
+        assert "a rosbag sequence does not take the reader option 'camera'" in err.message
         err = bus.ask(seq_request("jcut", "runs/cut.bag"))
         assert isinstance(err, ErrorReply) and err.code == "bad_sequence", err
         assert err.message.startswith("runs/cut.bag: cannot read the bag") and str(tmp_path) not in err.message

@@ -20,6 +20,11 @@ SIZE_HELP = "image size must be WIDTHxHEIGHT with both at least 16 and at most 1
                     "fusion": {"mode": "fused", "min_score": 0.4}}, SourceKind.SYNTHETIC),
     ("house:1", {"frames": 1, "size": "16x16", "time": "day", "window": 1}, SourceKind.SYNTHETIC),
     ("recordings/desk", {"window": 8}, SourceKind.SEQUENCE),
+    ("recordings/desk_fr1", {"reader": {"camera": "freiburg2", "intrinsics": [525, 525.5, 319.5, 239.5],
+                                        "depth_scale": 5000, "max_difference": 0.05}}, SourceKind.SEQUENCE),
+    ("runs/robot.bag", {"reader": {"rgb_topic": "/camera/color/image_raw", "pose_topic": "/odom",
+                                   "camera_frame": "camera_color_optical_frame", "world_frame": "map"}},
+     SourceKind.SEQUENCE),
     ("desk", {}, SourceKind.SEQUENCE),
     ("live", {"fusion": {"nms_iou": 0.5}}, SourceKind.LIVE),
 ])
@@ -38,11 +43,25 @@ def test_an_allowed_request_gives_its_source_kind(source, options, kind):
      "unknown environment 'garage' in scene 'garage:2'; choose from miniroom, house, apartment, office, company"),
     ("office:9", "fused", {}, "source", "scene 'office:9' needs a variation 1..5, as in 'office:2'"),
     ("office:2", "fused", {"speed": 2}, "options",
-     "unknown option(s) ['speed']; a job takes ['frames', 'fusion', 'seed', 'size', 'time', 'window']"),
+     "unknown option(s) ['speed']; a job takes ['frames', 'fusion', 'reader', 'seed', 'size', 'time', 'window']"),
     ("recordings/desk", "fused", {"frames": 10, "seed": 1}, "options",
-     "unknown option(s) ['frames', 'seed']; sequence sources take ['fusion', 'window']"),
+     "unknown option(s) ['frames', 'seed']; sequence sources take ['fusion', 'reader', 'window']"),
     ("live", "fused", {"time": "day"}, "options",
      "unknown option(s) ['time']; live sources take ['fusion', 'window']"),
+    ("office:2", "fused", {"reader": {"camera": "freiburg1"}}, "options",
+     "unknown option(s) ['reader']; synthetic sources take ['frames', 'fusion', 'seed', 'size', 'time', 'window']"),
+    ("desk", "fused", {"reader": {"camera": "kinect"}}, "options.reader.camera",
+     "must be one of freiburg1, freiburg2, freiburg3, ros_default"),
+    ("desk", "fused", {"reader": {"intrinsics": [0, 500, 320, 240]}}, "options.reader.intrinsics",
+     "must be [fx, fy, cx, cy]: four finite numbers, fx and fy above 0, cx and cy at least 0"),
+    ("desk", "fused", {"reader": {"depth_scale": 0}}, "options.reader.depth_scale", "must be a number in (0, 100000]"),
+    ("desk", "fused", {"reader": {"max_difference": 2}}, "options.reader.max_difference",
+     "must be a number of seconds in (0, 1]"),
+    ("desk", "fused", {"reader": {"pose_topic": "/odom; rm"}}, "options.reader.pose_topic", "must be a ROS topic name"),
+    ("desk", "fused", {"reader": {"world_frame": ""}}, "options.reader.world_frame", "must be a tf frame id"),
+    ("desk", "fused", {"reader": {"gain": 2}}, "options.reader", (
+        "unknown reader option 'gain'; known: ['camera', 'camera_frame', 'depth_scale', 'depth_topic', 'info_topic', "
+        "'intrinsics', 'max_difference', 'pose_topic', 'rgb_topic', 'world_frame']")),
     ("office:2", "fused", {"window": 0}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
     ("office:2", "fused", {"window": 65}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
     ("live", "fused", {"window": True}, "options.window", "Input should be a valid integer"),   # a wrong JSON type
@@ -73,3 +92,19 @@ def test_each_refusal_names_its_field_and_the_problem(source, mode, options, fie
     assert (err.field, err.code) == (field, "bad_request")
     assert err.problem == problem
     assert str(err) == f"{field}: {err.problem}"
+
+
+def test_the_tum_cameras_a_job_may_name_are_the_readers():
+    from fusemap.jobs.options import ReaderOptions
+    from fusemap.sequence.tum import TUM_CAMERAS
+
+    allowed = ReaderOptions.model_json_schema()["properties"]["camera"]["enum"]
+    assert sorted(allowed) == sorted(TUM_CAMERAS)
+
+
+def test_every_reader_option_is_taken_by_some_layout():
+    from fusemap.jobs.options import ReaderOptions
+    from fusemap.sequence import LAYOUTS, reader_options
+
+    taken = set().union(*(reader_options(layout) for layout in LAYOUTS))
+    assert set(ReaderOptions.model_fields) <= taken
