@@ -60,6 +60,14 @@ def unknown_keys(model: type[BaseModel], data) -> list[str]:
     return sorted(set(data) - set(model.model_fields), key=str) if isinstance(data, dict) else []
 
 
+def refuse_unknown_keys(model: type[BaseModel], data, problem) -> None:
+    """Refuse ``data`` when it has keys ``model`` has no field for, in the words
+    ``problem(unknown, known)`` gives (both sorted lists)."""
+    unknown = unknown_keys(model, data)
+    if unknown:
+        raise bad_value(problem(unknown, sorted(model.model_fields)))
+
+
 # -- the vocabulary ---------------------------------------------------------------------------------
 def _integral(value):
     """4.0 is the integer 4 (JSON Schema's integers are the numbers without a fraction); true is not."""
@@ -117,9 +125,7 @@ class FusionOptions(_Request):
     @model_validator(mode="before")
     @classmethod
     def _known_keys(cls, data):
-        unknown = unknown_keys(cls, data)
-        if unknown:
-            raise bad_value(f"unknown fusion option {unknown[0]!r}; known: {sorted(cls.model_fields)}")
+        refuse_unknown_keys(cls, data, lambda unknown, known: f"unknown fusion option {unknown[0]!r}; known: {known}")
         if isinstance(data, dict) and isinstance(data.get("unconfirmed"), str) and \
                 data["unconfirmed"] not in ("drop", "downweight"):
             raise bad_value("fusion option 'unconfirmed' must be 'drop' or 'downweight'")
@@ -136,8 +142,9 @@ class FusionOptions(_Request):
         return self
 
 
-ROS_NAME = r"^[A-Za-z0-9_~/][A-Za-z0-9_/]{0,254}$"          # a ROS topic, as a bag names it
-TF_FRAME = r"^[A-Za-z0-9_/.-]{1,255}$"                     # a tf frame id
+# a ROS topic, as a bag names it; a tf frame id
+RosTopic = Annotated[StrictStr, Field(pattern=r"^[A-Za-z0-9_~/][A-Za-z0-9_/]{0,254}$"), rule("must be a ROS topic name")]
+TfFrame = Annotated[StrictStr, Field(pattern=r"^[A-Za-z0-9_/.-]{1,255}$"), rule("must be a tf frame id")]
 
 
 def _positive_quad(value):
@@ -165,25 +172,23 @@ class ReaderOptions(_Request):
     max_difference: Annotated[float, Field(strict=True, gt=0, le=1, allow_inf_nan=False),
                               rule("must be a number of seconds in (0, 1]")] = Field(
         None, description="TUM, ROS bags: the most a colour and a depth stamp may differ to pair (0.02)")
-    rgb_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+    rgb_topic: RosTopic = Field(
         None, description="ROS bags: the colour image topic (default: the one there is)")
-    depth_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+    depth_topic: RosTopic = Field(
         None, description="ROS bags: the depth image topic")
-    info_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+    info_topic: RosTopic = Field(
         None, description="ROS bags: the CameraInfo topic")
-    pose_topic: Annotated[StrictStr, Field(pattern=ROS_NAME), rule("must be a ROS topic name")] = Field(
+    pose_topic: RosTopic = Field(
         None, description="ROS bags: a PoseStamped or Odometry topic (else /tf)")
-    camera_frame: Annotated[StrictStr, Field(pattern=TF_FRAME), rule("must be a tf frame id")] = Field(
+    camera_frame: TfFrame = Field(
         None, description="ROS bags: the camera's optical frame in /tf (default: the images' frame_id)")
-    world_frame: Annotated[StrictStr, Field(pattern=TF_FRAME), rule("must be a tf frame id")] = Field(
+    world_frame: TfFrame = Field(
         None, description="ROS bags: the map frame in /tf (default: the root above the camera)")
 
     @model_validator(mode="before")
     @classmethod
     def _known_keys(cls, data):
-        unknown = unknown_keys(cls, data)
-        if unknown:
-            raise bad_value(f"unknown reader option {unknown[0]!r}; known: {sorted(cls.model_fields)}")
+        refuse_unknown_keys(cls, data, lambda unknown, known: f"unknown reader option {unknown[0]!r}; known: {known}")
         return data
 
 
@@ -213,9 +218,7 @@ class JobOptions(_Request):
     @model_validator(mode="before")
     @classmethod
     def _known_keys(cls, data):
-        unknown = unknown_keys(cls, data)
-        if unknown:
-            raise bad_value(f"unknown option(s) {unknown}; a job takes {sorted(cls.model_fields)}")
+        refuse_unknown_keys(cls, data, lambda unknown, known: f"unknown option(s) {unknown}; a job takes {known}")
         return data
 
     def as_dict(self) -> dict[str, Any]:
