@@ -115,6 +115,8 @@ class JobSummary(_Model):
 
 class JobDetail(JobSummary):
     workers: dict[str, int] = Field(description="live workers of each kind")
+    owners: dict[str, str] = Field({}, description="the fusion and mapper instances that own the job (its frames "
+                                                   "go to that fusion, its map is that mapper's)")
 
 
 class Page(_Model):

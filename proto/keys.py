@@ -72,6 +72,13 @@ def source_open(instance: str) -> str:
     return f"{PREFIX}/source/{check_id('instance id', instance)}/open"
 
 
+def owner(service: str, instance: str) -> str:
+    """The queryable of one fusion or mapper instance on which the coordinator hands it a job
+    (a ``start`` Control naming it among the job's owners), tells it the job is over (``ended``)
+    or has it drop the job (``delete``); it answers :class:`proto.Owned` once done."""
+    return f"{PREFIX}/owners/{check_id('service', service)}/{check_id('instance id', instance)}"
+
+
 def worker(kind: str, worker_id: str) -> str:
     """The liveliness token of a live worker."""
     return f"{PREFIX}/workers/{_kind(kind)}/{check_id('worker id', worker_id)}"

@@ -616,7 +616,10 @@ class MapSnapshot:
                    missing)
 
 
-CONTROL_ACTIONS = ("start", "end-of-stream", "cancel", "delete")    # delete: drop the job's map for good
+# delete: drop the job's map for good; ended: the job is over (its owners release its frames and
+# fused keys; the mapper keeps the map)
+CONTROL_ACTIONS = ("start", "end-of-stream", "cancel", "delete", "ended")
+OWNER_ROLES = ("fusion", "mapper")                   # the services partitioned by job (keys.owner)
 # who may send which: the coordinator, a job's owner, sends every action on the job's lifecycle
 # key (only its role may put there); a live job's bridge sends its end-of-stream, with the job's
 # bridge token, on the job's control key, which only the coordinator reads (keys.control)
@@ -634,6 +637,8 @@ class Control:
     skip: np.ndarray | None = None                     # end-of-stream: seqs of those that will never come
     token: str = ""                                    # a bridge's end-of-stream: the job's bridge token
     token_sha256: str = ""                             # start: the SHA-256 (hex) of the token the job's frames carry
+    owners: dict = field(default_factory=dict)         # start: the instance of each of OWNER_ROLES that owns the job
+    previous: str = ""                                 # start of a moved job: the mapper instance that owned it
     TYPE = "control"
 
     def encode(self) -> bytes:
@@ -646,6 +651,10 @@ class Control:
             body["token"] = self.token
         if self.token_sha256:
             body["token_sha256"] = self.token_sha256
+        if self.owners:
+            body["owners"] = dict(self.owners)
+        if self.previous:
+            body["previous"] = self.previous
         return encode(body)
 
     @classmethod
@@ -656,7 +665,50 @@ class Control:
                    f.int("frames", lo=0, hi=MAX_SEQ, optional=True),
                    f.array("skip", dtypes=[np.int64], shape=(None,), lo=0, hi=MAX_SEQ, optional=True),
                    f.str("token", optional=True, default="", check=_token),
-                   f.str("token_sha256", optional=True, default="", check=_token))
+                   f.str("token_sha256", optional=True, default="", check=_token),
+                   _owners(f), f.str("previous", optional=True, default="", check=_instance))
+
+
+def _owners(f) -> dict:
+    """A start control's owners: {role: instance id} for roles of OWNER_ROLES."""
+    owners = f.map("owners", optional=True)
+    if owners is None:
+        return {}
+    out = {}
+    for role in owners.body:
+        if role not in OWNER_ROLES:
+            raise ProtoError("owners", f"unknown role {role!r}: one of {OWNER_ROLES}")
+        out[role] = owners.str(role, check=_instance)
+    return out
+
+
+def _instance(value: str) -> None:
+    if value:
+        keys.check_id("instance id", value)
+
+
+@dataclass
+class Owned:
+    """A fusion or mapper instance's answer to a Control on its owner key (:func:`proto.keys.owner`):
+    it holds the job now (``start``: its keys are declared; ``frames``, the frames its map of the
+    job has, for a mapper) or no longer (``ended``, ``delete``)."""
+
+    job: str
+    service: str
+    instance: str
+    action: str
+    frames: int = 0
+    TYPE = "owned"
+
+    def encode(self) -> bytes:
+        return encode({"type": self.TYPE, "job": self.job, "service": self.service, "instance": self.instance,
+                       "action": self.action, "frames": int(self.frames)})
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Owned":
+        f = decode(payload, cls.TYPE)
+        return cls(_job(f), f.str("service", choices=OWNER_ROLES), f.str("instance", check=_instance),
+                   f.str("action", choices=CONTROL_ACTIONS), f.int("frames", lo=0, hi=MAX_SEQ, optional=True, default=0))
 
 
 def _token(value: str) -> None:
@@ -826,4 +878,4 @@ class JobReply:
 
 
 MESSAGE_TYPES = {m.TYPE: m for m in (FrameMessage, Detections2D, Detections3D, FusedDetections, MapUpdate, MapSnapshot,
-                                     Control, ErrorReply, SourceRequest, SourceStatus, FrameError, JobCommand, JobReply)}
+                                     Control, Owned, ErrorReply, SourceRequest, SourceStatus, FrameError, JobCommand, JobReply)}

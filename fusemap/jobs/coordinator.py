@@ -8,12 +8,24 @@ out its actions (the end-of-stream again, re-send requests to the source, source
 queries, the end state). One ticker thread drives every job; what blocks (a map query, a source
 request) runs on small pools, one per kind of work, at most one of each kind in flight per job.
 
+Fusion and the mapper are partitioned by job (:mod:`fusemap.runtime.ownership`): before a job's
+source is opened the coordinator chooses the job's owners, one live instance of each (the least
+loaded), hands the job to each on its owner key and records them with the job (``owners``). An
+owner whose liveliness token is gone for ``owner_lost`` seconds is replaced: its running jobs are
+handed to the survivors (a mapper's with the lost one named, so the new owner starts from its
+saved map where it can reach it), and the delivery's re-sends bring what the new owner lacks; a
+live job's frames cannot come again, so it ends ``degraded`` naming them. An instance that comes
+back is handed its running jobs again (fusion holds nothing that must survive), and a mapper is
+told to drop the maps of jobs that moved away from it. When a job ends its owners are told
+(``ended``), so they release its streams; a deleted job's map is dropped by every mapper that
+held it, each confirming on its owner key.
+
 For a scene or a sequence it asks a live instance of the source service (round robin) with a
 :class:`proto.SourceRequest`; the source's refusal (a path outside its data root, no such
-sequence, a broken one) is the request's error. It publishes every job's controls (``start``,
-``end-of-stream``, ``cancel``, ``delete``) on the job's lifecycle key, which no other role may put
-on. Every job gets a token: its frames must carry it (the source gets it in its SourceRequest;
-fusion checks the SHA-256 that the start control, and the job's record, give). A ``live`` job's
+sequence, a broken one) is the request's error. It publishes a job's ``end-of-stream`` and
+``cancel`` on the job's lifecycle key, which no other role may put on, as only it may ask the
+owner keys. Every job gets a token: its frames must carry it (the source gets it in its SourceRequest;
+fusion checks the SHA-256 that the job's start gives). A ``live`` job's
 is handed to its creator once, as the bridge token: the bridge's end-of-stream on the job's
 control key counts only with it (compared in constant time) and with a frame count that covers
 every frame already fused; any other is refused, counted (``controls_refused_total``, by
@@ -50,9 +62,12 @@ from fusemap.jobs.store import JobStore
 from fusemap.runtime.bus import payload_bytes, publish
 from fusemap.runtime.liveness import LivenessTracker
 from fusemap.runtime.logs import log_event
+from fusemap.runtime.ownership import NotHandedOver, choose_owner, hand_over
 from fusemap.runtime.seq_ranges import compact_ranges
 from fusemap.runtime.wire import job_control, job_message, query_map
-from proto import Control, ErrorReply, FrameError, FusedProgress, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys
+from proto import (
+    OWNER_ROLES, Control, ErrorReply, FrameError, FusedProgress, MapSnapshot, ProtoError, SourceRequest, SourceStatus, keys,
+)
 
 log = logging.getLogger("fusemap.coordinator")
 
@@ -61,6 +76,7 @@ NO_SOURCE = "no source service is up to render or read the job's source (is the 
 SAVE_INTERVAL = 0.5                             # seconds between saves of a job whose counters move
 TICK = 0.05                                     # seconds between the ticker's rounds
 HOUSEKEEPING = 2.0                              # seconds between retention sweeps and deletion checks
+HAND_OVER_TIMEOUT = 5.0                         # seconds an owner has to take a job
 
 
 @dataclass
@@ -75,6 +91,7 @@ class Entry:
     pending: list = field(default_factory=list)   # actions that came while the job was being opened
     token: str = ""                             # the job's: its frames carry it (fusion checks its SHA-256), and
                                                 # a live job's bridge its end-of-stream too (the bridge token)
+    owner_lost: dict = field(default_factory=dict)   # service -> since when its owner's token is gone
 
 
 def source_error(reply: ErrorReply, source: str) -> Exception:
@@ -99,13 +116,15 @@ class JobCoordinator:
     def __init__(self, session, state_dir: str | Path | None = None, window: int = 4, timing: Timing | None = None,
                  source_wait: float = 5.0, source_timeout: float = 30.0, max_active_jobs: int = 4,
                  retain_jobs: int = 0, retain_seconds: float = 0.0, map_query_timeout: float = 5.0,
-                 metrics=None, store_timeout: float = 10.0):
+                 metrics=None, store_timeout: float = 10.0, owner_lost: float = 10.0):
         self.session = session
         self.metrics = metrics                  # fusemap.runtime.metrics.Metrics of the service, or None
         self.window, self.timing = window, timing or Timing()
         self.source_wait, self.source_timeout = source_wait, source_timeout
         self.max_active_jobs, self.retain_jobs, self.retain_seconds = max_active_jobs, retain_jobs, retain_seconds
         self.map_query_timeout = map_query_timeout
+        self.owner_lost = owner_lost
+        self._appeared: set[tuple[str, str]] = set()   # owner instances that came (back): given their jobs again
         self.entries: dict[str, Entry] = {}
         self._opening: dict[str, Entry] = {}   # jobs whose SourceRequest is under way (not listed yet)
         self.lock = threading.RLock()
@@ -120,8 +139,10 @@ class JobCoordinator:
         self.map_pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator-maps")
         self.source_pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator-sources")
         self.housekeeper = ThreadPoolExecutor(1, thread_name_prefix="coordinator-housekeeping")
+        self.owner_pool = ThreadPoolExecutor(8, thread_name_prefix="coordinator-owners")
         self._sources = LivenessTracker(session, keys.alive_of("source"), keys.parse_alive)
-        self._mappers = LivenessTracker(session, keys.alive_of("mapper"), keys.parse_alive)
+        self._owners = {role: LivenessTracker(session, keys.alive_of(role), keys.parse_alive, self._instance_changed)
+                        for role in OWNER_ROLES}
         self._load()
         self._subs = [session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused),
                       session.declare_subscriber(keys.ALL_JOB_SOURCE, self._on_source_status),
@@ -147,21 +168,23 @@ class JobCoordinator:
         except StoreUnavailable:
             self._unreserve(job.id)
             raise
+        self._assign(entry)                 # its owners hold its keys before any frame is sent
         if kind is SourceKind.LIVE:
             job.state, job.started = JobState.RUNNING, time.time()
             self._add(entry)
-            self._publish_start(job)
             return job
         try:
             self._open_source(entry)
         except BaseException:               # refused: it was never a job
             self._unreserve(job.id)
             self._forget(job.id)
+            self._tell_owners(job, "delete")
             raise
         if not job.ended:
-            self._publish_start(job)            # fusion asks for the settings of a frame that overtakes it
             job.state, job.started = JobState.RUNNING, time.time()
         self._add(entry)
+        if job.ended:                       # failed at once (no source service): its owners let it go
+            self._tell_owners(job, "ended")
         return job
 
     def bridge_token(self, job_id: str) -> str:
@@ -212,14 +235,15 @@ class JobCoordinator:
                 raise JobNotFound(job_id)
             if not entry.job.ended:
                 raise JobConflict(job_id, entry.job.state)
+        mappers = self._mappers_of(entry.job)
         if self.store is not None:
-            self.store.delete(job_id)
+            self.store.delete(job_id, mappers)
         with self.lock:
             if self.entries.get(job_id) is not entry:          # deleted meanwhile (retention)
                 raise JobNotFound(job_id)
             del self.entries[job_id]
             self._dirty.discard(job_id)
-        self._publish(keys.lifecycle(job_id), Control(job_id, "delete").encode())
+        self._tell_owners(entry.job, "delete", mappers)
         log_event(log, logging.INFO, "job deleted", job=job_id)
         return entry.job
 
@@ -227,6 +251,162 @@ class JobCoordinator:
         """Jobs queued or running, and those being opened."""
         with self.lock:
             return sum(e.job.state.active for e in self.entries.values()) + len(self._opening)
+
+    # -- owners -------------------------------------------------------------------------------
+    def owned(self) -> dict[str, dict[str, list[str]]]:
+        """Which instance owns which running job: {service: {instance: [job, ...]}}, every live
+        instance listed (with no jobs too)."""
+        with self.lock:
+            running = [e.job for e in self.entries.values() if e.delivery is not None]
+        out = {role: {i: [] for i in self._owners[role].ids(role)} for role in OWNER_ROLES}
+        for job in running:
+            for role, instance in job.owners.items():
+                out.setdefault(role, {}).setdefault(instance, []).append(job.id)
+        return out
+
+    def _load_of(self, role: str) -> dict[str, int]:
+        """Running jobs per instance of ``role``."""
+        with self.lock:
+            load: dict[str, int] = {}
+            for e in list(self.entries.values()) + list(self._opening.values()):
+                owner = e.job.owners.get(role)
+                if owner and not e.job.ended:
+                    load[owner] = load.get(owner, 0) + 1
+            return load
+
+    def _mappers_of(self, job: Job) -> list[str]:
+        """The mapper instances that may hold the job's map: its owner and the former ones."""
+        return sorted({m for m in (job.owners.get("mapper"), *job.former_mappers) if m})
+
+    def _start_control(self, job: Job, previous: str = "") -> Control:
+        options = {"mode": job.mode, **job.options.get("fusion", {})}
+        return Control(job.id, "start", options, token_sha256=job.token_sha256, owners=dict(job.owners),
+                       previous=previous)
+
+    def _assign(self, entry: Entry) -> None:
+        """Choose the new job's owners and hand it to them, waiting up to ``source_wait`` for an
+        instance of each to be up; a service with none up is assigned by the ticker as soon as one
+        is (the frames sent before are re-sent)."""
+        deadline = time.monotonic() + self.source_wait
+        for role in OWNER_ROLES:
+            while not self._owners[role].ids(role) and time.monotonic() < deadline and not self._closing.wait(0.05):
+                pass
+            if not self._hand_to_one(entry, role):
+                log_event(log, logging.WARNING, f"no {role} instance took the job yet: it is handed over as soon as "
+                                                "one is up", job=entry.job.id)
+
+    def _hand_to_one(self, entry: Entry, role: str, lost: str = "") -> bool:
+        """Hand the job to the least loaded live instance of ``role`` that takes it (not ``lost``);
+        True when one did, recorded with the job."""
+        job = entry.job
+        tried: set[str] = set()
+        while True:
+            candidates = [i for i in self._owners[role].ids(role) if i != lost and i not in tried]
+            instance = choose_owner(job.id, candidates, self._load_of(role))
+            if instance is None:
+                return False
+            tried.add(instance)
+            with self.lock:
+                before = dict(job.owners)
+                job.owners[role] = instance
+            try:
+                hand_over(self.session, role, instance, self._start_control(job, lost if role == "mapper" else ""),
+                          HAND_OVER_TIMEOUT)
+            except NotHandedOver as e:
+                with self.lock:
+                    job.owners = before
+                log_event(log, logging.WARNING, "an owner did not take the job", job=job.id, service=role,
+                          instance=instance, error=str(e))
+                continue
+            with self.lock:
+                if lost and role == "mapper" and lost not in job.former_mappers:
+                    job.former_mappers.append(lost)
+                self._dirty.add(job.id)
+                entry.owner_lost.pop(role, None)
+            return True
+
+    def _instance_changed(self, role: str, instance: str, alive: bool) -> None:
+        if alive:
+            with self.lock:
+                self._appeared.add((role, instance))
+
+    def _check_owners(self, now: float) -> None:
+        """Hand the running jobs of owners lost for ``owner_lost`` seconds (or never assigned) to
+        live instances; give instances that came back their jobs again, and have a mapper drop
+        the maps of jobs that moved away from it."""
+        with self.lock:
+            appeared, self._appeared = self._appeared, set()
+            running = [e for e in self.entries.values() if e.delivery is not None]
+            moved_from = [(e, m) for e in self.entries.values() for m in e.job.former_mappers]
+        for role, instance in appeared:
+            for e in running:
+                if e.job.owners.get(role) == instance:
+                    self._in_flight(self.owner_pool, e, f"again-{role}", self._hand_again, e, role, instance)
+            if role == "mapper":
+                for e, m in moved_from:
+                    if m == instance:
+                        self._in_flight(self.owner_pool, e, f"drop-{m}", self._drop_moved, e, m)
+        for e in running:
+            for role in OWNER_ROLES:
+                owner = e.job.owners.get(role, "")
+                if owner and owner in self._owners[role].ids(role):
+                    e.owner_lost.pop(role, None)
+                    continue
+                since = e.owner_lost.setdefault(role, now)
+                if owner and now - since < self.owner_lost:
+                    continue
+                self._in_flight(self.owner_pool, e, f"own-{role}", self._move, e, role, owner)
+
+    def _move(self, entry: Entry, role: str, lost: str) -> None:
+        """A running job whose owner of ``role`` is lost (or who has none yet) goes to a live instance."""
+        if not self._hand_to_one(entry, role, lost):
+            return                                         # nobody is up: the next round tries again
+        job = entry.job
+        if self.metrics is not None and lost:
+            self.metrics.inc("jobs_moved_total", role=role, help="running jobs handed to another instance when "
+                                                                    "their owner was lost")
+        log_event(log, logging.WARNING if lost else logging.INFO,
+                  "job moved to another instance: its owner was lost" if lost else "job handed to its owner",
+                  job=job.id, service=role, instance=job.owners.get(role), lost=lost)
+
+    def _hand_again(self, entry: Entry, role: str, instance: str) -> None:
+        """An owner that came back (it restarted) is handed its running job again."""
+        if entry.delivery is None or entry.job.owners.get(role) != instance:
+            return
+        hand_over(self.session, role, instance, self._start_control(entry.job), HAND_OVER_TIMEOUT)
+        log_event(log, logging.INFO, "job handed again to its owner, which came back", job=entry.job.id,
+                  service=role, instance=instance)
+
+    def _drop_moved(self, entry: Entry, mapper: str) -> None:
+        """A mapper that came back is told to drop the map of a job that moved away from it."""
+        hand_over(self.session, "mapper", mapper, Control(entry.job.id, "delete"), HAND_OVER_TIMEOUT)
+        with self.lock:
+            if mapper in entry.job.former_mappers:
+                entry.job.former_mappers.remove(mapper)
+            self._dirty.add(entry.job.id)
+
+    def _tell_owners(self, job: Job, action: str, mappers: list[str] | None = None) -> None:
+        """Tell the job's owners (and, for ``delete``, every mapper that held it) that it is over,
+        in the background; an owner that is down hears of it when it comes back (a delete: by the
+        housekeeping)."""
+        targets = [(role, i) for role, i in job.owners.items() if role != "mapper"]
+        targets += [("mapper", m) for m in (mappers if mappers is not None else self._mappers_of(job))]
+        if action != "delete":
+            targets = [(role, i) for role, i in targets if i == job.owners.get(role)]
+
+        def tell(role: str, instance: str) -> None:
+            try:
+                hand_over(self.session, role, instance, Control(job.id, action), HAND_OVER_TIMEOUT)
+            except NotHandedOver as e:
+                log_event(log, logging.INFO, "an owner did not hear that a job is over", job=job.id, service=role,
+                          instance=instance, action=action, error=str(e))
+            except Exception as e:                          # a closed session: closing
+                log_event(log, logging.DEBUG, "could not tell an owner", job=job.id, error=str(e))
+        for role, instance in targets:
+            try:
+                self.owner_pool.submit(tell, role, instance)
+            except RuntimeError:                            # the pool is shut down: closing
+                return
 
     # -- creation -----------------------------------------------------------------------------
     def _reserve(self, entry: Entry) -> None:
@@ -445,6 +625,7 @@ class JobCoordinator:
                 log_event(log, logging.ERROR, "coordinator round failed", error=str(e))
 
     def _tick(self, now: float) -> None:
+        self._check_owners(now)
         alive = set(self._sources.ids("source"))
         with self.lock:
             entries = [e for e in self.entries.values() if e.delivery is not None]
@@ -570,6 +751,7 @@ class JobCoordinator:
             entry.delivery = None
             job.state, job.error, job.finished = state, error, time.time()
         self._save(job)
+        self._tell_owners(job, "ended")
         log_event(log, logging.WARNING if state in (JobState.DEGRADED, JobState.FAILED) else logging.INFO,
                   "job ended", job=job.id, state=state.value, error=error)
 
@@ -592,6 +774,7 @@ class JobCoordinator:
         for job in interrupted:
             self._save(job)
             self._publish(keys.lifecycle(job.id), Control(job.id, "cancel").encode())
+            self._tell_owners(job, "ended")
             log_event(log, logging.WARNING, "job failed: the coordinator restarted", job=job.id)
 
     def _save(self, job: Job, final: bool = False) -> None:
@@ -654,25 +837,26 @@ class JobCoordinator:
             log_event(log, logging.INFO, "job deleted by retention", job=job_id, reason=why)
 
     def _confirm_deletions(self) -> None:
-        """Deleted jobs whose map the mapper may still have: the delete control again, until a
-        live mapper answers that it has no map for the job."""
-        pending = self.store.pending_deletions()
-        if not pending or not self._mappers.ids("mapper"):
-            return
-        for job_id in pending:
-            payload, answered = query_map(self.session, job_id, 2.0)
-            if answered and payload is None:
+        """Deleted jobs whose map a mapper may still hold: the delete handed again to each mapper
+        that held it and is up, until each has confirmed (one from before jobs were partitioned:
+        to every live mapper)."""
+        live = self._owners["mapper"].ids("mapper")
+        for job_id, mappers in self.store.pending_deletions():
+            remaining = list(live if mappers is None else mappers)
+            for m in [m for m in remaining if m in live]:
+                try:
+                    hand_over(self.session, "mapper", m, Control(job_id, "delete"), HAND_OVER_TIMEOUT)
+                    remaining.remove(m)
+                except NotHandedOver:
+                    continue
+            if mappers is None and live and not remaining:
                 self.store.deletion_done(job_id)
-            else:
-                self._publish(keys.lifecycle(job_id), Control(job_id, "delete").encode())
+            elif mappers is not None and remaining != mappers:
+                self.store.deletion_done(job_id, remaining)
 
     # -- the bus -------------------------------------------------------------------------------
     def _publish(self, key: str, payload: bytes) -> None:
         publish(self.session, key, payload)
-
-    def _publish_start(self, job: Job) -> None:
-        options = {"mode": job.mode, **job.options.get("fusion", {})}
-        self._publish(keys.lifecycle(job.id), Control(job.id, "start", options, token_sha256=job.token_sha256).encode())
 
     def close(self) -> None:
         """Stop following the jobs (a job still running comes back failed when the coordinator
@@ -682,8 +866,9 @@ class JobCoordinator:
         for s in self._subs:
             s.undeclare()
         self._sources.close()
-        self._mappers.close()
-        for pool in (self.map_pool, self.source_pool, self.housekeeper):
+        for tracker in self._owners.values():
+            tracker.close()
+        for pool in (self.map_pool, self.source_pool, self.housekeeper, self.owner_pool):
             pool.shutdown(wait=False, cancel_futures=True)
         self._flush(final=True)
         if self.store is not None:

@@ -80,6 +80,9 @@ class Job:
     source_instance: str | None = None          # the source-service instance streaming the job
     source_state: str | None = None             # its last proto.SourceStatus state
     token_sha256: str = ""                      # SHA-256 (hex) of the token its frames carry (fusion checks it)
+    owners: dict = field(default_factory=dict)  # the fusion and mapper instances that own the job (proto.OWNER_ROLES)
+    former_mappers: list = field(default_factory=list)   # mapper instances that owned it before it moved, to be told
+                                                          # to drop it when they come back
 
     @property
     def ended(self) -> bool:
@@ -97,6 +100,7 @@ def job_record(job: Job, ground_truth: bool = True) -> dict:
     out["source_kind"], out["state"] = job.source_kind.value, job.state.value
     out["stage_seconds"], out["late_branches"] = dict(job.stage_seconds), dict(job.late_branches)
     out["options"] = dict(job.options)
+    out["owners"], out["former_mappers"] = dict(job.owners), list(job.former_mappers)
     for name in _SEQ_SETS:
         out[name] = [list(r) for r in seq_ranges(out[name])]
     out["has_ground_truth"] = job.ground_truth is not None

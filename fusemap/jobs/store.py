@@ -39,7 +39,10 @@ class JobStore:
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("CREATE TABLE IF NOT EXISTS jobs (id TEXT PRIMARY KEY, created REAL NOT NULL, "
                             "record TEXT NOT NULL)")
-            self.db.execute("CREATE TABLE IF NOT EXISTS deleted (id TEXT PRIMARY KEY, at REAL NOT NULL)")
+            self.db.execute("CREATE TABLE IF NOT EXISTS deleted (id TEXT PRIMARY KEY, at REAL NOT NULL, mappers TEXT)")
+            columns = {r[1] for r in self.db.execute("PRAGMA table_info(deleted)")}
+            if "mappers" not in columns:            # a store from before jobs were partitioned
+                self.db.execute("ALTER TABLE deleted ADD COLUMN mappers TEXT")
             self.db.execute(f"PRAGMA user_version = {self.SCHEMA}")
 
     def _write(self, *statements: tuple[str, tuple]) -> None:
@@ -80,17 +83,27 @@ class JobStore:
                 log_event(log, logging.ERROR, "could not load job", job=job_id, error=str(e))
         return out
 
-    def delete(self, job_id: str) -> None:
-        """Forget a job; its deletion waits in the table until the mapper confirms it."""
+    def delete(self, job_id: str, mappers: list[str]) -> None:
+        """Forget a job; its deletion waits in the table until each of ``mappers`` (the mapper
+        instances that may hold its map) confirms it."""
         self._write(("DELETE FROM jobs WHERE id = ?", (job_id,)),
-                    ("INSERT OR REPLACE INTO deleted (id, at) VALUES (?, ?)", (job_id, time.time())))
+                    ("INSERT OR REPLACE INTO deleted (id, at, mappers) VALUES (?, ?, ?)",
+                     (job_id, time.time(), json.dumps(sorted(set(mappers))))))
 
-    def pending_deletions(self) -> list[str]:
+    def pending_deletions(self) -> list[tuple[str, list[str] | None]]:
+        """The deletions not confirmed yet: (job, the mapper instances still to confirm; None for a
+        deletion from before jobs were partitioned, which any mapper confirms), oldest first."""
         with self.lock:
-            return [r[0] for r in self.db.execute("SELECT id FROM deleted ORDER BY at").fetchall()]
+            rows = self.db.execute("SELECT id, mappers FROM deleted ORDER BY at").fetchall()
+        return [(job_id, None if mappers is None else list(json.loads(mappers))) for job_id, mappers in rows]
 
-    def deletion_done(self, job_id: str) -> None:
-        self._write(("DELETE FROM deleted WHERE id = ?", (job_id,)))
+    def deletion_done(self, job_id: str, remaining: list[str] | None = None) -> None:
+        """Confirmations came: ``remaining`` mapper instances have still to confirm (none: the
+        deletion is done)."""
+        if remaining:
+            self._write(("UPDATE deleted SET mappers = ? WHERE id = ?", (json.dumps(sorted(remaining)), job_id)))
+        else:
+            self._write(("DELETE FROM deleted WHERE id = ?", (job_id,)))
 
     def close(self) -> None:
         with self.lock:

@@ -174,6 +174,20 @@ class MapStore:
                 maps[job] = m
         return maps, problems
 
+    def load(self, job: str, settings: MapperSettings | None = None) -> tuple[ObjectMap | None, list[LoadProblem]]:
+        """One job's map as it was last saved (None when the store has none, or its row is
+        damaged: then a problem says so), and the rows that did not load."""
+        problems: list[LoadProblem] = []
+        with self._lock:
+            row = self.db.execute("SELECT meta FROM maps WHERE job = ?", (job,)).fetchone()
+            if row is None:
+                return None, problems
+            try:
+                return self._load_map(job, row[0], settings, problems), problems
+            except Exception as e:                      # its own row is damaged
+                problems.append(LoadProblem(job, None, f"{type(e).__name__}: {e}"))
+                return None, problems
+
     def _load_map(self, job: str, meta: str, settings, problems: list) -> ObjectMap:
         d = json.loads(meta)
         if d.get("job") != job:

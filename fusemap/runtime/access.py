@@ -64,6 +64,7 @@ CONTROL, FRAMES, FUSED, ERRORS = f"{JOB}/control", f"{JOB}/frames", f"{JOB}/fuse
 LIFECYCLE = f"{JOB}/lifecycle"                     # every control the services obey: the coordinator's alone
 MAP, MAP_UPDATES, SOURCE_STATUS = f"{JOB}/map", f"{JOB}/map/updates", f"{JOB}/source"
 SOURCE_OPEN = f"{P}/source/*/open"
+OWNERS = f"{P}/owners/*/*"                        # the owner keys of fusion's and the mapper's instances
 COORDINATOR_JOBS = keys.COORDINATOR_JOBS
 ALL_METRICS = keys.ALL_METRICS                   # the API's one get that gathers every service's metrics
 SUPERVISORS = f"{P}/supervisor/*"
@@ -134,23 +135,23 @@ ROLES: dict[str, Role] = {r.name: r for r in (
                  watch=(keys.ALL_ALIVE, keys.ALL_WORKERS, SUPERVISORS)),
     service_role("coordinator", "the job coordinator: answers the API's job commands, opens sources and asks "
                                 "them to re-send, follows fused frames, frame errors, source statuses and "
-                                "the live bridges' end-of-stream controls, publishes every job's start, "
-                                "end-of-stream, cancel and delete controls",
+                                "the live bridges' end-of-stream controls, publishes every job's "
+                                "end-of-stream and cancel controls, hands jobs to fusion and mapper "
+                                "instances (their owner keys)",
                  put=(LIFECYCLE,), subscribe=(FUSED, SOURCE_STATUS, ERRORS, CONTROL),
-                 query=(SOURCE_OPEN, SOURCE_STATUS, MAP), answer=(COORDINATOR_JOBS,), watch=(keys.ALL_ALIVE,)),
+                 query=(SOURCE_OPEN, SOURCE_STATUS, MAP, OWNERS), answer=(COORDINATOR_JOBS,), watch=(keys.ALL_ALIVE,)),
     service_role("source", "the source service: streams a job's frames and its status; answers open requests "
                            "and status queries",
                  put=(FRAMES, SOURCE_STATUS), subscribe=(FUSED, LIFECYCLE, ERRORS),
                  answer=(SOURCE_OPEN, SOURCE_STATUS)),
-    service_role("fusion", "the fusion service: reads frames and controls, asks the detector workers (and the "
-                           "coordinator for the settings of a job it has no start control of), publishes fused "
-                           "detections and frame errors",
-                 put=(FUSED, ERRORS), subscribe=(FRAMES, LIFECYCLE),
-                 query=(*(f"{keys.workers(k)}/infer" for k in keys.WORKER_KINDS), COORDINATOR_JOBS),
-                 watch=tuple(keys.workers(k) for k in keys.WORKER_KINDS)),
-    service_role("mapper", "the mapper: reads fused detections, controls and frame errors, publishes map "
-                           "updates, answers map queries",
-                 put=(MAP_UPDATES,), subscribe=(FUSED, LIFECYCLE, ERRORS), answer=(MAP,)),
+    service_role("fusion", "the fusion service: takes jobs on its owner key, reads their frames, asks the "
+                           "detector workers, publishes fused detections and frame errors",
+                 put=(FUSED, ERRORS), subscribe=(FRAMES,),
+                 query=tuple(f"{keys.workers(k)}/infer" for k in keys.WORKER_KINDS),
+                 answer=(f"{P}/owners/fusion/*",), watch=tuple(keys.workers(k) for k in keys.WORKER_KINDS)),
+    service_role("mapper", "the mapper: takes jobs on its owner key, reads their fused detections and "
+                           "controls, publishes map updates, answers their map queries",
+                 put=(MAP_UPDATES,), subscribe=(FUSED, LIFECYCLE), answer=(MAP, f"{P}/owners/mapper/*")),
     _worker_role("detector2d"),
     _worker_role("detector3d"),
     Role("bridge", "a live robot bridge: publishes the frames of its jobs and their end-of-stream (for the "

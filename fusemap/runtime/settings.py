@@ -149,13 +149,25 @@ class FusionServiceSettings(ServiceSettings):
 
 
 class MapperServiceSettings(ServiceSettings):
-    state_dir: Path = Field(Path("state/mapper"), description="folder where the mapper keeps every job's map")
+    state_dir: Path = Field(Path("state/mapper"), description="folder where the mapper keeps every job's map; "
+                                                              "`{instance}` in it stands for the instance id, so "
+                                                              "instances sharing a volume keep a folder each and a "
+                                                              "mapper taking over a lost one's job reads its map there")
     mapper_grace: float = Field(30.0, gt=0, description="seconds after end-of-stream before a map completes with the frames it has")
     # plain values: the mapper builds its fusemap.mapping.MapperSettings from them (a test keeps these
     # defaults the map's own)
     mapper_min_existence: float = Field(0.7, gt=0, lt=1, description="existence probability an object needs to stay in a completed map (from the frames that saw its place and detected it or not)")
     mapper_size_prior: bool = Field(True, description="bound each box by its class's size range in the train split (fusemap/mapping/class_sizes.json): off for objects sized unlike ours")
     mapper_save_interval: float = Field(1.0, ge=0, description="most seconds between saves of a changing map")
+
+    def state_folder(self, instance: str) -> Path:
+        """The state folder of ``instance``: ``state_dir`` with ``{instance}`` replaced."""
+        return Path(str(self.state_dir).replace("{instance}", instance))
+
+    def peer_state_folder(self, instance: str) -> Path | None:
+        """Where another instance keeps its maps, when this one can reach it (``state_dir`` names
+        ``{instance}``: instances share the volume); None otherwise."""
+        return self.state_folder(instance) if "{instance}" in str(self.state_dir) else None
 
 
 class SourceServiceSettings(ServiceSettings):
@@ -179,6 +191,8 @@ class CoordinatorSettings(ServiceSettings):
                                                   "this are deleted (0: keep all)")
     jobs_retain_seconds: float = Field(0.0, ge=0, description="seconds an ended job is kept after it ended, then "
                                                               "deleted with its map (0: forever)")
+    jobs_owner_lost: float = Field(10.0, gt=0, description="seconds a fusion or mapper instance may be gone before "
+                                                           "its running jobs are handed to the other instances")
 
 
 class _ApiToken(_Settings):

@@ -142,7 +142,7 @@ def job_summary(job: "Job", model: type[JobSummary] = JobSummary, **extra) -> Jo
 
 def job_detail(job: "Job", workers: dict[str, int]) -> JobDetail:
     """One job, with the live workers of each kind."""
-    return job_summary(job, JobDetail, workers=workers)
+    return job_summary(job, JobDetail, workers=workers, owners=dict(job.owners))
 
 
 def page_bounds(total: int, offset: int, limit: int) -> dict[str, Any]:

@@ -43,7 +43,7 @@ class CoordinatorService(Service):
         self.coordinator = JobCoordinator(self.session, state_dir=s.jobs_state_dir, window=s.job_window,
                                           timing=timing, max_active_jobs=s.jobs_max_active,
                                           retain_jobs=s.jobs_retain, retain_seconds=s.jobs_retain_seconds,
-                                          metrics=self.metrics, **coordinator_options)
+                                          owner_lost=s.jobs_owner_lost, metrics=self.metrics, **coordinator_options)
         self.answering = ThreadPoolExecutor(8, thread_name_prefix="commands")
         self.declare(self.session.declare_queryable(keys.COORDINATOR_JOBS, self._on_command))
         self.announce()
@@ -91,6 +91,10 @@ class CoordinatorService(Service):
             counts[j.state] += 1
         for state, n in counts.items():
             self.metrics.set("jobs", n, help="jobs by state", state=state.value)
+        for role, instances in self.coordinator.owned().items():
+            for instance, jobs in instances.items():
+                self.metrics.set("jobs_owned", len(jobs), help="running jobs by owner instance", role=role,
+                                 owner=instance)
 
     def close(self) -> None:
         self.answering.shutdown(wait=False, cancel_futures=True)

@@ -2,8 +2,11 @@
 
     python -m services.fusion.main
 
-Subscribes ``fusemap/jobs/*/frames`` and ``fusemap/jobs/*/lifecycle`` (a job's start control,
-from the coordinator, carries its pipeline mode and fusion settings). For each frame it sends the frame to one live
+Partitioned by job (:mod:`fusemap.runtime.ownership`): the coordinator hands each job to one
+fusion instance on its owner key ``fusemap/owners/fusion/{instance}`` (a ``start`` Control naming
+it, with the job's pipeline mode, fusion settings and the SHA-256 of its token), and the instance
+subscribes that job's ``fusemap/jobs/{job}/frames`` only, until the coordinator says the job
+``ended`` (or ``delete``); so the router brings a job's frames to its owner alone. For each frame it sends the frame to one live
 worker of each branch its mode needs (load-balanced, re-sent on timeout or a lost worker: see
 ``fusemap.runtime.dispatch.Dispatcher``), waits for both up to the branch deadline (settings:
 :class:`fusemap.runtime.settings.FusionServiceSettings`), fuses what it has (a late branch is recorded in the message's ``late``) and publishes
@@ -19,9 +22,8 @@ replay cache (``frames_replayed_total``; the newest fused messages, at most
 message was evicted, is fused again. So a re-sent frame always yields a fused message or a
 FrameError.
 
-A frame must carry its job's token: the job's start control (from the coordinator) and the
-coordinator's answer about a job give the token's SHA-256, and a frame whose token does not hash
-to it is dropped (``frames_refused_total``, logged once per job), so a peer that may put frames
+A frame must carry its job's token: the job's start gives the token's SHA-256, and a frame whose
+token does not hash to it is dropped (``frames_refused_total``, logged once per job), so a peer that may put frames
 cannot put them into another's job.
 
 Algorithm 1 reuses the depth segmentation the 3D branch's reply carries (rebuilt on the frame);
@@ -43,28 +45,15 @@ from fusemap.perception.fusion import BRANCHES, VIEW_STEP, FusionSettings, fuse_
 from fusemap.runtime.bus import publish
 from fusemap.runtime.dispatch import DispatchError, Dispatcher
 from fusemap.runtime.logs import log_event
+from fusemap.runtime.ownership import JobKeys, serve_owner_key
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import FusionServiceSettings
 from fusemap.ops.geometry import GeometryError
 from fusemap.runtime.wire import (
-    cuboids_from_message, frame_from_message, fused_message, instances_from_message, job_control, job_message,
+    cuboids_from_message, frame_from_message, fused_message, instances_from_message, job_message,
 )
 from fusemap.runtime.wire_segmentation import segmentation_from_message
-from proto import (
-    Detections2D, Detections3D, ErrorReply, FrameError, FrameMessage, JobCommand, JobReply, ProtoError, keys,
-)
-
-
-START_WAIT = 5.0          # seconds a frame waits for its job's start control when no coordinator answers
-COORDINATOR_WAIT = 2.0    # seconds fusion waits for the coordinator's answer about a job
-UNKNOWN_KEPT = 4096       # job ids the coordinator said it does not know, remembered (oldest dropped)
-
-
-class UnknownJob(LookupError):
-    """A frame of a job the coordinator does not know: refused at once (a FrameError)."""
-
-    def __init__(self, job: str):
-        super().__init__(f"no such job {job!r}: the coordinator does not know it")
+from proto import Control, Detections2D, Detections3D, FrameError, FrameMessage, ProtoError, keys
 
 
 class FusionService(Service):
@@ -80,34 +69,40 @@ class FusionService(Service):
                          for kind in keys.WORKER_KINDS}
         self.pool = ThreadPoolExecutor(s.fusion_threads, thread_name_prefix="fuse")
         self.lock = threading.Lock()
-        self.started = threading.Condition(self.lock)         # a job's start control arrived
-        self.job_settings: dict[str, FusionSettings] = {}
+        self.job_settings: dict[str, FusionSettings] = {}     # the jobs this instance owns: their settings
         self.frame_keys: dict[str, str] = {}                   # job -> SHA-256 (hex) of the token its frames carry
-        self.refusals_logged: OrderedDict[str, None] = OrderedDict()   # jobs whose refused frame was logged
+        self.refusals_logged: set[str] = set()                 # owned jobs whose refused frame was logged
         self.stopping = threading.Event()                       # close() has begun: no frame is failed now
-        self.unknown_jobs: OrderedDict[str, None] = OrderedDict()   # jobs the coordinator does not know
         self.fusing: set[tuple[str, int]] = set()               # (job, seq) of the frames being fused now
-        self.learning: set[tuple[str, int]] = set()             # (job, seq) of frames waiting for their job's settings
         self.replay: OrderedDict[tuple[str, int], bytes] = OrderedDict()   # (job, seq) -> its fused message, oldest first
         self.replay_bytes = 0
-        self.declare(self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control))
-        self.declare(self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame))
+        self.job_keys = JobKeys()                               # each owned job's frames subscriber
+        serve_owner_key(self, self._on_owner)
         self.announce()
 
-    def _on_control(self, sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            msg = job_control(key, sample.payload.to_bytes())
-            if msg.action == "start":
-                settings = FusionSettings.from_options(msg.options)
-                with self.lock:
-                    self.job_settings[msg.job] = settings
-                    if msg.token_sha256:
-                        self.frame_keys[msg.job] = msg.token_sha256
-                    self.unknown_jobs.pop(msg.job, None)
-                    self.started.notify_all()
-        except (ProtoError, ValueError) as e:
-            self.bad_message(key, e)
+    def _on_owner(self, msg: Control) -> int:
+        """The coordinator's word on a job (its owner key): ``start`` takes it (its settings and
+        token kept, its frames subscribed), ``ended`` and ``delete`` give it up (its frames key
+        undeclared, what was kept of it dropped)."""
+        job = msg.job
+        if msg.action == "start":
+            settings = FusionSettings.from_options(msg.options)
+            with self.lock:
+                self.job_settings[job] = settings
+                if msg.token_sha256:
+                    self.frame_keys[job] = msg.token_sha256
+            self.job_keys.declare(job, "frames", lambda: self.session.declare_subscriber(keys.frames(job),
+                                                                                        self._on_frame))
+            log_event(self.log, logging.INFO, "job taken", job=job, mode=settings.mode)
+        else:
+            self.job_keys.release(job)
+            with self.lock:
+                self.job_settings.pop(job, None)
+                self.frame_keys.pop(job, None)
+                self.refusals_logged.discard(job)
+                for ident in [i for i in self.replay if i[0] == job]:
+                    self.replay_bytes -= len(self.replay.pop(ident))
+        return 0
 
     def _on_frame(self, sample) -> None:
         key = str(sample.key_expr)
@@ -119,32 +114,16 @@ class FusionService(Service):
             return
         with self.lock:
             settings = self.job_settings.get(frame.job)
-        if settings is None:        # a job this fusion knows nothing of yet: asked on a fusion thread
-            self.pool.submit(self._learn_then_admit, frame, payload)
-        else:
-            self._admit(frame, payload, settings, self.pool.submit)
-
-    def _learn_then_admit(self, frame: FrameMessage, payload: bytes) -> None:
-        """A frame of a job whose settings (and key) this fusion has not got: ask for them, then
-        admit the frame; a job nobody knows gets its FrameError at once."""
-        with self.lock:
-            self.learning.add((frame.job, frame.seq))
-        try:
-            settings = self._job_settings(frame.job)
-        except Exception as e:      # UnknownJob; a closed session while stopping
-            self._failed(frame, e)
+        if settings is None:        # the job was given up a moment ago (its subscriber is going)
+            self.metrics.inc("frames_unowned_total", help="frames of a job this instance no longer owns: dropped")
             return
-        finally:
-            with self.lock:
-                self.learning.discard((frame.job, frame.seq))
-        self._admit(frame, payload, settings, lambda fn, *args: fn(*args))
+        self._admit(frame, payload, settings)
 
-    def _admit(self, frame: FrameMessage, payload: bytes, settings: FusionSettings, run) -> None:
-        """A frame of a job whose settings are known: refused without its job's token; skipped
-        while the same frame is being fused; answered from the replay cache once fused; else
-        fused (``run(self._process, ...)``: on the pool, or on this thread when already there).
-        Only an authentic frame counts as the job's (job, seq), so another's frame never holds up
-        the job's own."""
+    def _admit(self, frame: FrameMessage, payload: bytes, settings: FusionSettings) -> None:
+        """A frame of an owned job: refused without its job's token; skipped while the same frame
+        is being fused; answered from the replay cache once fused; else fused on the pool. Only an
+        authentic frame counts as the job's (job, seq), so another's frame never holds up the
+        job's own."""
         if not self._authentic(frame):
             return
         ident = (frame.job, frame.seq)
@@ -160,7 +139,7 @@ class FusionService(Service):
             self.metrics.inc("frames_replayed_total", help="frames received again whose fused message was published again")
             return
         self.metrics.inc("frames_received_total", help="frames received")
-        run(self._process, frame, payload, settings)
+        self.pool.submit(self._process, frame, payload, settings)
 
     def _authentic(self, frame: FrameMessage) -> bool:
         """Whether the frame carries its job's token (its SHA-256 is the one the job's start, or
@@ -175,9 +154,7 @@ class FusionService(Service):
         self.metrics.inc("frames_refused_total", help="frames that did not carry their job's token, dropped")
         with self.lock:
             first = frame.job not in self.refusals_logged
-            self.refusals_logged[frame.job] = None
-            while len(self.refusals_logged) > UNKNOWN_KEPT:
-                self.refusals_logged.popitem(last=False)
+            self.refusals_logged.add(frame.job)
         if first:
             log_event(self.log, logging.WARNING, "frame refused: it does not carry its job's token (later ones of "
                                                  "the job are only counted)", job=frame.job, seq=frame.seq)
@@ -196,57 +173,6 @@ class FusionService(Service):
         self.replay_bytes += len(fused)
         while self.replay_bytes > self.REPLAY_BYTES and self.replay:
             self.replay_bytes -= len(self.replay.popitem(last=False)[1])
-
-    def _job_settings(self, job: str) -> FusionSettings:
-        """The settings of a job whose start control this fusion has not seen (it started after
-        it, or the frame overtook it): asked of the coordinator, which knows every job's mode and
-        options. A job the coordinator does not know is refused at once (:class:`UnknownJob`,
-        remembered); with no coordinator to ask, the start control is waited for up to
-        START_WAIT seconds, then the default mode is used and the log says so."""
-        with self.lock:
-            if job in self.unknown_jobs:
-                raise UnknownJob(job)
-        answer = self._ask_coordinator(job)
-        with self.started:
-            if job in self.job_settings:                       # its start control came meanwhile
-                return self.job_settings[job]
-            if isinstance(answer, FusionSettings):
-                self.job_settings[job] = answer
-                return answer
-            if answer == "unknown":
-                self.unknown_jobs[job] = None
-                while len(self.unknown_jobs) > UNKNOWN_KEPT:
-                    self.unknown_jobs.popitem(last=False)
-                raise UnknownJob(job)
-            if self.started.wait_for(lambda: job in self.job_settings, timeout=START_WAIT):
-                return self.job_settings[job]
-        log_event(self.log, logging.WARNING, "frame of a job with no start control and no coordinator to ask; "
-                                             "default mode", job=job)
-        return FusionSettings()
-
-    def _ask_coordinator(self, job: str) -> FusionSettings | str | None:
-        """The job's fusion settings from the coordinator, "unknown" when it knows no such job,
-        None when no coordinator answered."""
-        try:
-            replies = list(self.session.get(keys.COORDINATOR_JOBS, payload=JobCommand("get", job).encode(),
-                                            timeout=COORDINATOR_WAIT))
-        except Exception as e:                                  # a closed session: the service is stopping
-            log_event(self.log, logging.WARNING, "could not ask the coordinator", job=job, error=str(e))
-            return None
-        for reply in replies:
-            try:
-                if reply.ok is not None:
-                    (record,) = JobReply.decode(reply.ok.payload.to_bytes()).jobs
-                    settings = FusionSettings.from_options({"mode": record["mode"], **record["options"].get("fusion", {})})
-                    if record.get("token_sha256"):
-                        with self.lock:
-                            self.frame_keys[job] = str(record["token_sha256"])
-                    return settings
-                if ErrorReply.decode(reply.err.payload.to_bytes()).code == "not_found":
-                    return "unknown"
-            except (ProtoError, ValueError, KeyError, TypeError) as e:
-                log_event(self.log, logging.WARNING, "the coordinator's answer did not read", job=job, error=str(e))
-        return None
 
     def _process(self, message: FrameMessage, payload: bytes, settings: FusionSettings) -> None:
         """Fuse one frame and publish its FusedDetections (kept for a replay), or, when anything
@@ -359,11 +285,11 @@ class FusionService(Service):
             self.metrics.set("dispatch_in_flight", sum(d.in_flight().values()), kind=kind)
         with self.lock:
             self.metrics.set("replay_bytes", self.replay_bytes, help="bytes of fused messages kept for a replay")
-            self.metrics.set("frames_learning", len(self.learning),
-                             help="frames waiting for their job's settings (asked of the coordinator)")
+            self.metrics.set("jobs_owned", len(self.job_settings), help="jobs this instance fuses now")
 
     def close(self) -> None:
         self.stopping.set()
+        self.job_keys.close()
         for d in self.dispatch.values():
             d.close()
         self.pool.shutdown(wait=False, cancel_futures=True)

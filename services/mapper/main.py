@@ -2,13 +2,21 @@
 
     python -m services.mapper.main
 
-Subscribes ``fusemap/jobs/*/fused`` and ``fusemap/jobs/*/lifecycle`` (the coordinator's controls:
-start, end-of-stream, cancel, delete; a bridge's control never reaches it); answers
-``fusemap/jobs/{job}/map`` with the current MapSnapshot (with the selector parameters
+Partitioned by job (:mod:`fusemap.runtime.ownership`): the coordinator hands each job to one
+mapper instance on its owner key ``fusemap/owners/mapper/{instance}`` (a ``start`` Control naming
+it; ``ended`` when the job is over; ``delete`` to drop its map), and the instance declares only
+its jobs' keys: for each job it holds a map of, the queryable ``fusemap/jobs/{job}/map``, and while
+the map is being built the subscribers ``fusemap/jobs/{job}/fused`` and
+``fusemap/jobs/{job}/lifecycle`` (the coordinator's end-of-stream and cancel; a bridge's control
+never reaches it). So the router brings a job's fused frames to its owner only, and only the
+owner answers the job's map query. A job handed over from a lost instance (the start names it
+as ``previous``) begins from that instance's saved map when its state folder is reachable
+(``FUSEMAP_STATE_DIR`` with ``{instance}``, on a volume they share); the coordinator's re-sends
+bring the rest. It answers ``fusemap/jobs/{job}/map`` with the current MapSnapshot (with the selector parameters
 ``provenance`` and ``trajectory``, also where each object came from and the camera poses:
 ``fusemap.runtime.wire.map_selector``); publishes MapUpdate on ``fusemap/jobs/{job}/map/updates``
 (the changed objects with their provenance, and the frame's camera pose). Every job's map is
-saved in one SQLite database under the state folder (:class:`fusemap.mapping.store.MapStore`:
+saved in one SQLite database under the instance's state folder (:class:`fusemap.mapping.store.MapStore`:
 each save writes only the objects and frames that changed since the last) and loaded back at
 start, so a restarted mapper has every map it had (saved at most once a save interval while
 frames stream in, and at once at start and completion). Maps a mapper from before the database
@@ -51,6 +59,7 @@ from fusemap.mapping.store import MapStore
 from fusemap.perception.modes import selects_proposals
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
+from fusemap.runtime.ownership import JobKeys, serve_owner_key
 from fusemap.runtime.seq_ranges import compact_ranges
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import MapperServiceSettings
@@ -76,7 +85,7 @@ class MapperService(Service):
     def __init__(self, settings: MapperServiceSettings | None = None, **kw):
         super().__init__(settings, **kw)
         s = self.settings
-        self.state_dir = Path(s.state_dir)
+        self.state_dir = s.state_folder(self.instance)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.grace = s.mapper_grace
         self.map_settings = MapperSettings(min_existence=s.mapper_min_existence, size_prior=s.mapper_size_prior)
@@ -89,10 +98,12 @@ class MapperService(Service):
         self._order: dict[str, InOrder] = {}                  # job -> fused frames waiting for an earlier one
         self.store: MapStore | None = None
         self._answers: dict[str, dict] = {}                  # job -> its last snapshots, encoded (_answer)
+        self.job_keys = JobKeys()                              # the keys of the jobs this instance holds
         self._load()
-        self.declare(self.session.declare_subscriber(keys.ALL_JOB_FUSED, self._on_fused))
-        self.declare(self.session.declare_subscriber(keys.ALL_JOB_LIFECYCLE, self._on_control))
-        self.declare(self.session.declare_queryable(keys.ALL_JOB_MAPS, self._on_map_query))
+        with self.lock:
+            for job, m in self.maps.items():                   # its jobs as it left them: answered, and
+                self._hold(job, streaming=not m.complete)      # an unfinished one resumed
+        serve_owner_key(self, self._on_owner)
         self._failing: set[tuple[str, str]] = set()        # (loop, job) whose failure was logged
         self._timer = threading.Thread(target=self._watch_grace, daemon=True)
         self._timer.start()
@@ -140,6 +151,7 @@ class MapperService(Service):
             self._dirty.pop(m.job, None)
 
     def close(self) -> None:
+        self.job_keys.close()
         super().close()
         with self.lock:
             if self.store is not None:
@@ -148,6 +160,68 @@ class MapperService(Service):
                         self._save(self.maps[job])
                 self.store.close()
                 self.store = None
+
+    # -- ownership ---------------------------------------------------------------------------
+    def _hold(self, job: str, streaming: bool) -> None:
+        """Declare the keys of a job this instance holds: its map queryable, and while the map is
+        built (``streaming``) its fused and lifecycle subscribers. Held under the lock."""
+        self.job_keys.declare(job, "map", lambda: self.session.declare_queryable(keys.map_(job), self._on_map_query))
+        if streaming:
+            self.job_keys.declare(job, "fused", lambda: self.session.declare_subscriber(keys.fused(job), self._on_fused))
+            self.job_keys.declare(job, "lifecycle", lambda: self.session.declare_subscriber(keys.lifecycle(job),
+                                                                                           self._on_control))
+        self.metrics.set("jobs_owned", len(self.job_keys.jobs("fused")), help="jobs whose map this instance builds now")
+
+    def _on_owner(self, msg: Control) -> int:
+        """The coordinator's word on a job (its owner key): ``start`` takes it (its map begun, or
+        taken from the lost owner's saved state), ``ended`` gives its streams up (the map stays,
+        answered), ``delete`` drops it. Returns the frames the map holds."""
+        with self.lock:
+            if msg.action == "delete":
+                self._delete(msg.job)
+                return 0
+            if msg.action == "ended":
+                self.job_keys.release(msg.job, "fused", "lifecycle")
+                self.metrics.set("jobs_owned", len(self.job_keys.jobs("fused")))
+                m = self.maps.get(msg.job)
+                return m.frames if m is not None else 0
+            self.deleted.discard(msg.job)
+            if msg.job not in self.maps and msg.previous:
+                self._take_from(msg.job, msg.previous)
+            m = self._map(msg.job)
+            self._save(m)
+            self._hold(msg.job, streaming=not m.complete)
+            return m.frames
+
+    def _take_from(self, job: str, previous: str) -> None:
+        """Begin a job handed over from a lost instance with that instance's saved map, when its
+        state folder is reachable; else (logged) from nothing, the coordinator's re-sends bringing
+        every frame."""
+        folder = self.settings.peer_state_folder(previous)
+        path = folder / MapStore.FILE if folder is not None else None
+        if path is None or not path.exists():
+            log_event(self.log, logging.WARNING, "job taken over without the lost owner's map (its state is not "
+                      "reachable here): every frame comes again", job=job, previous=previous,
+                      state=str(path) if path else "")
+            return
+        peer = MapStore(path)
+        try:
+            m, problems = peer.load(job, self.map_settings)
+        finally:
+            peer.close()
+        for p in problems:
+            log_event(self.log, logging.ERROR, "could not load the lost owner's map", job=job, previous=previous,
+                      object=p.object_id, error=p.error)
+        if m is None:
+            log_event(self.log, logging.WARNING, "the lost owner had saved no map of the job", job=job,
+                      previous=previous)
+            return
+        self.store.save(m, full=True)
+        self.maps[job] = m
+        self.metrics.set("maps", len(self.maps))
+        self.metrics.inc("maps_taken_over_total", help="maps begun from a lost owner's saved state")
+        log_event(self.log, logging.INFO, "job taken over with the lost owner's map", job=job, previous=previous,
+                  frames=m.frames, objects=len(m.objects))
 
     # -- handlers ----------------------------------------------------------------------------
     def _map(self, job: str) -> ObjectMap:
@@ -165,9 +239,9 @@ class MapperService(Service):
             self.bad_message(key, e)
             return
         with self.lock:
-            if msg.job in self.deleted:
-                return
-            m = self._map(msg.job)
+            if msg.job in self.deleted or msg.job not in self.maps:
+                return                                       # not (or no longer) this instance's job
+            m = self.maps[msg.job]
             waiting = self._order.get(msg.job)
             if msg.seq in m.seqs or (waiting is not None and msg.seq in waiting.pending):
                 self.metrics.inc("duplicate_frames_total")   # a seq integrated or waiting: ignored
@@ -217,17 +291,12 @@ class MapperService(Service):
             self.bad_message(key, e)
             return
         with self.lock:
-            if msg.job in self.deleted:
+            if msg.job in self.deleted or msg.job not in self.maps:
                 return
-            if msg.action == "start":
-                m = self._map(msg.job)
-                self._save(m)
-            elif msg.action == "end-of-stream":
+            if msg.action == "end-of-stream":
                 self._expect(msg)
             elif msg.action == "cancel":
                 self.expected.pop(msg.job, None)
-            elif msg.action == "delete":
-                self._delete(msg.job)
 
     def _expect(self, msg: Control) -> None:
         """An end-of-stream: the seqs the map must integrate, replacing what an earlier one
@@ -246,6 +315,7 @@ class MapperService(Service):
     def _delete(self, job: str) -> None:
         """Drop a job's map and its rows for good (a delete control; the API has forgotten the job)."""
         self.deleted.add(job)
+        self.job_keys.release(job)
         self.maps.pop(job, None)
         self.expected.pop(job, None)
         self._order.pop(job, None)
@@ -253,6 +323,7 @@ class MapperService(Service):
         self.store.delete(job)
         self._legacy_path(job).unlink(missing_ok=True)
         self.metrics.set("maps", len(self.maps))
+        self.metrics.set("jobs_owned", len(self.job_keys.jobs("fused")))
         log_event(self.log, logging.INFO, "map deleted", job=job)
 
     def _maybe_finish(self, job: str, force: bool = False) -> None:
