@@ -4,11 +4,16 @@
         [--scenes office:5 miniroom:5 house:5 apartment:5] [--mode fused+propsel]
         [--targets detector2d detector3d mapper fusion router] [--kill-every 8 15] [--min-kills 0]
         [--liars 0] [--lie-every 0.2 0.5] [--seed 0] [--dir D] [--env FUSEMAP_X=V ...] [--json FILE]
-        [--plot FILE.png]
+        [--plot FILE.png] [--scale fusion=2 --scale mapper=2 ...]
 
 The stack is the real one: ``fusemap up`` (a subprocess) on free loopback ports under ``--dir``
 (a temporary folder unless given), whose supervisor restarts what dies per the compose restart
-policies. The soak runs ``--jobs`` synthetic jobs (the scenes in turn, a seed each from
+policies; ``--scale SERVICE=N`` (given to ``fusemap up --scale``) runs N instances of a service,
+so with ``--scale fusion=2 --scale mapper=2`` the jobs are partitioned over two fusion and two
+mapper instances (each job fused and mapped by the one of each the coordinator chose: issue 31)
+and those instances are SIGKILLed among the others (a killed owner's jobs go on when it is
+restarted, or are handed to the other instance once it has been gone
+``FUSEMAP_JOBS_OWNER_LOST`` seconds). The soak runs ``--jobs`` synthetic jobs (the scenes in turn, a seed each from
 ``--seed``; more while fewer than ``--min-kills`` kills have happened), ``--concurrent`` at a
 time (a 429 from the API's cap of active jobs is waited out and tried again, and so is a 503 while
 the router is restarted and the API reaches no coordinator), while a killer thread SIGKILLs one
@@ -24,8 +29,10 @@ puts one lie (:data:`LIES`) for a job the API lists as running: forged end-of-st
 token, a wrong one, a count short of the frames sent, a count of 2**63) on the job's ``control``
 key and on its ``lifecycle`` key (the coordinator's alone), forged ``cancel`` and ``delete`` on
 both, a control naming another job, a frame and a fused message with ``seq = 2**63`` (msgpack by
-hand), frames of jobs nobody knows (fusion must answer each at once with a FrameError), and
-frames of a running job that do not carry its token (fusion drops them). The
+hand), frames of jobs nobody knows (no fusion instance owns such a job, so none subscribes its
+frames key: the router delivers them to no one and nothing changes; no FrameError comes back
+and no service counts them), and frames of a running job that do not carry its token (its owner
+fusion drops them; one put just as its job ended reaches no one, as the made-up jobs' do). The
 docs/security.md section "A peer with credentials that lies" gives the rules no lie may break.
 
 At the end it prints the machine, the jobs by final state, frames sent and integrated, frames
@@ -33,8 +40,9 @@ lost SILENTLY (a job that ended ``completed`` with fewer frames in its map than 
 or any job whose reported ``missing + failed`` does not account for what its map lacks: the goal
 is 0), the failures reported (degraded and failed jobs with their error text), the kills by
 service and the restarts per process (from ``stack.json``), and RSS and state size at the
-start, at the end and at their most; with liars, the lies by kind and role (and how many the
-router let through), fusion's answers to the frames of made-up jobs, the services' refusal counters
+start, at the end and at their most, and each job's owners (fusion and mapper instances); with
+liars, the lies by kind and role (and how many the router let through), the frames of made-up
+jobs (and how many a FrameError answered: goal 0), the services' refusal counters
 from the API's ``/v1/metrics`` (``fusemap_controls_refused_total`` by reason,
 ``fusemap_bad_messages_total`` by key, ``fusemap_frame_errors_total``, each by service) and the
 jobs a lie changed: any job ended ``cancelled`` (the soak cancels none) and, when nothing was
@@ -218,9 +226,10 @@ class Liar(threading.Thread):
     (asked at most every :data:`LIST_EVERY` seconds): the kinds in a shuffled round, each kind
     sent by the roles in turn (every role sends a third of each round), the job at random.
     Counts what it sent by kind and role, which of those the router lets through
-    (:func:`may_put`; the rest it drops), and for each frame of a made-up job that reached
-    fusion, the seconds until fusion's FrameError for it came back (the bridge's session
-    subscribes to every job's errors)."""
+    (:func:`may_put`; the rest it drops). No fusion instance owns a made-up job, so nobody
+    subscribes its frames key and nothing answers its frame: a FrameError for one (the bridge's
+    session subscribes to every job's errors) would mean someone heard it, and is counted, with
+    the seconds it took (goal: none)."""
 
     def __init__(self, n: int, router: str, compose_file: str | None, url: str, every: tuple[float, float],
                  rng: random.Random):
@@ -229,8 +238,8 @@ class Liar(threading.Thread):
         self.sent: dict[str, dict[str, int]] = {kind: {} for kind in LIES}      # kind -> role -> lies
         self.reached: dict[str, int] = {kind: 0 for kind in LIES}               # kind -> lies the router let through
         self.put_errors: list[str] = []
-        self.unknown_sent: dict[str, float] = {}       # made-up job -> when its frame was put (reached fusion)
-        self.unknown_answered: dict[str, float] = {}   # made-up job -> seconds until its FrameError came
+        self.unknown_sent: dict[str, float] = {}       # made-up job -> when its frame was put (the router let it through)
+        self.unknown_answered: dict[str, float] = {}   # made-up job -> seconds until a FrameError came (goal: none)
         self.unknown_error = ""                        # one FrameError's words, for the report
         self._lock = threading.Lock()
         self._halt = threading.Event()
@@ -339,23 +348,24 @@ class Liar(threading.Thread):
                     except Exception:
                         pass
 
-    def stop(self, answers: float = 5.0, settle: float = 1.0) -> None:
-        """Stop lying; wait up to ``answers`` seconds for fusion's answers to the frames of
-        made-up jobs already sent and at least ``settle`` seconds after the last lie (for the
-        services to count it: their counters are read next), then close the sessions."""
+    def stop(self, answers: float = 2.0, settle: float = 1.0) -> None:
+        """Stop lying; wait ``settle`` seconds after the last lie (for the services to count it:
+        their counters are read next) and ``answers`` seconds after the last frame of a made-up
+        job (a FrameError for it, were one to come, is counted), then close the sessions."""
         self._halt.set()
-        end = time.monotonic() + answers
-        while time.monotonic() < end:
-            with self._lock:
-                if set(self.unknown_sent) <= set(self.unknown_answered) and time.monotonic() > self.last_put + settle:
-                    break
-            time.sleep(0.1)
         self.join(timeout=15)
+        while True:
+            with self._lock:
+                last_unknown = max(self.unknown_sent.values(), default=-math.inf)
+                wait = max(self.last_put + settle, last_unknown + answers) - time.monotonic()
+            if wait <= 0:
+                break
+            time.sleep(min(wait, 0.1))
 
 
 def lies_report(liars: list[Liar], every: tuple[float, float]) -> dict:
-    """What the liars sent, by kind and by role, what reached the services, and fusion's answers
-    to the frames of made-up jobs."""
+    """What the liars sent, by kind and by role, what reached the services, the frame lies whose
+    and the FrameErrors for frames of made-up jobs (none should come)."""
     by_kind = {kind: sum(sum(lr.sent[kind].values()) for lr in liars) for kind in LIES}
     by_role = {role: sum(lr.sent[kind].get(role, 0) for lr in liars for kind in LIES) for role in LIAR_ROLES}
     answers = [s for lr in liars for s in lr.unknown_answered.values()]
@@ -446,6 +456,7 @@ class JobResult:
     map_complete: bool | None = None
     seconds: float = 0.0
     retried_429: int = 0
+    owners: dict = field(default_factory=dict)     # the fusion and mapper instances that owned it at the end
 
     @property
     def expected(self) -> int:
@@ -554,6 +565,7 @@ class Jobs:
         while time.monotonic() < end:
             s = self._retrying(api.get_job, job.id, also=(Unavailable,))
             job.state, job.error, job.frames = s.state.value, s.error, s.frames.model_dump()
+            job.owners = dict(getattr(s, "owners", None) or {})
             if job.ended:
                 break
             time.sleep(0.5)
@@ -581,11 +593,12 @@ class Jobs:
             time.sleep(1.0)
 
 
-def start_stack(root: Path, env: dict[str, str]) -> tuple[str, str]:
-    """``fusemap up`` under ``root`` on free ports: (the router endpoint, the API's URL)."""
+def start_stack(root: Path, env: dict[str, str], scale: list[str] = ()) -> tuple[str, str]:
+    """``fusemap up`` under ``root`` on free ports, ``scale`` (``SERVICE=N``) given to its
+    ``--scale``: (the router endpoint, the API's URL)."""
     router, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     up = fusemap("up", "--dir", str(root), "--router", router, "--api-port", str(port), "--timeout", "240",
-                 timeout=300, env=env)
+                 *[a for item in scale for a in ("--scale", item)], timeout=300, env=env)
     if up.returncode != 0:
         raise RuntimeError(f"fusemap up failed ({up.returncode}): {up.stdout}{up.stderr}")
     return router, f"http://127.0.0.1:{port}"
@@ -649,6 +662,10 @@ def summarize(results: list[JobResult], kills: list[Kill], procs: dict, samples:
     killed_procs: dict[str, int] = {}
     for k in kills:
         killed_procs[k.process] = killed_procs.get(k.process, 0) + 1
+    owners: dict[str, dict[str, int]] = {}       # role -> instance -> jobs it owned at the end
+    for r in results:
+        for role, instance in sorted(r.owners.items()):
+            owners.setdefault(role, {})[instance] = owners.setdefault(role, {}).get(instance, 0) + 1
     frame_sum = {key: sum(r.frames.get(key) or 0 for r in results) for key in
                  ("total", "sent", "fused", "failed", "missing", "resent")}
     return {
@@ -665,6 +682,7 @@ def summarize(results: list[JobResult], kills: list[Kill], procs: dict, samples:
         "unexplained_restarts": {n: p.get("restarts", 0) - killed_procs.get(n, 0) for n, p in procs.items()
                                  if n != "supervisor" and p.get("restarts", 0) != killed_procs.get(n, 0)},
         "all_restarted": restarted,
+        "jobs_by_owner": {role: dict(sorted(by.items())) for role, by in sorted(owners.items())},
         "rss_mb": {n: start_end_max(v) for n, v in series(samples, "rss_mb").items()},
         "state_bytes": {n: start_end_max(v) for n, v in series(samples, "state_bytes").items()},
     }
@@ -679,11 +697,14 @@ def print_report(s: dict, args, wall: float) -> None:
     liars = (f"; {args.liars} lying peer{'s' if args.liars > 1 else ''} ({', '.join(LIAR_ROLES)}), a lie every "
              f"{args.lie_every[0]:g}-{args.lie_every[1]:g} s" if args.liars else "")
     print(f"soak: {s['jobs']} jobs of {args.frames} frames at {args.size}, mode {args.mode}, scenes "
-          f"{' '.join(args.scenes)}, {args.concurrent} at a time; {kills}{liars} (seed {args.seed}); {wall:.0f} s")
+          f"{' '.join(args.scenes)}, {args.concurrent} at a time; {kills}{liars} (seed {args.seed}); {wall:.0f} s"
+          + (f"; scaled: {' '.join(args.scale)}" if args.scale else ""))
     print("jobs: " + ", ".join(f"{k} {v}" for k, v in sorted(s["by_state"].items())))
     print(f"frames: sent {f['sent']} of {f['total']}, in the maps {f['in_maps']}, fused {f['fused']}, "
           f"failed in fusion {f['failed']}, missing (named) {f['missing']}, re-sent {f['resent']}")
     print(f"frames lost SILENTLY: {s['lost_silently']} (goal 0)")
+    print("jobs by owner (at the end): " + "; ".join(
+        f"{role} " + ", ".join(f"{i} {n}" for i, n in by.items()) for role, by in s["jobs_by_owner"].items()))
     for j in s["lost_silently_jobs"]:
         print(f"  job {j['id']} {j['source']} seed {j['seed']}: {j['state']}, map {j['map_frames']}, frames {j['frames']}")
     if s["not_ended"]:
@@ -715,9 +736,9 @@ def print_lies(s: dict) -> None:
           "by kind (let through): " + ", ".join(f"{k} {n} ({reached[k]})" for k, n in lies["by_kind"].items()))
     print("lies by role: " + ", ".join(f"{k} {n}" for k, n in lies["by_role"].items())
           + (f"; puts that failed: {len(lies['put_errors'])}" if lies["put_errors"] else ""))
-    print(f"frames of made-up jobs that reached fusion: {unknown['sent']}, answered with a FrameError "
-          f"{unknown['answered']}" + (f" (median {unknown['median_answer_s']:.2f} s, at most {unknown['max_answer_s']:.2f} s"
-                                     f": {unknown['example_error']})" if unknown["answered"] else ""))
+    print(f"frames of made-up jobs the router let through: {unknown['sent']} (nobody owns such a job: delivered to "
+          f"no one), answered with a FrameError {unknown['answered']} (goal 0)"
+          + (f" (at most {unknown['max_answer_s']:.2f} s: {unknown['example_error']})" if unknown["answered"] else ""))
     print("refused (services' counters): " + "; ".join(
         f"{counter} " + ", ".join(f"{svc} " + " ".join(f"{k}={v}" for k, v in sorted(by.items()))
                                   for svc, by in sorted(services.items()))
@@ -783,6 +804,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--dir", help="the stack's folder (default: a temporary one, removed after)")
     ap.add_argument("--env", action="append", default=[], metavar="FUSEMAP_X=V",
                     help="a setting for every service of the stack")
+    ap.add_argument("--scale", action="append", default=[], metavar="SERVICE=N",
+                    help="instances of a service (fusemap up --scale), e.g. --scale fusion=2 --scale mapper=2")
     ap.add_argument("--json", help="write every number to this file")
     ap.add_argument("--plot", help="draw RSS and state size over time into this PNG")
     args = ap.parse_args(argv)
@@ -793,6 +816,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     bad = [e for e in args.env if "=" not in e]
     if bad:
         ap.error(f"--env takes NAME=VALUE, got {bad}")
+    bad = [e for e in args.scale if "=" not in e or not e.split("=", 1)[1].isdigit() or int(e.split("=", 1)[1]) < 1]
+    if bad:
+        ap.error(f"--scale takes SERVICE=N with N >= 1, got {bad}")
     return args
 
 
@@ -801,7 +827,7 @@ def soak(args: argparse.Namespace, root: Path) -> dict:
     env = dict(e.split("=", 1) for e in args.env)
     env.setdefault("FUSEMAP_LOG_LEVEL", "WARNING")
     t_up = time.monotonic()
-    router, url = start_stack(root, env)
+    router, url = start_stack(root, env, args.scale)
     print(f"stack up in {time.monotonic() - t_up:.0f} s: {url} (router {router}, folder {root})", flush=True)
     try:
         t0 = time.monotonic()
