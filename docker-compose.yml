@@ -1,5 +1,7 @@
 # FuseMap on one host: `docker compose up --build`, then the API is on http://localhost:8000.
 # More detector workers: `docker compose up --scale detector2d=3 --scale detector3d=2`.
+# More fusion and mapper instances (jobs are partitioned over them: each job has one of each,
+# docs/deploy.md, "Partitioning jobs by job id"): `docker compose up --scale fusion=2 --scale mapper=2`.
 # `fusemap up` runs the same services, with the same commands and FUSEMAP_* environment, as
 # local processes (the router as a Python zenoh session in router mode).
 #
@@ -102,6 +104,7 @@ services:
       retries: 3
     restart: unless-stopped
 
+  # stateless: each replica fuses the frames of the jobs the coordinator hands it
   fusion:
     build:
       context: "."
@@ -137,7 +140,9 @@ services:
       FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
       FUSEMAP_ZENOH_USER: "mapper"
       FUSEMAP_ZENOH_PASSWORD_FILE: "/run/secrets/zenoh-password"
-      FUSEMAP_STATE_DIR: "/state/mapper"
+      # a folder per instance on the volume every replica shares ({instance}: the instance id,
+      # replaced by the mapper), so a replica taking over a lost one's job starts from its map
+      FUSEMAP_STATE_DIR: "/state/mapper/{instance}"
       FUSEMAP_LOG_LEVEL: "WARNING"
     volumes:
       - "mapper-state:/state"

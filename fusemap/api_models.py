@@ -282,3 +282,10 @@ class Health(_Model):
         None, description="restarts of each process by service, then replica, from the stack supervisor "
                           "(`fusemap up`), asked for 0.5 s at most; null when no supervisor is alive or "
                           "none answered in time")
+    owners: dict[str, dict[str, list[str]]] | None = Field(
+        None, description="which fusion and mapper instance owns which running job: service, then instance, "
+                          "then the ids of the running jobs it owns; every live instance is listed ([] when it "
+                          "owns none), and an instance no longer alive while it still owns a running job "
+                          "(lost: its jobs are handed over after FUSEMAP_JOBS_OWNER_LOST seconds). From the "
+                          "coordinator, asked for 0.5 s at most; null when it is not alive or did not answer "
+                          "in time")

@@ -288,7 +288,8 @@ data:
             "key_exprs": [
               "fusemap/source/*/open",
               "fusemap/jobs/*/source",
-              "fusemap/jobs/*/map"
+              "fusemap/jobs/*/map",
+              "fusemap/owners/*/*"
             ]
           },
           {
@@ -303,7 +304,8 @@ data:
             "key_exprs": [
               "fusemap/source/*/open",
               "fusemap/jobs/*/source",
-              "fusemap/jobs/*/map"
+              "fusemap/jobs/*/map",
+              "fusemap/owners/*/*"
             ]
           },
           {
@@ -518,8 +520,7 @@ data:
               "declare_subscriber"
             ],
             "key_exprs": [
-              "fusemap/jobs/*/frames",
-              "fusemap/jobs/*/lifecycle"
+              "fusemap/jobs/*/frames"
             ]
           },
           {
@@ -532,8 +533,7 @@ data:
               "put"
             ],
             "key_exprs": [
-              "fusemap/jobs/*/frames",
-              "fusemap/jobs/*/lifecycle"
+              "fusemap/jobs/*/frames"
             ]
           },
           {
@@ -547,8 +547,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/workers/detector2d/*/infer",
-              "fusemap/workers/detector3d/*/infer",
-              "fusemap/coordinator/jobs"
+              "fusemap/workers/detector3d/*/infer"
             ]
           },
           {
@@ -562,8 +561,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/workers/detector2d/*/infer",
-              "fusemap/workers/detector3d/*/infer",
-              "fusemap/coordinator/jobs"
+              "fusemap/workers/detector3d/*/infer"
             ]
           },
           {
@@ -577,7 +575,8 @@ data:
               "reply"
             ],
             "key_exprs": [
-              "fusemap/metrics/fusion/*"
+              "fusemap/metrics/fusion/*",
+              "fusemap/owners/fusion/*"
             ]
           },
           {
@@ -591,6 +590,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/metrics/fusion/*",
+              "fusemap/owners/fusion/*",
               "fusemap/metrics/**"
             ]
           },
@@ -662,8 +662,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/lifecycle",
-              "fusemap/jobs/*/errors"
+              "fusemap/jobs/*/lifecycle"
             ]
           },
           {
@@ -677,8 +676,7 @@ data:
             ],
             "key_exprs": [
               "fusemap/jobs/*/fused",
-              "fusemap/jobs/*/lifecycle",
-              "fusemap/jobs/*/errors"
+              "fusemap/jobs/*/lifecycle"
             ]
           },
           {
@@ -693,7 +691,8 @@ data:
             ],
             "key_exprs": [
               "fusemap/metrics/mapper/*",
-              "fusemap/jobs/*/map"
+              "fusemap/jobs/*/map",
+              "fusemap/owners/mapper/*"
             ]
           },
           {
@@ -708,6 +707,7 @@ data:
             "key_exprs": [
               "fusemap/metrics/mapper/*",
               "fusemap/jobs/*/map",
+              "fusemap/owners/mapper/*",
               "fusemap/metrics/**"
             ]
           },

@@ -3,7 +3,9 @@
 ``fusemap up`` starts the stack's supervisor (:func:`fusemap.runtime.supervisor.launch`) for the
 compose file of the working directory (or ``--file``), waits until ``/health`` is ready and
 returns; the supervisor stays, restarting what dies per the compose ``restart`` policies.
-``fusemap status`` prints what it records; ``fusemap down`` stops it. ``up`` notes the stack's
+``fusemap status`` prints what it records, and which fusion and mapper instance owns which
+running job (the API's ``/health``, asked for :data:`OWNERS_TIMEOUT` seconds at most: the jobs are
+partitioned over the instances, docs/deploy.md); ``fusemap down`` stops it. ``up`` notes the stack's
 folder in ``./.fusemap/last-stack``, so ``status`` and ``down`` run from the same folder find it
 without ``--dir`` (:func:`fusemap.runtime.process_table.default_dir`).
 """
@@ -14,6 +16,9 @@ import json
 import signal
 import socket
 import sys
+import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 from fusemap.runtime import health as health_check
@@ -21,9 +26,11 @@ from fusemap.runtime.compose_plan import compose_path, plan
 from fusemap.runtime.process_table import (DEFAULT_DIR, default_dir, forget_stack, pid_alive, read_state,
                                            remember_stack, service_of, stop_recorded, supervisor_pid)
 from fusemap.runtime.settings import ClientSettings, load
-from fusemap.runtime.stack import Stack
+from fusemap.runtime.stack import Stack, api_health
 from fusemap.runtime.supervisor import launch, wait_up
 
+OWNER_SERVICES = ("fusion", "mapper")         # the services jobs are partitioned over (proto.OWNER_ROLES)
+OWNERS_TIMEOUT = 3.0                          # seconds `status` waits for the API's /health
 DIR_HELP = ("the stack's folder (default: the one the last 'fusemap up' run from this folder started, "
             f"else {DEFAULT_DIR})")
 
@@ -49,9 +56,10 @@ def register(sub) -> None:
     down.add_argument("--dir", default=None, help=DIR_HELP)
     down.set_defaults(func=run_down)
 
-    status = sub.add_parser("status", help="the local stack's processes: pid, alive, restarts, last exit code; exit 0 "
-                                           "when the supervisor and every process are alive (or ended with 0, "
-                                           "not to be restarted)")
+    status = sub.add_parser("status", help="the local stack's processes: pid, alive, restarts, last exit code, and "
+                                           "which fusion and mapper instance owns which running job (from the "
+                                           "API's /health); exit 0 when the supervisor and every process are "
+                                           "alive (or ended with 0, not to be restarted)")
     status.add_argument("--dir", default=None, help=DIR_HELP)
     status.add_argument("--json", action="store_true", help="print stack.json (alive checked now) as JSON")
     status.set_defaults(func=run_status)
@@ -101,11 +109,15 @@ def run_up(args) -> int:
             if s.connect_ex(("127.0.0.1", p)) == 0:
                 return _fail(f"port {p} is in use (is a stack already up? 'fusemap down' stops it)")
     stack = Stack(args.dir, router, args.api_port, scale, compose_file=compose_file)
-    workers = {k: n for k, n in stack.replicas().items() if k.startswith("detector")}
+    replicas = stack.replicas()
+    workers = {k: n for k, n in replicas.items() if k.startswith("detector")}
+    owners = {k: n for k, n in replicas.items() if k in OWNER_SERVICES}
     supervisor = launch(args.dir, router, args.api_port, scale, compose_file=compose_file)
     remember_stack(args.dir)                        # `fusemap status` / `down` here find it without --dir
     try:
+        end = time.monotonic() + args.timeout
         health = wait_up(args.dir, supervisor, workers, args.timeout)
+        health = wait_replicas(stack.url, supervisor, owners, health, end)
     except (RuntimeError, TimeoutError) as e:
         supervisor.terminate()                      # it stops what it started
         try:
@@ -120,6 +132,53 @@ def run_up(args) -> int:
           f"'fusemap status' shows it, 'fusemap down' stops it (from this folder; elsewhere add "
           f"--dir {stack.root})")
     return 0
+
+
+def wait_replicas(url: str, supervisor, replicas: dict[str, int], health: dict, end: float) -> dict:
+    """Wait (until ``end``, a monotonic time) until ``/health`` shows every replica of the
+    partitioned services (``replicas``: fusion and mapper by count), so that the first jobs are
+    spread over all of them (an instance that joins later takes new jobs only); the last
+    ``/health``. TimeoutError naming what is missing; RuntimeError when the supervisor exits."""
+    def short(h: dict) -> dict[str, int]:
+        return {s: n for s, n in replicas.items() if len((h.get("services") or {}).get(s, [])) < n}
+
+    while short(health):
+        if supervisor.poll() is not None:
+            raise RuntimeError(f"the supervisor exited with code {supervisor.returncode}")
+        if time.monotonic() > end:
+            live = {s: len((health.get("services") or {}).get(s, [])) for s in short(health)}
+            raise TimeoutError("stack not up in time: " + ", ".join(
+                f"{live[s]} of {n} {s} instances alive" for s, n in short(health).items()))
+        time.sleep(0.5)
+        health = api_health(url) or health
+    return health
+
+
+def fetch_health(url: str | None, timeout: float = OWNERS_TIMEOUT) -> dict | None:
+    """The API's ``/health`` body (200 or 503), or None when it does not answer in ``timeout`` seconds."""
+    if not url:
+        return None
+    try:
+        with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=timeout) as r:
+            return json.loads(r.read())
+    except urllib.error.HTTPError as e:            # 503: degraded, the body says why
+        try:
+            return json.loads(e.read() or b"{}")
+        except ValueError:
+            return None
+    except (urllib.error.URLError, OSError, ValueError):
+        return None
+
+
+def owner_rows(health: dict | None) -> list[dict] | None:
+    """One row per live fusion and mapper instance (and any lost one still owning a running job):
+    its service, instance and the running jobs it owns, from a ``/health`` body; None when the
+    API did not answer or does not know (its coordinator did not answer in time)."""
+    owners = (health or {}).get("owners")
+    if owners is None:
+        return None
+    return [{"service": service, "instance": instance, "jobs": list(jobs)}
+            for service in sorted(owners) for instance, jobs in sorted(owners[service].items())]
 
 
 def run_down(args) -> int:
@@ -165,9 +224,12 @@ def run_status(args) -> int:
     sup = state.get("supervisor") or {}
     sup_alive = supervisor_pid(state) is not None
     rows = status_rows(state)
+    health = fetch_health(state.get("url"))
+    owners = owner_rows(health)
     if args.json:
         print(json.dumps({**state, "supervisor": {**sup, "alive": sup_alive}, "processes": {
-            r["process"]: {k: v for k, v in r.items() if k != "process"} for r in rows}}, indent=1))
+            r["process"]: {k: v for k, v in r.items() if k != "process"} for r in rows},
+            "owners": (health or {}).get("owners")}, indent=1))
     else:
         print(f"stack {root}: {state.get('url')}, router {state.get('router')}")
         if sup:
@@ -179,6 +241,16 @@ def run_status(args) -> int:
             restarts = "-" if r["restarts"] is None else str(r["restarts"])
             print(f"{r['service']:<12} {r['process']:<14} {r['pid']:>7}  {'yes' if r['alive'] else 'no':<5} "
                   f"{restarts:>8}  {_exit_text(r['last_exit']):<9}  {r['policy'] or '-'}")
+        if owners is not None:
+            print("running jobs by owner (the API's /health):")
+            print(f"{'SERVICE':<12} {'INSTANCE':<14} {'JOBS':>4}  RUNNING JOBS")
+            for o in owners:
+                print(f"{o['service']:<12} {o['instance']:<14} {len(o['jobs']):>4}  {', '.join(o['jobs']) or '-'}")
+        elif health is None:
+            print(f"running jobs by owner: unknown (the API at {state.get('url')} did not answer in "
+                  f"{OWNERS_TIMEOUT:g} s)")
+        else:
+            print("running jobs by owner: unknown (the API had no answer from the coordinator: it is not alive, or did not answer in time)")
     done = [r for r in rows if r["state"] == "exited" and r["last_exit"] == 0]     # ran once, as its policy says
     return 0 if sup_alive and all(r["alive"] or r in done for r in rows) else 1
 

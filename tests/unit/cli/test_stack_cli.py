@@ -1,7 +1,9 @@
 """``fusemap up | down | status | health`` without a stack coming up: every option has help text,
 ``up`` names what is wrong with its compose file before starting anything, and ``status`` and
 ``down`` without ``--dir`` act on the stack folder ``up`` noted in ``./.fusemap/last-stack``
-(here a recorded stack of one real process, started without a supervisor)."""
+(here a recorded stack of one real process, started without a supervisor), and ``status`` says
+when the stack's API does not answer for who owns which running job (tests/integration/
+test_health_owners.py runs it against a real API)."""
 
 from __future__ import annotations
 
@@ -78,6 +80,8 @@ def test_status_and_down_without_dir_act_on_the_stack_up_noted_here(recorded, tm
     assert out[:2] == [f"stack {root}: http://127.0.0.1:18123, router tcp/127.0.0.1:17447",
                        "supervisor: none (started without 'fusemap up': nothing is restarted)"]
     assert out[3].split() == ["sleeper", "sleeper-1", str(p.pid), "yes", "-", "-", "-"]
+    # nothing answers on the recorded API's port: who owns which running job is not known
+    assert out[4:] == ["running jobs by owner: unknown (the API at http://127.0.0.1:18123 did not answer in 3 s)"]
     assert main(["status", "--dir", str(root)]) == 1
     assert capsys.readouterr().out.splitlines() == out
 

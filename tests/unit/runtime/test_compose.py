@@ -65,7 +65,8 @@ def test_each_services_environment_is_settings_that_service_reads(compose):
         assert all(isinstance(v, str) for v in env.values())
         S.load(cls, **{k[len(S.PREFIX):].lower(): v for k, v in env.items()})      # every value is valid
     assert compose["services"]["fusion"]["environment"]["FUSEMAP_BRANCH_DEADLINE"] == "30"
-    assert compose["services"]["mapper"]["environment"]["FUSEMAP_STATE_DIR"] == "/state/mapper"
+    # a folder per mapper instance on the volume they share ({instance}: replaced by the mapper)
+    assert compose["services"]["mapper"]["environment"]["FUSEMAP_STATE_DIR"] == "/state/mapper/{instance}"
 
 
 def test_the_local_stack_keeps_the_environment_and_overrides_only_the_host(compose, tmp_path):
@@ -86,12 +87,33 @@ def test_the_local_stack_keeps_the_environment_and_overrides_only_the_host(compo
         assert declared["FUSEMAP_ZENOH_PASSWORD_FILE"] == "/run/secrets/zenoh-password"
         assert Path(spec.env["FUSEMAP_ZENOH_PASSWORD_FILE"]).name == f"{svc}.password"
         assert Path(spec.env["FUSEMAP_ZENOH_PASSWORD_FILE"]).is_file()
-    assert specs["mapper-1"].env["FUSEMAP_STATE_DIR"] == str(tmp_path / "volumes" / "mapper-state" / "mapper")
+    assert specs["mapper-1"].env["FUSEMAP_STATE_DIR"] == str(tmp_path / "volumes" / "mapper-state" / "mapper" /
+                                                             "{instance}")
     assert specs["source-1"].env["FUSEMAP_DATA_ROOT"] == str(tmp_path / "volumes" / "data")
     assert specs["coordinator-1"].env["FUSEMAP_JOBS_STATE_DIR"] == \
         str(tmp_path / "volumes" / "coordinator-state" / "coordinator")
     assert (specs["api-1"].env["FUSEMAP_API_PORT"], specs["api-1"].env["FUSEMAP_API_HOST"]) == ("8123", "127.0.0.1")
     assert specs["mapper-1"].env["FUSEMAP_MAPPER_GRACE"] == "20"
+
+
+def test_fusion_and_the_mapper_scale_to_instances_with_their_own_ids_and_state(tmp_path):
+    """`fusemap up --scale mapper=2 --scale fusion=2`: each replica its own stable instance id, each
+    mapper its own state folder on the volume they share (a taker-over reads a lost one's there)."""
+    specs = {s.name: s for s in plan(tmp_path, "tcp/127.0.0.1:17447", 8123, scale={"mapper": 2, "fusion": 2})}
+    assert [n for n in specs if n.startswith(("fusion", "mapper"))] == ["fusion-1", "fusion-2", "mapper-1", "mapper-2"]
+    folders = []
+    for name in ("mapper-1", "mapper-2"):
+        env = specs[name].env
+        assert env["FUSEMAP_INSTANCE"] == name
+        settings = S.load(S.MapperServiceSettings, state_dir=env["FUSEMAP_STATE_DIR"], instance=env["FUSEMAP_INSTANCE"])
+        folder = settings.state_folder(settings.instance_id())
+        assert folder == tmp_path / "volumes" / "mapper-state" / "mapper" / name
+        folders.append(folder)
+        other = "mapper-2" if name == "mapper-1" else "mapper-1"
+        assert settings.peer_state_folder(other) == tmp_path / "volumes" / "mapper-state" / "mapper" / other
+    assert len(set(folders)) == 2
+    assert {specs[n].env["FUSEMAP_INSTANCE"] for n in ("fusion-1", "fusion-2")} == {"fusion-1", "fusion-2"}
+    assert specs["fusion-1"].env == {**specs["fusion-2"].env, "FUSEMAP_INSTANCE": "fusion-1"}   # nothing else differs
 
 
 def test_the_router_is_healthy_before_the_services_start_and_ports_stay_on_this_host(compose):
