@@ -47,12 +47,12 @@ spec:
             limits: {memory: 2Gi}
           # the compose health check: this pod's instance holds its liveliness token on the bus
           startupProbe:
-            exec: {command: ["python", "-m", "fusemap.runtime.health", "mapper"]}
+            exec: {command: ["python", "-m", "fusemap.runtime.health", "coordinator"]}
             periodSeconds: 5
             timeoutSeconds: 10
             failureThreshold: 36
           livenessProbe:
-            exec: {command: ["python", "-m", "fusemap.runtime.health", "mapper"]}
+            exec: {command: ["python", "-m", "fusemap.runtime.health", "coordinator"]}
             periodSeconds: 15
             timeoutSeconds: 10
             failureThreshold: 4

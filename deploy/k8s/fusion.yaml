@@ -1,15 +1,23 @@
-# The fusion service: one replica. Every instance subscribes to every job's frames, so a second
-# replica would fuse each frame twice (docs/deploy.md, "What stops scaling first").
+# The fusion service: 2 replicas, jobs partitioned over them (the coordinator hands each job to
+# one instance, which alone subscribes to its frames: docs/deploy.md, "Partitioning jobs by job
+# id"). Each pod's instance id is its pod name (FUSEMAP_INSTANCE). Fusion keeps nothing that must
+# survive it: a job whose instance is lost for FUSEMAP_JOBS_OWNER_LOST seconds is handed to
+# another, and the frames it had not fused are sent again. Scale with `kubectl scale
+# deployment/fusion --replicas=N`: a new instance takes new jobs only.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: fusion
   labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: fusion}
 spec:
-  replicas: 1
+  replicas: 2
   selector:
     matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: fusion}
-  strategy: {type: Recreate}
+  # a new pod is up before an old one goes: the new takes new jobs, the old one's running jobs are
+  # handed over when it is gone
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: {maxSurge: 1, maxUnavailable: 0}
   template:
     metadata:
       labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: fusion}
@@ -28,6 +36,10 @@ spec:
             - {name: FUSEMAP_BRANCH_DEADLINE, value: "30"}
             - {name: FUSEMAP_WORKER_TIMEOUT, value: "10"}
             - {name: FUSEMAP_LOG_LEVEL, value: "WARNING"}
+            # the pod's name: the instance id on the bus, the job owner the coordinator records
+            - name: FUSEMAP_INSTANCE
+              valueFrom:
+                fieldRef: {fieldPath: metadata.name}
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
           securityContext: {allowPrivilegeEscalation: false}
