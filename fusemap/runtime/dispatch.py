@@ -7,6 +7,7 @@ The fusion service sends each frame to one worker of each branch it needs throug
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 from collections import deque
@@ -42,7 +43,9 @@ class Dispatcher:
     """Sends requests to the live workers of one kind, as DESIGN.md's scaling section says.
 
     Each request goes to the worker with the fewest requests in flight, at most ``max_in_flight``
-    per worker (back-pressure: :meth:`submit` blocks while ``max_pending`` requests wait). A
+    per worker, ties broken by the worker's hash with ``name`` (the dispatcher's owner: its fusion
+    instance), so that several fusion instances, each seeing its own requests only, do not all
+    pick the same first workers (back-pressure: :meth:`submit` blocks while ``max_pending`` requests wait). A
     request whose reply times out, or whose worker's token goes away, is re-sent to another
     worker, up to ``attempts`` tries in all. A worker's error reply fails the request at once
     (the input was bad; another worker would say the same). Results come back as futures of
@@ -50,8 +53,8 @@ class Dispatcher:
     """
 
     def __init__(self, session, kind: str, timeout: float = 10.0, max_in_flight: int = 2,
-                 attempts: int = 3, max_pending: int = 64):
-        self.session, self.kind = session, kind
+                 attempts: int = 3, max_pending: int = 64, name: str = ""):
+        self.session, self.kind, self.name = session, kind, name
         self.timeout, self.max_in_flight, self.attempts = timeout, max_in_flight, attempts
         self._cond = threading.Condition()
         self._queue: deque[_Task] = deque()
@@ -124,7 +127,11 @@ class Dispatcher:
         free = [w for w in pool if len(self._in_flight.setdefault(w, {})) < self.max_in_flight]
         if not free:
             return None
-        return min(free, key=lambda w: (len(self._in_flight[w]), w))
+        return min(free, key=lambda w: (len(self._in_flight[w]), self._tie(w), w))
+
+    def _tie(self, worker: str) -> bytes:
+        """The worker's place among equally busy ones, for this dispatcher."""
+        return hashlib.blake2b(f"{self.name}\0{worker}".encode(), digest_size=8).digest()
 
     def _run(self) -> None:
         while True:

@@ -43,10 +43,15 @@ class MapUnavailable(RequestError):
 
 
 class MapperDown(MapUnavailable):
-    """No mapper instance holds its liveliness token, so nobody can give the map."""
+    """The mapper instance that owns the job (or, with no owner named, every mapper instance) holds
+    no liveliness token, so nobody can give the map."""
 
-    def __init__(self):
-        super().__init__("no mapper is up to give this job's map (is the mapper service running?)")
+    def __init__(self, owner: str | None = None):
+        if owner:
+            super().__init__(f"the mapper instance {owner}, which holds this job's map, is not up (restarting? a "
+                             "running job is handed to another instance after FUSEMAP_JOBS_OWNER_LOST seconds)")
+        else:
+            super().__init__("no mapper is up to give this job's map (is the mapper service running?)")
 
 
 class MapperBusy(MapUnavailable):

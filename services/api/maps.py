@@ -1,5 +1,7 @@
 """The API's side of the mapper: a job's map asked on ``fusemap/jobs/{job}/map``, decoded once
-per change and kept, so a busy mapper is answered from the last map it gave (``stale``)."""
+per change and kept, so a busy mapper is answered from the last map it gave (``stale``). The
+mappers are partitioned by job: only the job's owner declares that key, so the query reaches it
+alone; the job's record names the owner, so an owner that is down is named in the 503."""
 
 from __future__ import annotations
 
@@ -44,35 +46,38 @@ class MapReader:
         self._maps: dict[str, tuple[bytes, JobMap, JobMap | None]] = {}
         self._mappers = LivenessTracker(session, keys.alive_of("mapper"), keys.parse_alive)
 
-    def mapper_alive(self) -> bool:
-        """Whether a mapper instance holds its liveliness token."""
-        return bool(self._mappers.ids("mapper"))
+    def mapper_alive(self, owner: str | None = None) -> bool:
+        """Whether the mapper instance ``owner`` (None: any mapper instance) holds its liveliness token."""
+        live = self._mappers.ids("mapper")
+        return owner in live if owner else bool(live)
 
-    def _unavailable(self, answered: bool, waited: float) -> MapUnavailable:
+    def _unavailable(self, answered: bool, waited: float, owner: str | None) -> MapUnavailable:
         if answered:
             return MapUnavailable()
-        return MapperDown() if not self.mapper_alive() else MapperBusy(waited)
+        return MapperDown(owner) if not self.mapper_alive(owner) else MapperBusy(waited)
 
-    def snapshot(self, job_id: str, *options: str) -> MapSnapshot:
+    def snapshot(self, job_id: str, *options: str, owner: str | None = None) -> MapSnapshot:
         """The mapper's snapshot with selector ``options`` (``provenance``, ``trajectory``), asked
         now (nothing kept: the viewer's detail routes). MapUnavailable when the mapper has no map
-        for the job, MapperDown when no mapper is up, MapperBusy when it did not answer in time."""
+        for the job, MapperDown when its ``owner`` (the job's mapper instance; None: any) is not
+        up, MapperBusy when it did not answer in time."""
         payload, answered = query_map(self.session, job_id, self.query_timeout, *options)
         if payload is None:
-            raise self._unavailable(answered, self.query_timeout)
+            raise self._unavailable(answered, self.query_timeout, owner)
         return MapSnapshot.decode(payload)
 
-    def map(self, job_id: str) -> JobMap:
-        """The job's map. The mapper is asked every time; the same snapshot as last time gives
-        the JobMap decoded then. A mapper that is alive but does not answer in time is busy: the
-        kept map is given, marked ``stale`` (MapperBusy when none is kept)."""
+    def map(self, job_id: str, owner: str | None = None) -> JobMap:
+        """The job's map, from its ``owner`` (the job's mapper instance, for the 503's words). The
+        mapper is asked every time; the same snapshot as last time gives the JobMap decoded then. A
+        mapper that is alive but does not answer in time is busy: the kept map is given, marked
+        ``stale`` (MapperBusy when none is kept)."""
         with self.lock:
             kept = self._maps.get(job_id)
         timeout = self.kept_timeout if kept is not None else self.query_timeout
         payload, answered = query_map(self.session, job_id, timeout)
         if payload is None:
-            if answered or not self.mapper_alive() or kept is None:
-                raise self._unavailable(answered, timeout)
+            if answered or not self.mapper_alive(owner) or kept is None:
+                raise self._unavailable(answered, timeout, owner)
             return self._stale(job_id, kept)
         if kept is not None and kept[0] == payload:
             return kept[1]

@@ -36,8 +36,8 @@ DESCRIPTIONS = {"ply": "the map as binary PLY: one 8-vertex box per object with 
 
 
 def _objects(jobs, maps, job_id: str, chosen) -> list[dict]:
-    jobs.get(job_id)
-    m = maps.map(job_id)
+    job = jobs.get(job_id)
+    m = maps.map(job_id, owner=job.owners.get("mapper"))
     return map_object_list(m, chosen(m.objects)).model_dump(by_alias=True)["objects"]
 
 

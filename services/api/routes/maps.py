@@ -30,8 +30,8 @@ def get_map(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> ObjectMapDocument:
     (how many frames it holds) and ``stale`` (true: the mapper is up but busy, and this is the last
     map it gave). 503 when the mapper has no map for the job, when no mapper is up, or when the
     mapper is busy and no earlier map is kept (with ``Retry-After``)."""
-    jobs.get(job_id)
-    return object_map(maps.map(job_id))
+    job = jobs.get(job_id)
+    return object_map(maps.map(job_id, owner=job.owners.get("mapper")))
 
 
 def parse_class(name: str | None) -> str | None:
@@ -117,8 +117,8 @@ def get_objects(job_id: JobId, jobs: JobsDep, maps: MapsDep, chosen: ObjectFilte
     # The body is the MapObjectList document, written from the map's arrays (map_object_content)
     # rather than validated model by model, and kept with the map (the map reader gives the same
     # JobMap while the mapper's snapshot is unchanged) for the next request that asks alike.
-    jobs.get(job_id)
-    m = maps.map(job_id)
+    job = jobs.get(job_id)
+    m = maps.map(job_id, owner=job.owners.get("mapper"))
     key = (chosen.key, offset, limit) if isinstance(chosen, Selection) else None
     body = m.bodies.get(key) if key is not None else None
     if body is None:
@@ -139,6 +139,6 @@ def evaluation(job_id: JobId, jobs: JobsDep, maps: MapsDep) -> Evaluation:
     job = jobs.get(job_id)
     if job.ground_truth is None:
         raise NoGroundTruth()
-    m = maps.map(job_id)
+    m = maps.map(job_id, owner=job.owners.get("mapper"))
     scores = evaluate(m.objects.object_map(), job.ground_truth).scores()
     return Evaluation(**scores, complete=m.complete, frames=m.frames, stale=m.stale)

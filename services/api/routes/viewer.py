@@ -165,8 +165,8 @@ def get_object(job_id: str, object_id: int, jobs: JobsDep, maps: MapsDep):
     """One map object with ``provenance``: ``frames`` (the latest frames that observed it, at most
     100), ``sightings`` (each with the branch that saw it: ``2d``, ``3d`` or ``both``) and
     ``branch_counts`` over all its observations."""
-    jobs.get(job_id)
-    snap = maps.snapshot(job_id, "provenance")
+    job = jobs.get(job_id)
+    snap = maps.snapshot(job_id, "provenance", owner=job.owners.get("mapper"))
     for o in snap.objects:
         if o.id == object_id:
             return {**objects_json([o])[0], "complete": snap.complete, "frames": snap.frames}
@@ -180,8 +180,8 @@ def get_object(job_id: str, object_id: int, jobs: JobsDep, maps: MapsDep):
 def get_trajectory(job_id: str, jobs: JobsDep, maps: MapsDep):
     """The camera pose (``T_map_cam``, and its ``position``) of every frame the mapper integrated
     with one (the latest 5000), by seq."""
-    jobs.get(job_id)
-    snap = maps.snapshot(job_id, "trajectory")
+    job = jobs.get(job_id)
+    snap = maps.snapshot(job_id, "trajectory", owner=job.owners.get("mapper"))
     poses = trajectory_json(snap)
     return {"job": job_id, "poses": poses, "count": len(poses), "frames": snap.frames, "complete": snap.complete}
 
@@ -198,7 +198,7 @@ def evaluation_objects(job_id: str, jobs: JobsDep, maps: MapsDep):
     job = jobs.get(job_id)
     if job.ground_truth is None:
         raise NoGroundTruth()
-    m = maps.map(job_id)
+    m = maps.map(job_id, owner=job.owners.get("mapper"))
     r = evaluate(m.objects.object_map(), job.ground_truth)
     ids = [int(i) for i in m.objects.ids]
     pair_of_gt = {p.gt_index: p for p in r.pairs}
