@@ -285,9 +285,11 @@ class JobCoordinator:
 
     def _assign(self, entry: Entry) -> None:
         """Choose the new job's owners and hand it to them, waiting up to ``source_wait`` for an
-        instance of each to be up; a service with none up is assigned by the ticker as soon as one
-        is (the frames sent before are re-sent)."""
-        deadline = time.monotonic() + self.source_wait
+        instance of each to be up (a live job waits for none: its creator is answered at once); a
+        service with none up is assigned by the ticker as soon as one is (a source's frames sent
+        before are re-sent; a bridge's are lost, and the job says so when it ends)."""
+        live = entry.job.source_kind is SourceKind.LIVE
+        deadline = time.monotonic() + (0.0 if live else self.source_wait)
         for role in OWNER_ROLES:
             while not self._owners[role].ids(role) and time.monotonic() < deadline and not self._closing.wait(0.05):
                 pass

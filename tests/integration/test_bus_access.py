@@ -1,11 +1,12 @@
 """Bus access control on a real zenoh router that runs the shipped configuration
 (deploy/zenoh/router.json5: user/password authentication, access control with default deny), on a
 free loopback port with freshly generated passwords: sessions without the right credentials
-cannot connect; the mapper, authenticated as its role, builds a map from fused frames a
-fusion-role session publishes; a session authenticated as another role (a detector worker, the
-API, the source) can connect, but its fused frames and end-of-stream controls never reach the
-mapper, while the same messages from the roles that own those keys (fusion, the coordinator),
-sent right after, do; a live job ends only by its own bridge's end-of-stream."""
+cannot connect; the mapper, authenticated as its role and handed a job by the coordinator role on
+its owner key, builds the job's map from fused frames a fusion-role session publishes; a session
+authenticated as another role (a detector worker, the API, the source, a bridge) can connect,
+but its fused frames, end-of-stream controls and hand-overs never reach the mapper, while the
+same messages from the roles that own those keys (fusion, the coordinator), sent right after, do;
+a live job ends only by its own bridge's end-of-stream."""
 
 from __future__ import annotations
 
@@ -16,11 +17,13 @@ import pytest
 
 from fusemap.runtime.access import ROLES, write_credentials
 from fusemap.runtime.bus import BusConfig, open_router, open_session, payload_bytes, publish, wait_for
+from fusemap.runtime.ownership import NotHandedOver, hand_over
 from fusemap.runtime.settings import ServiceSettings, SettingsError
 from proto import Control, JobCommand, JobReply, keys
 from services.coordinator.main import CoordinatorService
 from services.mapper.main import MapperService
 from tests.conftest import free_port, session_factory
+from tests.owners import give, tell
 from tests.waiting import assert_stays
 from tests.integration.test_mapper_service import _fused, _snapshot
 
@@ -73,6 +76,12 @@ def test_only_the_roles_that_own_a_key_reach_the_mapper(secured, login, tmp_path
     try:
         fusion, source, api, detector = login("fusion"), login("source"), login("api"), login("detector2d")
         coordinator = login("coordinator")
+        # only the coordinator hands a job over: anyone else's query on the owner key is dropped
+        for role, session in (("api", api), ("detector2d", detector), ("bridge", login("bridge"))):
+            with pytest.raises(NotHandedOver, match="did not answer"):
+                hand_over(session, "mapper", "m1", Control("forged", "start", owners={"mapper": "m1"}), 1.0)
+        assert mapper.maps == {}
+        give(coordinator, mapper, "job1", mode="3d")
         # the authorised flow: fused frames from the fusion role are integrated (the first put is
         # repeated until the router has learned the mapper's subscriber)
         assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or
@@ -177,19 +186,24 @@ def test_every_role_of_the_router_config_has_a_password_file(secured):
 
 def test_only_the_coordinator_cancels_or_deletes_a_job(secured, login, tmp_path):
     """Issue 30: a bridge's session could cancel any job and delete a completed job's map. Cancel
-    and delete travel on a job's `lifecycle` key, which only the coordinator role may put on (the
-    router drops anyone else's); the mapper does not read the `control` key a bridge may use (the
-    coordinator alone does, and takes there only a live job's end-of-stream with its token)."""
+    travels on a job's `lifecycle` key and delete on the mapper's owner key, both of which only the
+    coordinator role may use (the router drops anyone else's); the mapper reads no delete on
+    `lifecycle` and not the `control` key a bridge may use (the coordinator alone does, and takes
+    there only a live job's end-of-stream with its token)."""
     mapper = MapperService(state_dir=tmp_path / "maps", mapper_grace=30, bus=as_role(secured, "mapper"), instance="m1")
     try:
         fusion, bridge, coordinator = login("fusion"), login("bridge"), login("coordinator")
-        assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or "job1" in mapper.maps, 10,
+        give(coordinator, mapper, "job1", mode="3d")
+        assert wait_for(lambda: fusion.put(keys.fused("job1"), _fused("job1", 0)) or mapper.maps["job1"].frames, 10,
                         interval=0.3)
         bridge.put(keys.lifecycle("job1"), Control("job1", "delete").encode())      # dropped by the router
         bridge.put(keys.control("job1"), Control("job1", "delete").encode())        # the mapper does not read it
-        assert_stays(lambda: "job1" in mapper.maps, SETTLE, what="job1's map kept despite the bridge's deletes")
-        coordinator.put(keys.lifecycle("job1"), Control("job1", "delete").encode())
-        assert wait_for(lambda: "job1" not in mapper.maps, 10)                       # its owner's delete arrives
+        with pytest.raises(NotHandedOver, match="did not answer"):                   # dropped by the router
+            hand_over(bridge, "mapper", "m1", Control("job1", "delete"), 1.0)
+        coordinator.put(keys.lifecycle("job1"), Control("job1", "delete").encode())  # not read there either
+        assert_stays(lambda: "job1" in mapper.maps, SETTLE, what="job1's map kept despite the deletes")
+        assert tell(coordinator, mapper, "job1", "delete").action == "delete"        # its owner's delete
+        assert "job1" not in mapper.maps and not mapper.job_keys.has("job1")
     finally:
         mapper.close()
 
@@ -248,9 +262,9 @@ def test_only_its_own_bridge_ends_a_live_job(secured, login, tmp_path):
 
 def test_a_bridge_puts_no_frame_into_a_job_it_does_not_own(secured, login, tmp_path):
     """Per-job authority on frames: a bridge session may put frames for any job id, but fusion
-    fuses only those that carry the job's token (its SHA-256 comes with the job's start control,
-    or from the coordinator for a fusion that missed it); another's are dropped and counted, with
-    no FrameError that would fail the owner's frame of that seq."""
+    fuses only those that carry the job's token (its SHA-256 comes with the job's hand-over; a job
+    created while no fusion was up is handed to the first that comes); another's are dropped and
+    counted, with no FrameError that would fail the owner's frame of that seq."""
     from fusemap.sim.world import World
     from fusemap.runtime.bridge import LiveBridge
     from fusemap.runtime.wire import frame_message
@@ -260,10 +274,12 @@ def test_a_bridge_puts_no_frame_into_a_job_it_does_not_own(secured, login, tmp_p
     fusion = None
     try:
         api, owner, other = login("api"), login("bridge"), login("bridge")
-        before = _create_live(api)                              # fusion is not up: it missed this start
+        before = _create_live(api)                              # fusion is not up: nobody owns it yet
+        assert before["owners"] == {}
         fusion = FusionService(bus=as_role(secured, "fusion"), instance="f1", branch_deadline=0.2)
+        assert wait_for(lambda: before["id"] in fusion.job_settings, 10)      # handed over once fusion is up
         after = _create_live(api)
-        assert wait_for(lambda: after["id"] in fusion.job_settings, 10)       # this start it heard
+        assert after["owners"] == {"fusion": "f1"} and after["id"] in fusion.job_settings
         frame = next(iter(World.build("miniroom:1", 0, "day").frames(1, 32, 24)))
         for n, record in enumerate((before, after), start=1):
             job = record["id"]

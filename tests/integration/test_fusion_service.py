@@ -1,5 +1,6 @@
 """The fusion service on a real zenoh router with the real detector workers (services/*/main.py,
-the committed ONNX models) on loopback: a job's start control sets its mode, each frame is sent to
+the committed ONNX models) on loopback: a job is handed to fusion on its owner key, with its mode,
+and only the jobs handed to it reach it; each frame is sent to
 the branches the mode needs and the FusedDetections come back on the job's fused key; malformed
 frames, frames of another job's key and repeated frames are counted and skipped; a frame that cannot be
 fused gives a FrameError on the job's errors key, and a frame sent again after it was fused is
@@ -17,10 +18,13 @@ from fusemap.runtime.bus import payload_bytes, publish, wait_for
 from fusemap.runtime.wire import frame_message
 from fusemap.sim.world import World
 from fusemap.types.classes import CLASS_LIST
+from fusemap.runtime.ownership import NotHandedOver, hand_over
 from proto import Control, Detections2D, ErrorReply, FrameError, FusedDetections, keys
 from services.detector2d.main import Detector2DService
 from services.detector3d.main import Detector3DService
 from services.fusion.main import FusionService
+from tests.owners import give, tell
+from tests.waiting import assert_stays
 
 C = len(CLASS_LIST)
 
@@ -68,13 +72,10 @@ class Fused:
 
 
 def _start(session, fusion: FusionService, job: str, mode: str, **options) -> None:
-    """Publish the job's start control (the mode and fusion ``options``) until fusion has it (its
-    subscription may take a moment to reach the router)."""
-    def started() -> bool:
-        publish(session, keys.lifecycle(job), Control(job, "start", {"mode": mode, **options}).encode())
-        return wait_for(lambda: job in fusion.job_settings, 0.2)
-
-    assert wait_for(started, 10)
+    """Hand the job to fusion as the coordinator does (its owner key, with the mode and fusion
+    ``options``): once it answers, its frames subscriber for the job is declared."""
+    owned = give(session, fusion, job, mode=mode, **options)
+    assert (owned.job, owned.instance, owned.action) == (job, fusion.instance, "start")
     assert fusion.job_settings[job].mode == mode
 
 
@@ -124,23 +125,38 @@ def test_malformed_misaddressed_and_repeated_frames_are_counted_and_skipped(serv
     assert fusion.metrics.get("frames_received_total") == 1 and fusion.metrics.get("frames_fused_total") == 1
 
 
-def test_a_frame_that_overtakes_its_start_control_is_fused_in_the_jobs_mode(services, bus, frames):
-    """The start control and the frames travel on two keys: a frame that arrives first waits for
-    the control instead of being fused in the default mode."""
+def test_only_the_jobs_handed_to_it_reach_fusion_and_only_until_they_end(services, bus, frames):
+    """Fusion subscribes the frames of the jobs the coordinator handed to it, nothing else: a
+    frame of a job nobody was given reaches no one (no FrameError, nothing counted); once the job
+    is handed over its frames are fused in its mode; once it has ``ended`` its frames reach fusion
+    no more and what was kept of it (settings, token, replays) is dropped. A start that names
+    another instance as the owner is refused, naming the owners field."""
     session = bus()
     fused = Fused(session, "early")
+    errors = []
+    errors_sub = session.declare_subscriber(keys.frame_errors("early"), lambda s: errors.append(s))
     frame = frames[0]
+    publish(session, keys.frames("early"), frame_message("early", frame).encode())   # nobody owns it yet
+    assert_stays(lambda: services.metrics.get("frames_received_total") == 0 and fused.seqs() == [] and not errors, 1.0)
 
-    def sent() -> bool:
-        publish(session, keys.frames("early"), frame_message("early", frame).encode())
-        return wait_for(lambda: ("early", frame.seq) in services.learning, 0.2)
-
-    assert wait_for(sent, 10)                                 # fusion holds the frame, no start yet
-    assert "early" not in services.job_settings and fused.seqs() == []
-    publish(session, keys.lifecycle("early"), Control("early", "start", {"mode": "3d"}).encode())
+    _start(session, services, "early", "3d")
+    publish(session, keys.frames("early"), frame_message("early", frame).encode())
     assert wait_for(lambda: fused.seqs() == [frame.seq], 60), fused.seqs()
     _valid(fused.messages[0], "early", frame.seq, "3d")
     assert "detector2d" not in fused.messages[0].timings      # the 3d mode asks the 3D branch only
+    assert services.job_keys.jobs() == ["early"] and services.metrics.get("frames_received_total") == 1
+
+    assert tell(session, services, "early", "ended").action == "ended"
+    assert services.job_keys.jobs() == [] and "early" not in services.job_settings and not services.replay
+    publish(session, keys.frames("early"), frame_message("early", frames[1]).encode())
+    assert_stays(lambda: services.metrics.get("frames_received_total") == 1 and fused.seqs() == [frame.seq], 1.0)
+    assert not errors
+    errors_sub.undeclare()
+
+    foreign = Control("other", "start", {"mode": "3d"}, owners={"fusion": "fusion-9"})
+    with pytest.raises(NotHandedOver, match="owners: the start names fusion-9 fusion instance as the job's owner"):
+        hand_over(session, "fusion", services.instance, foreign, 5.0)
+    assert "other" not in services.job_settings
 
 
 class _NonFinite:

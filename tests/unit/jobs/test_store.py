@@ -48,18 +48,40 @@ def test_a_put_replaces_the_jobs_row(store):
     assert [(r["id"], r["state"], r["frames_sent"]) for r in store.load()] == [("a", "running", 7)]
 
 
-def test_a_deletion_waits_until_the_mapper_confirms_it(store):
+def test_a_deletion_waits_until_every_mapper_that_held_the_map_confirms_it(store):
     for job_id, created in (("a", 10.0), ("b", 20.0), ("c", 30.0)):
         store.put(record(job_id, created))
-    store.delete("b")
-    store.delete("a")
+    store.delete("b", ["mapper-2", "mapper-1"])     # its owner and the one it moved away from
+    store.delete("a", ["mapper-1"])
     assert [r["id"] for r in store.load()] == ["c"]
-    assert store.pending_deletions() == ["b", "a"]    # in the order they were deleted
+    assert store.pending_deletions() == [("b", ["mapper-1", "mapper-2"]), ("a", ["mapper-1"])]   # as deleted
+    store.deletion_done("b", ["mapper-2"])         # mapper-1 confirmed
+    assert store.pending_deletions() == [("b", ["mapper-2"]), ("a", ["mapper-1"])]
     store.deletion_done("b")
-    assert store.pending_deletions() == ["a"]
     store.deletion_done("a")
     store.deletion_done("never")                      # nothing to confirm: nothing happens
     assert store.pending_deletions() == []
+
+
+def test_a_deletion_from_before_jobs_were_partitioned_is_confirmed_by_any_mapper(tmp_path):
+    import sqlite3
+
+    from fusemap.jobs.store import JobStore
+
+    folder = tmp_path / "old"
+    folder.mkdir()
+    db = sqlite3.connect(folder / JobStore.FILE)      # the table as it was: no mappers column
+    db.execute("CREATE TABLE deleted (id TEXT PRIMARY KEY, at REAL NOT NULL)")
+    db.execute("INSERT INTO deleted (id, at) VALUES ('old', 1.0)")
+    db.commit()
+    db.close()
+    store = JobStore(folder)
+    try:
+        assert store.pending_deletions() == [("old", None)]
+        store.delete("new", ["mapper-1"])
+        assert store.pending_deletions() == [("old", None), ("new", ["mapper-1"])]
+    finally:
+        store.close()
 
 
 def test_a_damaged_row_is_logged_and_skipped(tmp_path, store, caplog):

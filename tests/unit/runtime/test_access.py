@@ -47,14 +47,20 @@ def test_the_k8s_config_map_holds_the_same_router_config():
 def test_the_rights_of_each_role():
     R = A.ROLES
     # who may publish what the mapper takes in: fused frames only fusion (and admin); the controls
-    # the services obey (start, end-of-stream, cancel, delete) only the coordinator, on the
-    # lifecycle key; a bridge's end-of-stream goes on the control key, which only the coordinator reads
+    # the services obey (end-of-stream, cancel) only the coordinator, on the lifecycle key; a
+    # bridge's end-of-stream goes on the control key, which only the coordinator reads; a job is
+    # handed to (and taken from) fusion and mapper instances on their owner keys, which only the
+    # coordinator may ask and each service answers for its own instances only
     putters = {k: sorted(n for n, r in R.items() if k in r.put) for k in (A.FUSED, A.CONTROL, A.FRAMES, A.MAP_UPDATES)}
     assert putters == {A.FUSED: ["fusion"], A.CONTROL: ["bridge"], A.FRAMES: ["bridge", "source"],
                        A.MAP_UPDATES: ["mapper"]}
     assert sorted(n for n, r in R.items() if A.LIFECYCLE in r.put) == ["coordinator"]
     assert sorted(n for n, r in R.items() if A.CONTROL in r.subscribe) == ["coordinator"]
-    assert sorted(n for n, r in R.items() if A.LIFECYCLE in r.subscribe) == ["fusion", "mapper", "source"]
+    assert sorted(n for n, r in R.items() if A.LIFECYCLE in r.subscribe) == ["mapper", "source"]
+    assert sorted(n for n, r in R.items() if A.OWNERS in r.query) == ["coordinator"]
+    assert R["fusion"].answer[1:] == ("fusemap/owners/fusion/*",)
+    assert R["mapper"].answer[1:] == (A.MAP, "fusemap/owners/mapper/*")
+    assert A.COORDINATOR_JOBS not in R["fusion"].query         # fusion learns a job's settings from its hand-over
     assert A.FRAMES not in R["bridge"].subscribe            # no bridge reads another's frames
     assert "fusemap/**" in R["admin"].put
     for kind in ("detector2d", "detector3d"):
@@ -65,7 +71,7 @@ def test_the_rights_of_each_role():
         assert A.ALL_METRICS in R[name].answer_wildcards
     rules = {r["id"]: r for r in R["mapper"].rules()}
     assert rules["mapper-receive"] == {"id": "mapper-receive", "permission": "allow", "flows": ["egress"],
-                                       "messages": ["put"], "key_exprs": [A.FUSED, A.LIFECYCLE, A.ERRORS]}
+                                       "messages": ["put"], "key_exprs": [A.FUSED, A.LIFECYCLE]}
     assert rules["mapper-answer"]["messages"] == ["declare_queryable", "reply"]
 
 
