@@ -3,8 +3,18 @@ tests that run a service without the coordinator."""
 
 from __future__ import annotations
 
-from fusemap.runtime.ownership import hand_over
+import time
+from typing import NamedTuple
+
+from fusemap.runtime.ownership import NotHandedOver, hand_over
 from proto import Control, Owned
+
+
+class Instance(NamedTuple):
+    """A fusion or mapper instance by its role (``name``) and id, for :func:`give` and
+    :func:`tell` where no service object is at hand (one running in another process)."""
+    name: str
+    instance: str
 
 
 def give(session, service, job: str, mode: str = "fused+propsel", token_sha256: str = "", previous: str = "",
@@ -20,3 +30,41 @@ def give(session, service, job: str, mode: str = "fused+propsel", token_sha256: 
 def tell(session, service, job: str, action: str, timeout: float = 10.0) -> Owned:
     """Tell ``service`` that ``job`` ``ended`` or is to be dropped (``delete``) on its owner key."""
     return hand_over(session, service.name, service.instance, Control(job, action), timeout)
+
+
+def give_once_up(session, service, job: str, within: float = 30.0, **kw) -> Owned:
+    """:func:`give`, tried again until ``service`` answers on its owner key (a process just started
+    has not declared it yet) or ``within`` seconds have passed (then its NotHandedOver)."""
+    end = time.monotonic() + within
+    while True:
+        try:
+            return give(session, service, job, **kw)
+        except NotHandedOver:
+            if time.monotonic() >= end:
+                raise
+            time.sleep(0.1)
+
+
+class OwnerKey:
+    """What makes a test's stand-in for fusion (or the mapper) an instance the coordinator hands
+    jobs to: the service's liveliness token and its owner key, which takes every Control and
+    answers :class:`proto.Owned` (the stand-in subscribes what it needs itself). ``jobs``: the
+    jobs handed to it and not ended or deleted."""
+
+    def __init__(self, session, service: str = "fusion", instance: str = "standin"):
+        self.service, self.instance, self.jobs = service, instance, set()
+        self._queryable = session.declare_queryable(keys.owner(service, instance), self._on_control)
+        self._token = session.liveliness().declare_token(keys.alive(service, instance))
+
+    def _on_control(self, query) -> None:
+        msg = Control.decode(payload_bytes(query))
+        if msg.action == "start":
+            self.jobs.add(msg.job)
+        else:
+            self.jobs.discard(msg.job)
+        query.reply(keys.owner(self.service, self.instance),
+                    Owned(msg.job, self.service, self.instance, msg.action).encode())
+
+    def close(self) -> None:
+        self._token.undeclare()
+        self._queryable.undeclare()

@@ -114,13 +114,15 @@ def test_the_body_is_the_models_document_byte_for_byte(job_map):
 
 
 def test_the_map_reader_decodes_a_snapshot_once_while_it_is_unchanged(bus_config, bus, tmp_path):
-    """A real mapper on the test router: the reader asks it every time, decodes a snapshot once
-    while the mapper answers the same bytes, and a new frame gives a new map."""
+    """A real mapper on the test router, the job handed to it on its owner key: the reader asks it
+    every time, decodes a snapshot once while the mapper answers the same bytes, and a new frame
+    gives a new map; a job handed to no mapper has no map (nobody answers its key)."""
     from fusemap.runtime.bus import publish
-    from proto import Control, FusedDetections, keys
+    from proto import FusedDetections, keys
     from services.api.errors import MapUnavailable
     from services.api.maps import MapReader
     from services.mapper.main import MapperService
+    from tests.owners import give
     from tests.waiting import wait_until
 
     def fused(seq: int) -> bytes:
@@ -131,7 +133,7 @@ def test_the_map_reader_decodes_a_snapshot_once_while_it_is_unchanged(bus_config
     session = bus()
     reader = MapReader(session, query_timeout=5.0, kept_timeout=1.0)
     try:
-        publish(session, keys.lifecycle("j1"), Control("j1", "start", {"mode": "3d"}).encode())
+        give(session, mapper, "j1", mode="3d")                             # handed over as the coordinator does
         publish(session, keys.fused("j1"), fused(0))
         first = wait_until(lambda: reader.map("j1") if "j1" in mapper.maps and mapper.maps["j1"].frames == 1 else None,
                            10, what="the mapper's map of j1 with frame 0")
@@ -140,8 +142,8 @@ def test_the_map_reader_decodes_a_snapshot_once_while_it_is_unchanged(bus_config
         publish(session, keys.fused("j1"), fused(1))
         changed = wait_until(lambda: (m := reader.map("j1")).frames == 2 and m, 10, what="frame 1 in the map")
         assert changed is not first and changed.bodies == {} and len(changed.objects) == 1
-        with pytest.raises(MapUnavailable, match="no map for this job yet"):
-            reader.map("nope")                                             # the mapper answers: no such map
+        with pytest.raises(MapUnavailable):
+            reader.map("nope")                                             # handed to no mapper: nobody answers
     finally:
         reader.close()
         mapper.close()

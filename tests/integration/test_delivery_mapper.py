@@ -1,12 +1,15 @@
 """The mapper's side of the delivery protocol (issue 12, failures 1 and 2) on a real zenoh router:
 completion by seqs (the end-of-stream's ``0 .. frames-1`` less its ``skip``), ``missing`` in the
 snapshot, an end-of-stream received again, the grace time, and a mapper that restarted (a real
-process killed with SIGKILL, a service closed mid-job) or was down across the end-of-stream."""
+process killed with SIGKILL, a service closed mid-job) or was down across the end-of-stream. Each
+job is handed to the mapper on its owner key as the coordinator does (:mod:`tests.owners`); a
+mapper restarted on its state folder declares the keys of the maps it saved by itself."""
 
 from __future__ import annotations
 
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -15,10 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fusemap.mapping.store import MapStore
 from fusemap.runtime.bus import payload_bytes, publish, wait_for
 from fusemap.types.classes import CLASS_IDS, CLASS_LIST
 from proto import Control, ErrorReply, FusedDetections, MapSnapshot, keys
 from services.mapper.main import MapperService
+from tests.owners import Instance, give, give_once_up
 from tests.waiting import assert_stays
 
 C = len(CLASS_LIST)
@@ -86,14 +91,19 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> None:
 
 def test_a_killed_mapper_process_names_the_frames_it_lost_and_completes_when_they_are_re_sent(router, bus, tmp_path):
     """Failure 1: frames integrated after the last save die with a SIGKILLed mapper. The restarted
-    one, given the end-of-stream again, names exactly those in ``missing``, stays incomplete, and
-    completes with ``missing == []`` once they are re-sent."""
+    one (it takes its saved job back by itself), given the end-of-stream again, names exactly those
+    in ``missing``, stays incomplete, and completes with ``missing == []`` once they are re-sent."""
     client, job = bus(), "killed"
     first = _mapper_process(router, tmp_path, "mp-1")
     try:
-        assert isinstance(_ask_until_answered(client, job), ErrorReply)     # up, no map yet
-        publish(client, keys.lifecycle(job), Control(job, "start").encode())   # the start saves the (empty) map
-        assert wait_for(lambda: isinstance(_ask(client, job), MapSnapshot), 10)
+        assert _ask(client, job) is None                                    # nobody holds the job yet
+        owned = give_once_up(client, Instance("mapper", "mp-1"), job)       # up: the hand-over saves the (empty) map
+        assert owned.frames == 0 and isinstance(_ask(client, job), MapSnapshot)
+        db = sqlite3.connect(tmp_path / MapStore.FILE)                      # saved at once (the process reads on)
+        try:
+            assert db.execute("SELECT job FROM maps").fetchall() == [(job,)]
+        finally:
+            db.close()
         for seq in range(6):
             publish(client, keys.fused(job), _fused(job, seq))
         assert wait_for(lambda: _snapshot(client, job).frames == 6, 20)
@@ -129,12 +139,6 @@ def test_a_killed_mapper_process_names_the_frames_it_lost_and_completes_when_the
         _stop(third)
 
 
-def _ask_until_answered(session, job: str):
-    got = []
-    assert wait_for(lambda: got.append(_ask(session, job)) or got[-1] is not None, 30)
-    return got[-1]
-
-
 def test_a_mapper_closed_mid_job_loses_the_frames_waiting_in_order_and_gets_them_back(bus_config, bus, tmp_path):
     """Frames waiting in InOrder for an earlier one are not in the map and not saved: a mapper
     closed then lacks them. After the end-of-stream the new one names them and the gap; the
@@ -142,7 +146,7 @@ def test_a_mapper_closed_mid_job_loses_the_frames_waiting_in_order_and_gets_them
     client, job = bus(), "closed"
     mapper = MapperService(state_dir=tmp_path, mapper_grace=60, mapper_save_interval=0, bus=bus_config, instance="mc-1")
     try:
-        assert wait_for(lambda: _ask(client, job) is not None, 20)
+        give(client, mapper, job)
         for seq in [0, 1, 2, 3, 4, 6, 7, 8, 9]:                              # 5 is lost on the way
             publish(client, keys.fused(job), _fused(job, seq))
         assert wait_for(lambda: mapper.maps.get(job) is not None and mapper.maps[job].frames == 5
@@ -181,13 +185,13 @@ def test_a_mapper_down_across_the_end_of_stream_completes_on_the_re_published_on
     client, job = bus(), "down"
     mapper = MapperService(state_dir=tmp_path, mapper_grace=60, bus=bus_config, instance="md-1")
     try:
-        assert wait_for(lambda: _ask(client, job) is not None, 20)
+        give(client, mapper, job)
         for seq in range(8):
             publish(client, keys.fused(job), _fused(job, seq))
         assert wait_for(lambda: job in mapper.maps and mapper.maps[job].frames == 8, 10)
     finally:
         mapper.close()
-    _eos(client, job, 8)                                                    # nobody hears it
+    _eos(client, job, 8)                                                    # nobody hears it (nobody holds the job)
     later = MapperService(state_dir=tmp_path, mapper_grace=60, bus=bus_config, instance="md-2")
     try:
         snap = _snapshot(client, job)
@@ -215,7 +219,7 @@ def test_end_of_stream_skip_received_again_and_a_complete_map_ignoring_it(bus_co
     client, job = bus(), "skips"
     mapper = MapperService(state_dir=tmp_path, mapper_grace=60, bus=bus_config, instance="ms-1")
     try:
-        assert wait_for(lambda: _ask(client, job) is not None, 20)
+        give(client, mapper, job)
         sent = [q for q in range(10) if q not in (3, 7)]
         for seq in sent:
             publish(client, keys.fused(job), _fused(job, seq))
@@ -243,6 +247,7 @@ def test_end_of_stream_skip_received_again_and_a_complete_map_ignoring_it(bus_co
         assert _snapshot(client, job).frames == 8
 
         quick = "quick"                                                     # everything failed in fusion
+        give(client, mapper, quick)
         _eos(client, quick, 3, skip=[0, 1, 2])
         assert wait_for(lambda: isinstance(_ask(client, quick), MapSnapshot) and _ask(client, quick).complete, 10)
         snap = _snapshot(client, quick)
@@ -260,7 +265,7 @@ def test_the_grace_time_completes_without_the_missing_frames_and_names_them_afte
     grace = 2.0
     mapper = MapperService(state_dir=tmp_path, mapper_grace=grace, bus=bus_config, instance="mg-1")
     try:
-        assert wait_for(lambda: _ask(client, job) is not None, 20)
+        give(client, mapper, job)
         for seq in [0, 1, 2, 3, 6, 7]:
             publish(client, keys.fused(job), _fused(job, seq))
         assert wait_for(lambda: job in mapper.maps and mapper.maps[job].frames == 6, 10)
@@ -340,7 +345,8 @@ def test_one_jobs_failure_in_the_grace_loop_stops_no_other_job(bus_config, bus, 
 
     monkeypatch.setattr(mapper, "_maybe_finish", poisoned)
     try:
-        assert wait_for(lambda: _ask(client, "ok") is not None, 20)
+        for job in ("poisoned", "ok"):
+            give(client, mapper, job)
         for job in ("poisoned", "ok"):
             for seq in (0, 1, 3):
                 publish(client, keys.fused(job), _fused(job, seq))
@@ -359,16 +365,29 @@ def test_one_jobs_failure_in_the_grace_loop_stops_no_other_job(bus_config, bus, 
 def test_a_control_whose_job_is_not_its_keys_is_refused(bus_config, bus, tmp_path, action):
     """Issue 30: a control put on one job's key naming another job in its payload reaches neither:
     refused and counted like any message that breaks the contract (key and payload agree, checked
-    in one place for every message kind)."""
+    in one place for every message kind). Both jobs are the mapper's (it hears only the lifecycle
+    keys of jobs handed to it). A start, well formed on the job's own lifecycle key, is ignored:
+    a mapper takes a job only on its owner key."""
     client = bus()
     mapper = MapperService(state_dir=tmp_path, mapper_grace=30, bus=bus_config, instance="mk-1")
     try:
-        assert wait_for(lambda: _ask(client, "victim") is not None, 20)
+        for job in ("victim", "other"):
+            give(client, mapper, job)
         publish(client, keys.fused("victim"), _fused("victim", 0))
         assert wait_for(lambda: "victim" in mapper.maps and mapper.maps["victim"].frames == 1, 10)
         publish(client, keys.lifecycle("other"), Control("victim", action, frames=1 if action == "end-of-stream"
                                                        else None).encode())
         assert wait_for(lambda: mapper.metrics.get("bad_messages_total", key="lifecycle") == 1, 10)
-        assert "victim" not in mapper.expected and not mapper.maps["victim"].complete and "other" not in mapper.maps
+        for job in ("victim", "other"):
+            assert job not in mapper.expected and not mapper.maps[job].complete
+        assert mapper.maps["victim"].frames == 1 and mapper.maps["other"].frames == 0
+        if action == "start":
+            held = mapper.maps["victim"]
+            publish(client, keys.lifecycle("victim"), Control("victim", "start").encode())
+            publish(client, keys.fused("victim"), _fused("victim", 1))          # after it, on the same session
+            assert wait_for(lambda: held.frames == 2, 10)
+            assert mapper.maps["victim"] is held                             # the map was not begun again
+            assert mapper.metrics.get("bad_messages_total", key="lifecycle") == 1   # nor the start refused
+            assert sorted(mapper.maps) == ["other", "victim"] and not mapper.maps["victim"].complete
     finally:
         mapper.close()

@@ -18,7 +18,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from fusemap.runtime.bus import publish, wait_for
 from fusemap.runtime.wire import frame_from_message, frame_message
 from fusemap.sim.world import World
-from proto import Control, FrameMessage, keys
+from proto import FrameMessage, keys
 from services.api.app import create_app
 from services.coordinator.main import CoordinatorService
 from services.detector2d.main import Detector2DService
@@ -27,6 +27,7 @@ from services.fusion.main import FusionService
 from services.mapper.main import MapperService
 from services.source.main import SourceService
 from tests.conftest import free_port
+from tests.owners import give
 from tests.waiting import wait_until
 
 WEIRD = 'a "quoted" \\ back\\slash\nand a second line'
@@ -70,12 +71,9 @@ def running(router, bus_config, tmp_path, monkeypatch):
 
 def _run_frames(client_session, services, frames, job="m1") -> None:
     fusion, mapper = services["fusion"], services["mapper"]
-
-    def started() -> bool:
-        publish(client_session, keys.lifecycle(job), Control(job, "start", {"mode": "fused"}).encode())
-        return wait_for(lambda: job in fusion.job_settings, 0.2)
-
-    assert wait_for(started, 10)
+    for owner in (fusion, mapper):                    # the job handed to each on its owner key, as the coordinator does
+        give(client_session, owner, job, mode="fused")
+    assert job in fusion.job_settings and job in mapper.maps
     publish(client_session, keys.frames(job), b"\x00 not msgpack")                    # counted, skipped
     for f in frames:
         publish(client_session, keys.frames(job), frame_message(job, f).encode())

@@ -19,6 +19,7 @@ from fusemap.types.classes import CLASS_IDS, CLASS_LIST
 from proto import Control, FusedDetections, MapSnapshot, MapUpdate, ProtoError, keys
 from proto.codec import decode, encode
 from services.mapper.main import MapperService
+from tests.owners import give
 
 C = len(CLASS_LIST)
 
@@ -185,7 +186,7 @@ def test_the_mapper_serves_provenance_and_the_trajectory_and_publishes_poses(bus
     updates = []
     client.declare_subscriber(keys.map_updates("j1"), lambda s: updates.append(MapUpdate.decode(payload_bytes(s))))
     try:
-        client.put(keys.lifecycle("j1"), Control("j1", "start").encode())
+        give(client, mapper, "j1")                           # handed over as the coordinator does
         for seq in range(4):
             client.put(keys.fused("j1"), _fused("j1", seq))
         assert wait_for(lambda: mapper.metrics.get("frames_integrated_total") == 4 and len(updates) >= 4, 10)
