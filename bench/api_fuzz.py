@@ -106,9 +106,10 @@ class StandInFusion:
         from proto import keys
         self.session = open_session(bus)
         self.sub = self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame)
+        from tests.owners import OwnerKey
+        self.owner_key = OwnerKey(self.session, "fusion", "fuzz-fusion")   # its token, and every job handed to it
         live = self.session.liveliness()
-        self.tokens = [live.declare_token(keys.alive("fusion", "fuzz-fusion"))]
-        self.tokens += [live.declare_token(keys.worker(kind, f"fuzz-{kind}")) for kind in keys.WORKER_KINDS]
+        self.tokens = [live.declare_token(keys.worker(kind, f"fuzz-{kind}")) for kind in keys.WORKER_KINDS]
 
     def _on_frame(self, sample) -> None:
         from fusemap.runtime.bus import payload_bytes, publish
@@ -123,6 +124,7 @@ class StandInFusion:
         for token in self.tokens:
             token.undeclare()
         self.sub.undeclare()
+        self.owner_key.close()
         self.session.close()
 
 

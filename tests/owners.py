@@ -6,8 +6,9 @@ from __future__ import annotations
 import time
 from typing import NamedTuple
 
+from fusemap.runtime.bus import payload_bytes
 from fusemap.runtime.ownership import NotHandedOver, hand_over
-from proto import Control, Owned
+from proto import Control, Owned, keys
 
 
 class Instance(NamedTuple):

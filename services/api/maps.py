@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 
 from fusemap.runtime.liveness import LivenessTracker
@@ -51,19 +52,27 @@ class MapReader:
         live = self._mappers.ids("mapper")
         return owner in live if owner else bool(live)
 
-    def _unavailable(self, answered: bool, waited: float, owner: str | None) -> MapUnavailable:
-        if answered:
+    def _unavailable(self, answered: bool, waited: float, owner: str | None, took: float) -> MapUnavailable:
+        """Why no map came: the mapper said it has none (``answered``), its owner (or every
+        mapper) is down, nobody holds the job's map key (the query came back empty well before
+        its ``waited`` seconds: no mapper declared it), or the owner is busy."""
+        if answered or (self.mapper_alive(owner) and took < waited / 2):
             return MapUnavailable()
         return MapperDown(owner) if not self.mapper_alive(owner) else MapperBusy(waited)
+
+    def _query(self, job_id: str, timeout: float, *options: str) -> tuple[bytes | None, bool, float]:
+        t0 = time.monotonic()
+        payload, answered = query_map(self.session, job_id, timeout, *options)
+        return payload, answered, time.monotonic() - t0
 
     def snapshot(self, job_id: str, *options: str, owner: str | None = None) -> MapSnapshot:
         """The mapper's snapshot with selector ``options`` (``provenance``, ``trajectory``), asked
         now (nothing kept: the viewer's detail routes). MapUnavailable when the mapper has no map
         for the job, MapperDown when its ``owner`` (the job's mapper instance; None: any) is not
         up, MapperBusy when it did not answer in time."""
-        payload, answered = query_map(self.session, job_id, self.query_timeout, *options)
+        payload, answered, took = self._query(job_id, self.query_timeout, *options)
         if payload is None:
-            raise self._unavailable(answered, self.query_timeout, owner)
+            raise self._unavailable(answered, self.query_timeout, owner, took)
         return MapSnapshot.decode(payload)
 
     def map(self, job_id: str, owner: str | None = None) -> JobMap:
@@ -74,10 +83,10 @@ class MapReader:
         with self.lock:
             kept = self._maps.get(job_id)
         timeout = self.kept_timeout if kept is not None else self.query_timeout
-        payload, answered = query_map(self.session, job_id, timeout)
+        payload, answered, took = self._query(job_id, timeout)
         if payload is None:
-            if answered or not self.mapper_alive(owner) or kept is None:
-                raise self._unavailable(answered, timeout, owner)
+            if answered or not self.mapper_alive(owner) or kept is None or took < timeout / 2:
+                raise self._unavailable(answered, timeout, owner, took)
             return self._stale(job_id, kept)
         if kept is not None and kept[0] == payload:
             return kept[1]

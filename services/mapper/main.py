@@ -316,6 +316,7 @@ class MapperService(Service):
         """Drop a job's map and its rows for good (a delete control; the API has forgotten the job)."""
         self.deleted.add(job)
         self.job_keys.release(job)
+        self._answers.pop(job, None)
         self.maps.pop(job, None)
         self.expected.pop(job, None)
         self._order.pop(job, None)

@@ -33,6 +33,7 @@ from tests.waiting import wait_until
 from services.api.app import create_app
 from services.coordinator.main import CoordinatorService
 from services.mapper.main import MapperService
+from tests.owners import OwnerKey
 
 C = len(CLASS_LIST)
 SCENE = "office:5"
@@ -63,6 +64,7 @@ class StandInFusion:
         self.session = open_session(bus)
         self.frames: dict[str, int] = {}
         self.sub = self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame)
+        self.owner_key = OwnerKey(self.session)        # the coordinator hands it every job
 
     def _on_frame(self, sample) -> None:
         msg = FrameMessage.decode(payload_bytes(sample))
@@ -71,6 +73,7 @@ class StandInFusion:
 
     def close(self) -> None:
         self.sub.undeclare()
+        self.owner_key.close()
         self.session.close()
 
 

@@ -34,6 +34,7 @@ from services.mapper.main import MapperService
 from services.source.main import SourceService
 from tests.conftest import free_port, serving
 from tests.waiting import wait_until
+from tests.owners import OwnerKey
 
 TOKEN = "s3cret"
 SCENE = "miniroom:1"
@@ -59,6 +60,7 @@ class SceneFusion:
     def __init__(self, bus: BusConfig):
         self.session = open_session(bus)
         self.sub = self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame)
+        self.owner_key = OwnerKey(self.session)        # the coordinator hands it every job
 
     def _on_frame(self, sample) -> None:
         msg = FrameMessage.decode(payload_bytes(sample))
@@ -66,6 +68,7 @@ class SceneFusion:
 
     def close(self) -> None:
         self.sub.undeclare()
+        self.owner_key.close()
         self.session.close()
 
 
@@ -275,7 +278,7 @@ def test_too_many_jobs_cancel_delete_and_unavailable(api, stack, done):
             return e
 
     e = wait_until(unavailable, 20, what="GET map answered 503 once the mapper is gone")
-    assert (e.status, e.field) == (503, "map") and "no mapper is up" in e.error
+    assert (e.status, e.field) == (503, "map") and "the mapper instance m1, which holds this job's map, is not up" in e.error
 
 
 def test_an_api_that_is_not_there_is_unreachable():

@@ -6,7 +6,6 @@ it is dropped there too (``delete``: :func:`tests.owners.tell`)."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from fusemap.runtime.bus import payload_bytes, wait_for
 from fusemap.types.classes import CLASS_IDS, CLASS_LIST
@@ -158,8 +157,6 @@ def test_the_map_query_answers_the_kept_snapshot_until_the_map_changes(bus_confi
         mapper.close()
 
 
-@pytest.mark.xfail(strict=True, reason="MapperService._delete does not drop the job's kept answers (_answers); before "
-                   "issue 31 the next map query (then answered not_found) dropped them, now none reaches the mapper")
 def test_a_deleted_maps_kept_snapshot_is_let_go(bus_config, bus, tmp_path):
     mapper = MapperService(state_dir=tmp_path, mapper_grace=5, bus=bus_config, instance="m-gone")
     client = bus()

@@ -34,6 +34,7 @@ from services.mapper.main import MapperService
 from services.source.main import SourceService
 from tests.conftest import wait_state
 from tests.waiting import assert_stays, wait_until
+from tests.owners import OwnerKey
 
 TINY = {"source": "miniroom:1", "mode": "3d", "options": {"size": "64x48", "time": "day"}}
 # short waits: end-of-stream again every 0.5 s, a re-send round once the job is quiet for 1 s
@@ -71,6 +72,7 @@ class StandInFusion:
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
         self.sub = self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame)
+        self.owner_key = OwnerKey(self.session)        # the coordinator hands it every job
 
     def _on_frame(self, sample) -> None:
         msg = FrameMessage.decode(payload_bytes(sample))
@@ -107,6 +109,7 @@ class StandInFusion:
         self._stop.set()
         self._thread.join(timeout=5)
         self.sub.undeclare()
+        self.owner_key.close()
         self.session.close()
 
 
@@ -573,10 +576,11 @@ def test_a_busy_mapper_is_answered_from_the_kept_map_and_503_only_without_one(st
         assert wait_for(lambda: not client.app.state.maps.mapper_alive(), 10)
         r = client.get(f"/jobs/{job}/map")
         assert r.status_code == 503 and "retry-after" not in r.headers, r.text
-        assert r.json() == {"field": "map",
-                            "error": "no mapper is up to give this job's map (is the mapper service running?)"}
+        assert r.json() == {"field": "map", "error": "the mapper instance m1, which holds this job's map, is not up "
+                                                     "(restarting? a running job is handed to another instance after "
+                                                     "FUSEMAP_JOBS_OWNER_LOST seconds)"}
         r = client.get(f"/jobs/{job}/map/objects/0")
-        assert r.status_code == 503 and r.json()["error"].startswith("no mapper is up"), r.text
+        assert r.status_code == 503 and r.json()["error"].startswith("the mapper instance m1"), r.text
 
 
 def test_under_load_map_queries_to_a_busy_mapper_get_no_false_503(stack, bus):
@@ -653,9 +657,11 @@ def test_with_the_real_fusion_a_restarted_mapper_gets_the_lost_frames_replayed(b
 
 
 def test_a_restarted_fusion_fuses_every_remaining_frame_in_the_jobs_own_mode(bus_config, tmp_path, bus):
-    """Issue 30, failure 2: fusion learned a job's mode only from its start control, which nobody
-    sends again; a fusion started mid-job now asks the coordinator, fuses the rest of a `3d` job
-    as `3d` with no wait, and refuses at once the frames of a job nobody knows."""
+    """Issue 30, failure 2, and issue 31: fusion learned a job's mode only from its start control,
+    which nobody sent again. Now the job's fusion owner lost mid-job is replaced: the coordinator
+    hands the job to the instance that is up (with its mode), which fuses the rest of a `3d` job
+    as `3d` with no wait, and the re-sends bring what was lost; a frame of a job nobody was
+    handed reaches no fusion at all (no error, nothing counted)."""
     from services.detector3d.main import Detector3DService
     from services.fusion.main import FusionService
 
@@ -670,8 +676,9 @@ def test_a_restarted_fusion_fuses_every_remaining_frame_in_the_jobs_own_mode(bus
     try:
         first = FusionService(bus=bus_config, instance="fusion-1", branch_deadline=30.0)
         started.append(first)
-        with stack.api(stall_timeout=30.0) as client:
+        with stack.api(stall_timeout=30.0, jobs_owner_lost=1.0) as client:
             job = client.post("/jobs", json=job_body(16)).json()["id"]
+            assert client.get(f"/jobs/{job}").json()["owners"]["fusion"] == "fusion-1"
             assert wait_for(lambda: len(seen) >= 4, 60)
             first.close()                                            # its job settings are gone with it
             started.remove(first)
@@ -681,16 +688,15 @@ def test_a_restarted_fusion_fuses_every_remaining_frame_in_the_jobs_own_mode(bus
             assert body["state"] == "completed", body
             assert {mode for _, mode in seen} == {"3d"}, seen          # never the default mode
             assert second.metrics.get("frames_fused_total") >= 1
+            assert body["owners"]["fusion"] == "fusion-2", body
             assert "wait" in body["stage_seconds_per_frame"] and body["stage_seconds_per_frame"]["wait"] < 2.0, body
-            # a frame of a job the coordinator does not know: refused at once, naming why
-            t0 = time.monotonic()
+            # a frame of a job nobody was handed: it reaches no fusion (no FrameError, nothing counted)
+            received = second.metrics.get("frames_received_total")
             publish(session, keys.frames("made-up"), FrameMessage(
                 "made-up", 0, 0.0, np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64), np.uint16),
                 np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]), np.eye(4)).encode())
-            assert wait_for(lambda: any(e.job == "made-up" for e in errors), 10)
-            assert time.monotonic() - t0 < 3.0
-            (err,) = [e for e in errors if e.job == "made-up"]
-            assert err.stage == "fusion" and "no such job" in err.error, err
+            assert_stays(lambda: second.metrics.get("frames_received_total") == received and not any(
+                e.job == "made-up" for e in errors) and second.metrics.get("bad_messages_total", key="frames") == 0, 1.5)
     finally:
         for s in reversed(started):
             s.close()

@@ -99,13 +99,14 @@ def test_a_deletion_reaches_a_mapper_that_was_down(pipeline, state, bus_config):
         pipeline.mapper.close()
         client.coordinator.delete(job)
         # what is tested is that the deletion waits: nobody is there to drop the map, and the
-        # coordinator keeps the deletion to send again (watched for a second)
+        # coordinator keeps the deletion, for the job's mapper m1, to send again (watched for a second)
         assert_stays(lambda: job in saved_maps(pipeline.tmp / "mapper")
-                     and client.coordinator.store.pending_deletions() == [job], 1.0, interval=0.1,
+                     and client.coordinator.store.pending_deletions() == [(job, ["m1"])], 1.0, interval=0.1,
                      what="the map kept and its deletion pending while no mapper is up")
-    assert JobStore(state).pending_deletions() == [job]
+    assert JobStore(state).pending_deletions() == [(job, ["m1"])]
     with pipeline.api() as client:                                          # a later coordinator sends it again
-        pipeline.mapper = MapperService(bus=bus_config, state_dir=pipeline.tmp / "mapper", instance="m2")
+        # to the job's mapper, back under its own instance id (a StatefulSet's, fusemap up's)
+        pipeline.mapper = MapperService(bus=bus_config, state_dir=pipeline.tmp / "mapper", instance="m1")
         try:
             assert job in pipeline.mapper.maps                             # the mapper loaded it back
             assert wait_for(lambda: job not in saved_maps(pipeline.tmp / "mapper") and job not in pipeline.mapper.maps, 15)

@@ -27,6 +27,7 @@ from fusemap.jobs.coordinator import NO_SOURCE, JobCoordinator
 from services.mapper.main import MapperService
 from services.source.main import SourceService, fused_seq
 from tests.conftest import coordinating, free_port, real_tum_samples, wait_state
+from tests.owners import OwnerKey
 
 REPO = Path(__file__).resolve().parents[2]
 TUM = real_tum_samples()
@@ -63,6 +64,7 @@ class FakeFusion:
         self.paused = Pause()
         self.frames: list[FrameMessage] = []
         self.sub = self.session.declare_subscriber(keys.ALL_JOB_FRAMES, self._on_frame)
+        self.owner_key = OwnerKey(self.session)        # the coordinator hands it every job
 
     def _on_frame(self, sample) -> None:
         msg = FrameMessage.decode(payload_bytes(sample))
@@ -76,6 +78,7 @@ class FakeFusion:
     def close(self) -> None:
         self.paused.clear()                                           # a held answer goes, then the subscription
         self.sub.undeclare()
+        self.owner_key.close()
         self.session.close()
 
 
