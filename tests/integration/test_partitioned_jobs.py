@@ -7,6 +7,7 @@ gets the rest re-sent; a live job whose frames cannot come again ends degraded, 
 
 from __future__ import annotations
 
+import signal
 from contextlib import ExitStack
 
 import numpy as np
@@ -166,3 +167,59 @@ def test_a_live_job_whose_mapper_is_lost_ends_degraded_naming_the_frames_it_lack
         assert np.array_equal(sorted(p.mappers[other].maps[job].seqs), np.arange(4, 8))
     finally:
         p.close()
+
+
+def test_a_mapper_process_sigkilled_mid_job_its_jobs_complete_on_the_other(router, bus_config, tmp_path):
+    """The done-when of issue 31: two mapper processes on a shared state volume; one is SIGKILLed
+    mid-job (no clean close, no last save). Its job completes on the other instance, begun from
+    what the killed one had saved and the rest re-sent; the other instance's own job is not
+    touched (it integrates every frame once, and stays its owner)."""
+    from tests.integration.test_delivery_mapper import _mapper_process, _stop
+
+    p = Partitioned.__new__(Partitioned)          # the partitioned stack, its mappers processes of their own
+    p.bus_config, p.tmp, p.state = bus_config, tmp_path, str(tmp_path / "mapper" / "{instance}")
+    (tmp_path / "data").mkdir()
+    p.data = tmp_path / "data"
+    p.stack = ExitStack()
+    procs = {i: _mapper_process(router, p.state, i, save_interval=0.2) for i in ("mapper-a", "mapper-b")}
+    for proc in procs.values():
+        p.stack.callback(_stop, proc)
+    try:
+        p.worker = p._keep(Detector3DService(bus=bus_config, instance="d3"))
+        p.source = p._keep(SourceService(bus=bus_config, data_root=p.data, instance="src"))
+        p.fusions = {i: p._keep(FusionService(bus=bus_config, instance=i, branch_deadline=30.0))
+                     for i in ("fusion-a", "fusion-b")}
+        p.coordinator = p._keep(CoordinatorService(bus=bus_config, delivery=FAST, job_stall_timeout=5.0,
+                                                   map_query_timeout=2.0, jobs_max_active=8, jobs_owner_lost=1.0))
+        p.client = p.stack.enter_context(TestClient(create_app(bus=bus_config, data_root=p.data)))
+        alive = p.coordinator.coordinator._owners["mapper"]
+        assert wait_for(lambda: alive.ids("mapper") == ["mapper-a", "mapper-b"], 60)
+        jobs = [p.create(body(30, window=1))["id"] for _ in range(2)]
+        mapper_of = {job: p.record(job).owners["mapper"] for job in jobs}
+        victim = next(j for j in jobs if mapper_of[j] == "mapper-a")
+        other = next(j for j in jobs if j != victim)
+        assert wait_for(lambda: (p.client.get(f"/jobs/{victim}/map").json() or {}).get("frames", 0) >= 6, 60)
+        _stop(procs["mapper-a"], signal.SIGKILL)
+        for job in jobs:
+            record = wait_state(p.client, job, timeout=120)
+            assert record["state"] == "completed" and record["frames"]["integrated"] == 30, record
+        assert p.record(victim).owners["mapper"] == "mapper-b" and p.record(victim).former_mappers == ["mapper-a"]
+        assert p.record(other).owners["mapper"] == "mapper-b" and p.record(other).former_mappers == []
+        assert p.client.get(f"/jobs/{victim}/map").json()["frames"] == 30
+        assert 'fusemap_maps_taken_over_total{instance="mapper-b",service="mapper"} 1.0' in open_metrics(
+            p, "mapper", "mapper-b")                           # begun from the killed one's saved map
+    finally:
+        p.close()
+
+
+def open_metrics(p: Partitioned, service: str, instance: str) -> list[str]:
+    """The metrics lines of one service instance in another process (its metrics queryable)."""
+    from fusemap.runtime.bus import payload_bytes
+    from proto import keys
+
+    session = open_session(p.bus_config)
+    try:
+        replies = [r for r in session.get(keys.metrics(service, instance), timeout=5) if r.ok is not None]
+        return payload_bytes(replies[0].ok).decode().splitlines() if replies else []
+    finally:
+        session.close()
