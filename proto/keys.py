@@ -50,10 +50,10 @@ def control(job: str) -> str:
 
 
 def lifecycle(job: str) -> str:
-    """Where a job's owner, the coordinator, publishes its controls (``start``, ``end-of-stream``,
-    ``cancel``, ``delete``) to fusion, the mapper and the source: a key of its own, so that only
-    the owner's role may put on it (a bridge may put a job's frames, and its end-of-stream on
-    :func:`control`, for the coordinator to check)."""
+    """Where the coordinator publishes a job's ``end-of-stream`` and ``cancel`` to the job's mapper
+    and the source: a key of its own, so that only the coordinator's role may put on it (a bridge
+    may put a job's frames, and its end-of-stream on :func:`control`, for the coordinator to
+    check). A job's start, end and deletion go to its owners on :func:`owner`."""
     return f"{PREFIX}/jobs/{check_id('job id', job)}/lifecycle"
 
 

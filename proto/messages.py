@@ -620,10 +620,11 @@ class MapSnapshot:
 # fused keys; the mapper keeps the map)
 CONTROL_ACTIONS = ("start", "end-of-stream", "cancel", "delete", "ended")
 OWNER_ROLES = ("fusion", "mapper")                   # the services partitioned by job (keys.owner)
-# who may send which: the coordinator, a job's owner, sends every action on the job's lifecycle
-# key (only its role may put there); a live job's bridge sends its end-of-stream, with the job's
-# bridge token, on the job's control key, which only the coordinator reads (keys.control)
-COORDINATOR_ACTIONS = CONTROL_ACTIONS
+# who may send which: the coordinator, a job's owner, sends end-of-stream and cancel on the job's
+# lifecycle key (only its role may put there) and start, ended and delete on each owner's owner key
+# (keys.owner: only its role may ask there); a live job's bridge sends its end-of-stream, with the
+# job's bridge token, on the job's control key, which only the coordinator reads (keys.control)
+COORDINATOR_ACTIONS = ("end-of-stream", "cancel")
 BRIDGE_ACTIONS = ("end-of-stream",)
 MAX_TOKEN = 256                                      # characters of a bridge token, at most
 

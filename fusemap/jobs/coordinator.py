@@ -862,7 +862,9 @@ class JobCoordinator:
 
     def close(self) -> None:
         """Stop following the jobs (a job still running comes back failed when the coordinator
-        starts again) and write every job."""
+        starts again) and write every job. Closing again does nothing."""
+        if self._closing.is_set():
+            return
         self._closing.set()
         self._ticker.join(timeout=5)
         for s in self._subs:

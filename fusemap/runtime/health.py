@@ -31,7 +31,8 @@ def alive(service: str, settings=None) -> bool:
                  if r.ok is not None]
     finally:
         session.close()
-    return any(i == me or i.startswith(prefix) for i in found)
+    # this host's: the configured id itself, else hostname-pid (the default id) of any pid
+    return any(i == me if me else i.startswith(prefix + "-") for i in found)
 
 
 def main(argv=None) -> int:

@@ -164,6 +164,12 @@ class MapperServiceSettings(ServiceSettings):
         """The state folder of ``instance``: ``state_dir`` with ``{instance}`` replaced."""
         return Path(str(self.state_dir).replace("{instance}", instance))
 
+    def shared_state_folder(self) -> Path | None:
+        """The folder the instances' folders share (``state_dir`` up to ``{instance}``), where a
+        mapper from before instances kept a folder each left its database; None without ``{instance}``."""
+        text = str(self.state_dir)
+        return Path(text.split("{instance}")[0]) if "{instance}" in text else None
+
     def peer_state_folder(self, instance: str) -> Path | None:
         """Where another instance keeps its maps, when this one can reach it (``state_dir`` names
         ``{instance}``: instances share the volume); None otherwise."""

@@ -236,7 +236,8 @@ def job_message(cls, key: str, payload: bytes):
 
 def job_control(key: str, payload: bytes) -> Control:
     """A Control of a job's ``lifecycle`` or ``control`` key (:func:`job_message`), whose action
-    that key carries: every action on ``lifecycle`` (which only the coordinator may put on), only
+    that key carries: ``end-of-stream`` and ``cancel`` on ``lifecycle`` (which only the coordinator
+    may put on; a job's start, end and deletion go to its owners' owner keys), only
     ``end-of-stream`` on ``control`` (a live job's bridge, to the coordinator); any other is
     refused (ProtoError naming ``action``)."""
     msg = job_message(Control, key, payload)

@@ -46,6 +46,7 @@ its rows for good (the API has deleted the job); the job's later messages are ig
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -119,6 +120,7 @@ class MapperService(Service):
             log_event(self.log, logging.ERROR, "map database damaged: set aside, starting an empty one",
                       file=str(aside), error=str(error))
 
+        self._adopt_single_mappers_state()
         self.store = MapStore.open(self.state_dir / MapStore.FILE, on_damaged=damaged)
         maps, problems = self.store.load_all(self.map_settings)
         for p in problems:                # a damaged row must not stop the other maps loading
@@ -136,6 +138,26 @@ class MapperService(Service):
             except Exception as e:        # a damaged file must not stop the other maps loading
                 log_event(self.log, logging.ERROR, "could not load map", file=str(p), error=str(e))
         self.metrics.set("maps", len(self.maps), help="maps held")
+
+    def _adopt_single_mappers_state(self) -> None:
+        """A mapper from before instances kept a folder each left its database in the folder they
+        share (``FUSEMAP_STATE_DIR`` up to ``{instance}``): the first instance to start with none
+        of its own moves it into its folder (a rename: one instance wins), so no saved map is lost."""
+        shared = self.settings.shared_state_folder()
+        old, new = (shared / MapStore.FILE if shared else None), self.state_dir / MapStore.FILE
+        if old is None or not old.is_file() or new.exists() or old == new:
+            return
+        try:
+            os.rename(old, new)
+        except OSError:                                 # another instance took it first
+            return
+        for suffix in ("-wal", "-shm"):
+            try:
+                os.rename(str(old) + suffix, str(new) + suffix)
+            except FileNotFoundError:
+                pass
+        log_event(self.log, logging.INFO, "the single mapper's database moved into this instance's folder",
+                  file=str(old), to=str(new))
 
     def _save(self, m: ObjectMap, now: bool = True) -> None:
         """Persist a map (the objects and frames changed since its last save): at once

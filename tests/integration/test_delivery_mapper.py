@@ -366,8 +366,9 @@ def test_a_control_whose_job_is_not_its_keys_is_refused(bus_config, bus, tmp_pat
     """Issue 30: a control put on one job's key naming another job in its payload reaches neither:
     refused and counted like any message that breaks the contract (key and payload agree, checked
     in one place for every message kind). Both jobs are the mapper's (it hears only the lifecycle
-    keys of jobs handed to it). A start, well formed on the job's own lifecycle key, is ignored:
-    a mapper takes a job only on its owner key."""
+    keys of jobs handed to it). A start on the job's own lifecycle key is refused too (the
+    lifecycle key carries end-of-stream and cancel only): a mapper takes a job only on its owner
+    key, and the map is not begun again."""
     client = bus()
     mapper = MapperService(state_dir=tmp_path, mapper_grace=30, bus=bus_config, instance="mk-1")
     try:
@@ -387,7 +388,7 @@ def test_a_control_whose_job_is_not_its_keys_is_refused(bus_config, bus, tmp_pat
             publish(client, keys.fused("victim"), _fused("victim", 1))          # after it, on the same session
             assert wait_for(lambda: held.frames == 2, 10)
             assert mapper.maps["victim"] is held                             # the map was not begun again
-            assert mapper.metrics.get("bad_messages_total", key="lifecycle") == 1   # nor the start refused
+            assert wait_for(lambda: mapper.metrics.get("bad_messages_total", key="lifecycle") == 2, 10)   # refused
             assert sorted(mapper.maps) == ["other", "victim"] and not mapper.maps["victim"].complete
     finally:
         mapper.close()

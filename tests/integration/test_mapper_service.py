@@ -188,3 +188,30 @@ def test_under_proposal_selection_the_map_drops_what_no_2d_proposal_ever_confirm
         assert [len(_snapshot(client, job).objects) for job in jobs] == [0, 1, 1]
     finally:
         mapper.close()
+
+
+def test_instances_with_a_folder_each_take_over_the_single_mappers_database(bus_config, bus, tmp_path):
+    """A mapper from before the instances kept a folder each saved its maps in the shared folder;
+    with ``FUSEMAP_STATE_DIR`` ``<folder>/{instance}``, the first instance to start moves that
+    database into its own folder and serves its maps; the next starts empty; nothing is left behind."""
+    from fusemap.mapping.store import MapStore
+
+    client = bus()
+    single = MapperService(state_dir=tmp_path, mapper_grace=5, bus=bus_config, instance="m-old")
+    try:
+        give(client, single, "kept")
+        for seq in range(3):
+            client.put(keys.fused("kept"), _fused("kept", seq))
+        assert wait_for(lambda: single.metrics.get("frames_integrated_total") == 3, 10)
+    finally:
+        single.close()
+    template = str(tmp_path / "{instance}")
+    first = MapperService(state_dir=template, mapper_grace=5, bus=bus_config, instance="m-1")
+    second = MapperService(state_dir=template, mapper_grace=5, bus=bus_config, instance="m-2")
+    try:
+        assert not (tmp_path / MapStore.FILE).exists() and (tmp_path / "m-1" / MapStore.FILE).exists()
+        assert sorted(first.maps) == ["kept"] and first.maps["kept"].frames == 3 and second.maps == {}
+        assert _snapshot(client, "kept").frames == 3                       # answered by the instance that holds it
+    finally:
+        second.close()
+        first.close()
