@@ -7,7 +7,7 @@ The fusion service sends each frame to one worker of each branch it needs throug
 
 from __future__ import annotations
 
-import hashlib
+import random
 import logging
 import threading
 from collections import deque
@@ -43,9 +43,8 @@ class Dispatcher:
     """Sends requests to the live workers of one kind, as DESIGN.md's scaling section says.
 
     Each request goes to the worker with the fewest requests in flight, at most ``max_in_flight``
-    per worker, ties broken by the worker's hash with ``name`` (the dispatcher's owner: its fusion
-    instance), so that several fusion instances, each seeing its own requests only, do not all
-    pick the same first workers (back-pressure: :meth:`submit` blocks while ``max_pending`` requests wait). A
+    per worker, ties broken at random, so that several fusion instances, each seeing only its own
+    requests, spread them over the shared workers instead of all picking the same first ones (back-pressure: :meth:`submit` blocks while ``max_pending`` requests wait). A
     request whose reply times out, or whose worker's token goes away, is re-sent to another
     worker, up to ``attempts`` tries in all. A worker's error reply fails the request at once
     (the input was bad; another worker would say the same). Results come back as futures of
@@ -53,8 +52,8 @@ class Dispatcher:
     """
 
     def __init__(self, session, kind: str, timeout: float = 10.0, max_in_flight: int = 2,
-                 attempts: int = 3, max_pending: int = 64, name: str = ""):
-        self.session, self.kind, self.name = session, kind, name
+                 attempts: int = 3, max_pending: int = 64):
+        self.session, self.kind = session, kind
         self.timeout, self.max_in_flight, self.attempts = timeout, max_in_flight, attempts
         self._cond = threading.Condition()
         self._queue: deque[_Task] = deque()
@@ -127,11 +126,8 @@ class Dispatcher:
         free = [w for w in pool if len(self._in_flight.setdefault(w, {})) < self.max_in_flight]
         if not free:
             return None
-        return min(free, key=lambda w: (len(self._in_flight[w]), self._tie(w), w))
+        return min(free, key=lambda w: (len(self._in_flight[w]), random.random()))
 
-    def _tie(self, worker: str) -> bytes:
-        """The worker's place among equally busy ones, for this dispatcher."""
-        return hashlib.blake2b(f"{self.name}\0{worker}".encode(), digest_size=8).digest()
 
     def _run(self) -> None:
         while True:

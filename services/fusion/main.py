@@ -65,8 +65,7 @@ class FusionService(Service):
         super().__init__(settings, **kw)
         s = self.settings
         self.deadline = s.branch_deadline
-        self.dispatch = {kind: Dispatcher(self.session, kind, timeout=s.worker_timeout, max_in_flight=s.worker_inflight,
-                                          name=self.instance)
+        self.dispatch = {kind: Dispatcher(self.session, kind, timeout=s.worker_timeout, max_in_flight=s.worker_inflight)
                          for kind in keys.WORKER_KINDS}
         self.pool = ThreadPoolExecutor(s.fusion_threads, thread_name_prefix="fuse")
         self.lock = threading.Lock()
