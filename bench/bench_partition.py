@@ -17,15 +17,12 @@ fusion fuses (into no object). ``--workers`` of each kind, ``--workers-per-proce
 one process (each its own session), each sleeping on up to ``--worker-threads`` frames at once,
 so that the workers are never the bottleneck.
 
-Why ``--worker-threads`` is 8 and not the real Worker's 1: every fusion instance has its own
-:class:`fusemap.runtime.dispatch.Dispatcher`, which sends a frame to the worker with the fewest
-of *its own* requests in flight, ties broken by the worker's name. So every instance picks the
-same workers, the first ``FUSEMAP_FUSION_THREADS`` by name (2 of 8, or 2 of 16, answered every
-frame: the table's stand-ins column), and N instances queue on those one-at-a-time workers: the
-aggregate stays at ``threads / delay`` frames/s whatever N (measured: 1.11x for 2 instances,
-1.10x for 4, with 16 one-at-a-time stand-ins of each kind). Stand-ins that take several frames at
-once take the pile-up without queueing, and the rounds then measure the fusion and mapper
-instances themselves. ``--worker-threads 1`` shows the pile-up.
+Why ``--worker-threads`` is 8 by default and not the real Worker's 1: a stand-in that takes several
+frames at once (a GPU worker that batches) is never where frames queue, so the rounds measure the
+fusion and mapper instances themselves. With ``--worker-threads 1`` the dispatch between several
+fusion instances shows as well: each instance's :class:`fusemap.runtime.dispatch.Dispatcher` sees
+only its own requests in flight and breaks ties at random, so two instances' frames sometimes
+meet on one worker (docs/benchmarks.md has both runs).
 
 Everything else is real, each its own process: a zenoh router (``fusemap.runtime.router``, a
 free loopback port, multicast scouting off), the source service (scenes ``miniroom:1`` ..
