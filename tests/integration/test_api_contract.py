@@ -82,7 +82,7 @@ class StandInJobs:
 class StandInMaps:
     """One map for every job (no mapper)."""
 
-    def map(self, job_id):
+    def map(self, job_id, owner=None):
         return a_map()
 
 
