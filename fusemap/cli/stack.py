@@ -17,8 +17,6 @@ import signal
 import socket
 import sys
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 from fusemap.runtime import health as health_check
@@ -28,8 +26,8 @@ from fusemap.runtime.process_table import (DEFAULT_DIR, default_dir, forget_stac
 from fusemap.runtime.settings import ClientSettings, load
 from fusemap.runtime.stack import Stack, api_health
 from fusemap.runtime.supervisor import launch, wait_up
+from proto import OWNER_ROLES
 
-OWNER_SERVICES = ("fusion", "mapper")         # the services jobs are partitioned over (proto.OWNER_ROLES)
 OWNERS_TIMEOUT = 3.0                          # seconds `status` waits for the API's /health
 DIR_HELP = ("the stack's folder (default: the one the last 'fusemap up' run from this folder started, "
             f"else {DEFAULT_DIR})")
@@ -111,7 +109,7 @@ def run_up(args) -> int:
     stack = Stack(args.dir, router, args.api_port, scale, compose_file=compose_file)
     replicas = stack.replicas()
     workers = {k: n for k, n in replicas.items() if k.startswith("detector")}
-    owners = {k: n for k, n in replicas.items() if k in OWNER_SERVICES}
+    owners = {k: n for k, n in replicas.items() if k in OWNER_ROLES}
     supervisor = launch(args.dir, router, args.api_port, scale, compose_file=compose_file)
     remember_stack(args.dir)                        # `fusemap status` / `down` here find it without --dir
     try:
@@ -152,22 +150,6 @@ def wait_replicas(url: str, supervisor, replicas: dict[str, int], health: dict, 
         time.sleep(0.5)
         health = api_health(url) or health
     return health
-
-
-def fetch_health(url: str | None, timeout: float = OWNERS_TIMEOUT) -> dict | None:
-    """The API's ``/health`` body (200 or 503), or None when it does not answer in ``timeout`` seconds."""
-    if not url:
-        return None
-    try:
-        with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=timeout) as r:
-            return json.loads(r.read())
-    except urllib.error.HTTPError as e:            # 503: degraded, the body says why
-        try:
-            return json.loads(e.read() or b"{}")
-        except ValueError:
-            return None
-    except (urllib.error.URLError, OSError, ValueError):
-        return None
 
 
 def owner_rows(health: dict | None) -> list[dict] | None:
@@ -224,7 +206,7 @@ def run_status(args) -> int:
     sup = state.get("supervisor") or {}
     sup_alive = supervisor_pid(state) is not None
     rows = status_rows(state)
-    health = fetch_health(state.get("url"))
+    health = api_health(state.get("url"), OWNERS_TIMEOUT)
     owners = owner_rows(health)
     if args.json:
         print(json.dumps({**state, "supervisor": {**sup, "alive": sup_alive}, "processes": {

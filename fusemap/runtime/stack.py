@@ -51,10 +51,12 @@ def python_path(project_dir: Path) -> str:
     return os.pathsep.join([str(project_dir), *filter(None, [os.environ.get("PYTHONPATH")])])
 
 
-def api_health(url: str) -> dict | None:
-    """The API's ``/health`` body (200 or 503), or None while it does not answer."""
+def api_health(url: str | None, timeout: float = 5.0) -> dict | None:
+    """The API's ``/health`` body (200 or 503), or None while it does not answer (in ``timeout`` seconds)."""
+    if not url:
+        return None
     try:
-        with urllib.request.urlopen(url + "/health", timeout=5) as r:
+        with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=timeout) as r:
             return json.loads(r.read())
     except urllib.error.HTTPError as e:
         try:
