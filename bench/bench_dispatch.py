@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -45,6 +44,7 @@ from machine import describe  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
 from fusemap.runtime.bus import BusConfig, open_session, wait_for  # noqa: E402
 from fusemap.runtime.dispatch import Dispatcher  # noqa: E402
+from fusemap.runtime.stack import wait_router  # noqa: E402
 
 KIND = "detector2d"
 
@@ -96,17 +96,7 @@ class Processes:
         self.procs["router"] = subprocess.Popen(
             [sys.executable, "-m", "fusemap.runtime.router", self.router], env=self.env, cwd=REPO,
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        host, port = self.router.split("/")[1].rsplit(":", 1)
-        end = time.monotonic() + 30
-        while time.monotonic() < end:
-            if self.procs["router"].poll() is not None:
-                raise RuntimeError("the router exited")
-            try:
-                socket.create_connection((host, int(port)), timeout=1).close()
-                return
-            except OSError:
-                time.sleep(0.1)
-        raise TimeoutError("the router did not listen")
+        wait_router(self.router, self.procs["router"], 30.0)
 
     def start_worker(self, name: str, delay: float) -> None:
         p = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--serve", name, str(delay),

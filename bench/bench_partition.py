@@ -53,7 +53,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -68,6 +67,7 @@ sys.path.insert(0, str(REPO))
 from machine import describe  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes, wait_for  # noqa: E402
+from fusemap.runtime.stack import wait_router  # noqa: E402
 from proto import keys  # noqa: E402
 
 GOALS = {2: 1.8, 4: 3.2}                  # issue 31: N instances against one
@@ -159,17 +159,7 @@ class Processes:
 
     def start_router(self) -> None:
         p = self.spawn("router", "router", [sys.executable, "-m", "fusemap.runtime.router", self.router])
-        host, port = self.router.split("/")[1].rsplit(":", 1)
-        end = time.monotonic() + 30
-        while time.monotonic() < end:
-            if p.poll() is not None:
-                raise RuntimeError(f"the router exited (see {self.logs / 'router.log'})")
-            try:
-                socket.create_connection((host, int(port)), timeout=1).close()
-                return
-            except OSError:
-                time.sleep(0.1)
-        raise TimeoutError("the router did not listen")
+        wait_router(self.router, p, 30.0, self.logs / "router.log")
 
     def start_workers(self, name: str, kind: str, workers: list[str], delay: float, threads: int) -> None:
         p = self.spawn(name, "workers", [sys.executable, str(Path(__file__).resolve()), "--serve", kind,

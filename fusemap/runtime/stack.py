@@ -73,6 +73,26 @@ def is_ready(health: dict | None, services=("coordinator", "fusion", "mapper", "
         all(health.get("workers", {}).get(k, 0) >= n for k, n in (workers or {}).items())
 
 
+def wait_router(endpoint: str, process: subprocess.Popen, timeout: float = 30.0, log: Path | None = None) -> None:
+    """Wait until the router ``process`` accepts connections on ``endpoint`` (``tcp/host:port``;
+    another kind of endpoint is not waited for); RuntimeError when it exits, naming its ``log``,
+    TimeoutError after ``timeout`` seconds."""
+    proto_, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto_ != "tcp" or not port.isdigit():
+        return
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if process.poll() is not None:
+            raise RuntimeError(f"the router exited with code {process.returncode}" + (f"; see {log}" if log else ""))
+        try:
+            socket.create_connection((host.strip("[]"), int(port)), timeout=1).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise TimeoutError(f"the router on {endpoint} did not listen within {timeout:.0f} s")
+
+
 class Stack:
     """Start and stop a local stack; state (pids, logs, volumes) lives under ``root``.
 
@@ -151,21 +171,7 @@ class Stack:
     def _wait_router(self, timeout: float = 30.0) -> None:
         """Wait until the router accepts connections: a service that starts first cannot connect
         and exits (zenoh's client open fails at once)."""
-        proto_, _, address = self.router.partition("/")
-        host, _, port = address.rpartition(":")
-        if proto_ != "tcp" or not port.isdigit():
-            return                          # not an endpoint this check knows: start the services anyway
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if self.procs["router"].poll() is not None:
-                raise RuntimeError(f"the router exited with code {self.procs['router'].returncode}; "
-                                   f"see {self.root / 'logs' / 'router.log'}")
-            try:
-                socket.create_connection((host.strip("[]"), int(port)), timeout=1).close()
-                return
-            except OSError:
-                time.sleep(0.1)
-        raise TimeoutError(f"the router on {self.router} did not listen within {timeout:.0f} s")
+        wait_router(self.router, self.procs["router"], timeout, self.root / "logs" / "router.log")
 
     def start_process(self, name: str) -> subprocess.Popen:
         """(Re)start one process by its name, e.g. ``mapper-1``."""
