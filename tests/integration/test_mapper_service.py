@@ -153,20 +153,7 @@ def test_the_map_query_answers_the_kept_snapshot_until_the_map_changes(bus_confi
         assert wait_for(lambda: MapSnapshot.decode(raw(keys.map_("jobk"))).complete, 10)
         tell(client, mapper, "jobk", "delete")                 # dropped: its map no longer answered
         assert list(client.get(keys.map_("jobk"), timeout=2)) == []
-    finally:
-        mapper.close()
-
-
-def test_a_deleted_maps_kept_snapshot_is_let_go(bus_config, bus, tmp_path):
-    mapper = MapperService(state_dir=tmp_path, mapper_grace=5, bus=bus_config, instance="m-gone")
-    client = bus()
-    try:
-        give(client, mapper, "jobg")
-        client.put(keys.fused("jobg"), _fused("jobg", 0))
-        assert wait_for(lambda: mapper.metrics.get("frames_integrated_total") == 1, 10)
-        assert MapSnapshot.decode(payload_bytes(list(client.get(keys.map_("jobg"), timeout=5))[0].ok)).frames == 1
-        tell(client, mapper, "jobg", "delete")
-        assert "jobg" not in mapper._answers                   # the deleted map's encoded snapshot is not kept
+        assert "jobk" not in mapper._answers                   # nor its kept snapshots held
     finally:
         mapper.close()
 
