@@ -25,7 +25,7 @@ spec:
     metadata:
       labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: source}
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534}
+      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: source
           image: "fusemap-source:latest"
@@ -40,7 +40,7 @@ spec:
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
             - {name: data, mountPath: /data}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 512Mi}
             limits: {memory: 2Gi}

@@ -6,14 +6,15 @@ metadata:
   name: detector3d
   labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector3d}
 spec:
-  replicas: 1
+  # no replicas: the HorizontalPodAutoscaler below owns them (a replicas: here would reset them
+  # at every apply); a new Deployment starts with 1 and the autoscaler raises it to minReplicas
   selector:
     matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector3d}
   template:
     metadata:
       labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector3d}
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534}
+      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: detector3d
           image: "fusemap-detector3d:latest"
@@ -28,7 +29,7 @@ spec:
             - {name: FUSEMAP_LOG_LEVEL, value: "WARNING"}
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 256Mi}
             limits: {memory: 1Gi}
@@ -89,3 +90,18 @@ spec:
       stabilizationWindowSeconds: 300
       policies:
         - {type: Pods, value: 1, periodSeconds: 60}
+---
+# A drain evicts one detector3d worker at a time (docs/deploy.md, "Disruptions"); the frames an
+# evicted worker held go to another (its token goes away). maxUnavailable, not minAvailable: at
+# the autoscaler's minimum of 1 the drain still goes on, and the frames wait for the new pod.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: detector3d
+  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector3d}
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector3d}
+  # a pod that is not ready (crash-looping, waiting for the router) never holds up a drain
+  unhealthyPodEvictionPolicy: AlwaysAllow

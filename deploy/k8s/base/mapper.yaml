@@ -38,7 +38,7 @@ spec:
       labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: mapper}
     spec:
       # the image runs as nobody; fsGroup makes the volume writable by it
-      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534}
+      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534, seccompProfile: {type: RuntimeDefault}}
       # time to save the maps at SIGTERM before the pod is killed
       terminationGracePeriodSeconds: 30
       containers:
@@ -62,7 +62,7 @@ spec:
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
             - {name: mapper-state, mountPath: /state}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: 500m, memory: 256Mi}
             limits: {memory: 2Gi}
@@ -95,3 +95,18 @@ spec:
         accessModes: ["ReadWriteOnce"]
         resources:
           requests: {storage: 5Gi}
+---
+# A drain evicts one mapper instance at a time (docs/deploy.md, "Disruptions"): the pod comes
+# back under its name with its claim; if that takes longer than FUSEMAP_JOBS_OWNER_LOST its
+# running jobs are handed over and mapped again. maxUnavailable: it holds at any replicas.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: mapper
+  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: mapper}
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: mapper}
+  # a pod that is not ready (crash-looping, waiting for the router) never holds up a drain
+  unhealthyPodEvictionPolicy: AlwaysAllow

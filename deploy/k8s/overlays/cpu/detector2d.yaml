@@ -1,30 +1,25 @@
-# The 2D detector workers on NVIDIA GPU nodes: the same worker with onnxruntime's CUDA execution
-# provider (FUSEMAP_DETECTOR2D_PROVIDERS), one GPU each, scheduled only on nodes labelled as
-# having one. The image must carry onnxruntime-gpu instead of onnxruntime (docs/deploy.md, "GPU
-# workers"); with the CPU package the worker refuses to start and says why. Both Deployments
-# answer under fusemap/workers/detector2d/*, so the fusion service balances over all of them.
+# The 2D detector workers on the CPU (docker-compose.yml's detector2d), in the CPU overlay; the
+# GPU overlay has overlays/gpu/detector2d-gpu.yaml in their place. Replicas are the
+# HorizontalPodAutoscaler's below.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
-  name: detector2d-gpu
-  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d-gpu}
+  name: detector2d
+  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d}
 spec:
-  replicas: 1
+  # no replicas: the HorizontalPodAutoscaler below owns them (a replicas: here would reset them
+  # at every apply); a new Deployment starts with 1 and the autoscaler raises it to minReplicas
   selector:
-    matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d-gpu}
+    matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d}
   template:
     metadata:
-      labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d-gpu}
+      labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d}
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534}
-      # the label NVIDIA's GPU feature discovery (GPU operator) puts on GPU nodes
-      nodeSelector:
-        nvidia.com/gpu.present: "true"
-      tolerations:
-        - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
+      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, seccompProfile: {type: RuntimeDefault}}
+      terminationGracePeriodSeconds: 30
       containers:
         - name: detector2d
-          image: "fusemap-detector2d-gpu:latest"
+          image: "fusemap-detector2d:latest"
           imagePullPolicy: IfNotPresent
           command: ["python", "-m", "services.detector2d.main"]
           env:
@@ -34,14 +29,14 @@ spec:
             - {name: FUSEMAP_DETECTOR2D_MODEL, value: "instance2d"}
             - {name: FUSEMAP_THREADS, value: "1"}
             - {name: FUSEMAP_LOG_LEVEL, value: "WARNING"}
-            # CUDA first; the CPU takes the operators CUDA has no kernel for
-            - {name: FUSEMAP_DETECTOR2D_PROVIDERS, value: "CUDAExecutionProvider,CPUExecutionProvider"}
+          # your own Mask R-CNN export (docs/maskrcnn.md): mount a volume holding it on /models
+          # (compose mounts ./models there) and set FUSEMAP_DETECTOR2D_MODEL / _MODEL_PATH
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
           resources:
-            requests: {cpu: "1", memory: 1Gi}
-            limits: {memory: 4Gi, nvidia.com/gpu: 1}
+            requests: {cpu: "1", memory: 256Mi}
+            limits: {memory: 1Gi}
           # the compose health check: this pod's instance holds its liveliness token on the bus
           startupProbe:
             exec: {command: ["python", "-m", "fusemap.runtime.health", "detector2d"]}
@@ -68,12 +63,12 @@ spec:
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
-  name: detector2d-gpu
-  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d-gpu}
+  name: detector2d
+  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d}
 spec:
-  scaleTargetRef: {apiVersion: apps/v1, kind: Deployment, name: detector2d-gpu}
+  scaleTargetRef: {apiVersion: apps/v1, kind: Deployment, name: detector2d}
   minReplicas: 1
-  maxReplicas: 4
+  maxReplicas: 8
   metrics:
     - type: External
       external:
@@ -99,3 +94,18 @@ spec:
       stabilizationWindowSeconds: 300
       policies:
         - {type: Pods, value: 1, periodSeconds: 60}
+---
+# A drain evicts one detector2d worker at a time (docs/deploy.md, "Disruptions"); the frames an
+# evicted worker held go to another (its token goes away). maxUnavailable, not minAvailable: at
+# the autoscaler's minimum of 1 the drain still goes on, and the frames wait for the new pod.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: detector2d
+  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d}
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: detector2d}
+  # a pod that is not ready (crash-looping, waiting for the router) never holds up a drain
+  unhealthyPodEvictionPolicy: AlwaysAllow

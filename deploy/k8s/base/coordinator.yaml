@@ -26,7 +26,7 @@ spec:
       labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: coordinator}
     spec:
       # the image runs as nobody; fsGroup makes the volume writable by it
-      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534}
+      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: coordinator
           image: "fusemap-coordinator:latest"
@@ -41,7 +41,7 @@ spec:
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
             - {name: coordinator-state, mountPath: /state}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: 250m, memory: 192Mi}
             limits: {memory: 2Gi}

@@ -22,7 +22,7 @@ spec:
     metadata:
       labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: fusion}
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534}
+      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: fusion
           image: "fusemap-fusion:latest"
@@ -42,7 +42,7 @@ spec:
                 fieldRef: {fieldPath: metadata.name}
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 384Mi}
             limits: {memory: 2Gi}
@@ -63,3 +63,18 @@ spec:
           secret:
             secretName: fusemap-zenoh
             items: [{key: fusion.password, path: zenoh-password}]
+---
+# A drain evicts one fusion instance at a time (docs/deploy.md, "Disruptions"): the other keeps
+# its jobs, the evicted one's are handed over after FUSEMAP_JOBS_OWNER_LOST and their frames sent
+# again. maxUnavailable, not minAvailable: it holds however many replicas there are.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: fusion
+  labels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: fusion}
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: fusemap, app.kubernetes.io/component: fusion}
+  # a pod that is not ready (crash-looping, waiting for the router) never holds up a drain
+  unhealthyPodEvictionPolicy: AlwaysAllow

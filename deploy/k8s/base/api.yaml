@@ -21,7 +21,7 @@ spec:
         prometheus.io/port: "8000"
         prometheus.io/path: "/metrics"
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534}
+      securityContext: {runAsNonRoot: true, runAsUser: 65534, runAsGroup: 65534, fsGroup: 65534, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: api
           image: "fusemap-api:latest"
@@ -41,7 +41,7 @@ spec:
             - {name: http, containerPort: 8000, protocol: TCP}
           volumeMounts:
             - {name: zenoh-password, mountPath: /run/secrets/zenoh-password, subPath: zenoh-password, readOnly: true}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
           # the compose health check: GET /jobs answers. The probes (and Prometheus) name the pod
           # by its IP address, which passes the trusted-host check (a DNS rebinding needs a name);
           # the Host header says localhost all the same, one of the names the API answers to
