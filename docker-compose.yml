@@ -242,6 +242,35 @@ services:
       retries: 3
     restart: unless-stopped
 
+  # a ROS 2 robot's camera topics (rmw_zenoh) fed to live jobs (docs/ros2.md); none runs unless
+  # asked: `docker compose up --scale ros2bridge=1` (`fusemap up --scale ros2bridge=1`), with the
+  # robot's topics and router in FUSEMAP_ROS2_* (docs/configuration.md)
+  ros2bridge:
+    build:
+      context: "."
+      dockerfile: "services/ros2bridge/Dockerfile"
+    command: ["python", "-m", "services.ros2bridge.main"]
+    environment:
+      FUSEMAP_ZENOH_CONNECT: "tcp/router:7447"
+      FUSEMAP_ZENOH_USER: "bridge"
+      FUSEMAP_ZENOH_PASSWORD_FILE: "/run/secrets/zenoh-password"
+      FUSEMAP_ROS2_API: "http://api:8000"
+      FUSEMAP_LOG_LEVEL: "WARNING"
+    deploy:
+      replicas: 0
+    secrets:
+      - source: zenoh-bridge
+        target: zenoh-password
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-m", "fusemap.runtime.health", "ros2bridge"]
+      interval: "15s"
+      timeout: "10s"
+      retries: 3
+    restart: unless-stopped
+
 volumes:
   data: {}
   mapper-state: {}
@@ -269,3 +298,5 @@ secrets:
     file: "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/coordinator.password"
   zenoh-api:
     file: "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/api.password"
+  zenoh-bridge:
+    file: "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/bridge.password"

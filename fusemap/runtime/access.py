@@ -68,6 +68,16 @@ OWNERS = f"{P}/owners/*/*"                        # the owner keys of fusion's a
 COORDINATOR_JOBS = keys.COORDINATOR_JOBS
 ALL_METRICS = keys.ALL_METRICS                   # the API's one get that gathers every service's metrics
 SUPERVISORS = f"{P}/supervisor/*"
+#: the ROS 2 topics the ROS 2 bridge (services/ros2bridge) reads, on rmw_zenoh's keys
+#: ``<domain_id>/<topic>/<DDS type name>/<type hash>`` (fusemap.runtime.ros2.topic_key): any domain,
+#: any topic, any hash, but only of the message types it decodes (Image, CameraInfo, tf,
+#: PoseStamped, Odometry); rmw_zenoh's liveliness tokens (``@ros2_lv/...``, a verbatim chunk) and
+#: every other type stay out of reach
+ROS2_TYPES = ("sensor_msgs::msg::dds_::Image_", "sensor_msgs::msg::dds_::CameraInfo_",
+              "tf2_msgs::msg::dds_::TFMessage_", "geometry_msgs::msg::dds_::PoseStamped_",
+              "nav_msgs::msg::dds_::Odometry_")
+ROS2_TOPICS = tuple(f"*/**/{t}/*" for t in ROS2_TYPES)
+ROS2_BRIDGE = "ros2bridge"                        # the service that logs in as the bridge role
 
 
 @dataclass(frozen=True)
@@ -155,8 +165,12 @@ ROLES: dict[str, Role] = {r.name: r for r in (
     _worker_role("detector2d"),
     _worker_role("detector3d"),
     Role("bridge", "a live robot bridge: publishes the frames of its jobs and their end-of-stream (for the "
-                   "coordinator, which takes it only with the job's bridge token), reads what comes back",
-         put=(FRAMES, CONTROL), subscribe=(FUSED, MAP_UPDATES, ERRORS), query=(MAP,)),
+                   "coordinator, which takes it only with the job's bridge token), reads what comes back; "
+                   "the ROS 2 bridge service also reads the robot's camera, camera-info and pose topics on "
+                   "rmw_zenoh's keys and holds a service's liveliness token and metrics queryable",
+         put=(FRAMES, CONTROL), subscribe=(FUSED, MAP_UPDATES, ERRORS, *ROS2_TOPICS), query=(MAP,),
+         answer=(f"{P}/metrics/{ROS2_BRIDGE}/*",), token=(keys.alive_of(ROS2_BRIDGE),),
+         watch=(keys.alive_of(ROS2_BRIDGE),), answer_wildcards=(ALL_METRICS,)),
     Role("supervisor", "the local stack's supervisor (fusemap up): its token and the queryable of its "
                        "processes' state",
          answer=(SUPERVISORS,), token=(SUPERVISORS,)),

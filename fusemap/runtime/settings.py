@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Literal, TypeVar
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from fusemap.runtime.access import read_password
@@ -207,6 +207,53 @@ class _ApiToken(_Settings):
                           "`Authorization: Bearer <token>`, and `fusemap job` sends it")
 
 
+class Ros2BridgeSettings(ServiceSettings, _ApiToken):
+    """What the ROS 2 bridge reads (services/ros2bridge, docs/ros2.md)."""
+
+    ros2_domain_id: int = Field(0, ge=0, le=232, description="the robot's `ROS_DOMAIN_ID`: the first chunk of "
+                                                             "every rmw_zenoh topic key")
+    ros2_key_format: Literal["rmw_zenoh", "ros2dds"] = Field(
+        "rmw_zenoh", description="the topics' zenoh keys: `rmw_zenoh` (`<domain>/<topic>/<type>/<hash>`, a robot on "
+                                 "rmw_zenoh) or `ros2dds` (`<topic>`, a DDS robot behind zenoh-bridge-ros2dds)")
+    ros2_connect: str = Field("", description="comma-separated zenoh endpoints of the robot's own router "
+                                              "(`rmw_zenohd`, `tcp/robot:7447`) the bridge subscribes to the "
+                                              "camera topics on, in a second session; empty: through "
+                                              "FuseMap's router (`FUSEMAP_ZENOH_CONNECT`)")
+    ros2_rgb_topic: str = Field("/camera/color/image_raw", description="sensor_msgs/Image colour topic "
+                                                                       "(rgb8, bgr8, rgba8, bgra8, mono8)")
+    ros2_depth_topic: str = Field("/camera/aligned_depth_to_color/image_raw",
+                                  description="sensor_msgs/Image depth topic registered to the colour one "
+                                              "(16UC1 millimetres, 32FC1 metres)")
+    ros2_info_topic: str = Field("/camera/color/camera_info", description="sensor_msgs/CameraInfo topic: K")
+    ros2_pose_topic: str = Field("/tf", description="the camera pose: `/tf` (with /tf_static; the chain "
+                                                    "`ros2_world_frame` -> `ros2_camera_frame`), or a "
+                                                    "topic of `ros2_pose_type`")
+    ros2_pose_type: Literal["tf", "pose_stamped", "odometry"] = Field(
+        "tf", description="what `ros2_pose_topic` carries: tf2_msgs/TFMessage, geometry_msgs/PoseStamped or "
+                          "nav_msgs/Odometry (the camera's optical frame in the map)")
+    ros2_camera_frame: str = Field("", description="tf: the camera's optical frame (default: the colour "
+                                                   "images' `header.frame_id`)")
+    ros2_world_frame: str = Field("", description="tf: the map frame (default: the root of the tf tree "
+                                                  "above the camera)")
+    ros2_max_difference: float = Field(0.02, gt=0, description="seconds between a colour and a depth stamp "
+                                                               "that still pair")
+    ros2_idle_timeout: float = Field(10.0, ge=0, description="seconds without a paired frame after which the "
+                                                             "job gets its end-of-stream (0: only on stop)")
+    ros2_job: str = Field("", description="a live job to feed (made with `POST /jobs {\"source\": \"live\"}`), "
+                                          "with `ros2_bridge_token`; empty: the bridge makes a job itself "
+                                          "through the API at its first frame, and a new one after each end")
+    ros2_bridge_token: str = Field("", description="that job's `bridge_token`")
+    ros2_api: str = Field("http://127.0.0.1:8000", description="the API the bridge makes its jobs through "
+                                                              "(with `FUSEMAP_API_TOKEN` when the API has one)")
+    ros2_mode: str = Field("", description="pipeline mode of the jobs it makes (empty: the API's default)")
+
+    @model_validator(mode="after")
+    def _job_and_token(self):
+        if bool(self.ros2_job) != bool(self.ros2_bridge_token):
+            raise ValueError("FUSEMAP_ROS2_JOB and FUSEMAP_ROS2_BRIDGE_TOKEN go together: give both or neither")
+        return self
+
+
 class ApiSettings(ServiceSettings, _ApiToken):
     api_host: str = Field("0.0.0.0", description="address the API listens on")
     api_port: int = Field(8000, ge=1, le=65535, description="port the API listens on")
@@ -270,7 +317,7 @@ class ClientSettings(_ApiToken):
 SERVICE_SETTINGS: dict[str, type[_Settings]] = {
     "all services": ServiceSettings, "both detectors": DetectorSettings, "detector2d": Detector2DSettings, "detector3d": Detector3DSettings,
     "fusion": FusionServiceSettings, "mapper": MapperServiceSettings, "source": SourceServiceSettings, "coordinator": CoordinatorSettings,
-    "api": ApiSettings,
+    "api": ApiSettings, "ros2bridge": Ros2BridgeSettings,
     "fusemap command": ClientSettings,
 }
 

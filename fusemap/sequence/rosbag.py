@@ -564,16 +564,10 @@ class RosbagSequence(Sequence):
                 raise SequenceError(self.bag, f"topic {topic}: {which}: {e.problem}") from None
 
     def _pixels(self, msg, topic: str, index: int, dtype: np.dtype, channels: int) -> np.ndarray:
-        h, w, step = int(msg.height), int(msg.width), int(msg.step)
-        row = w * channels * dtype.itemsize
-        data = np.asarray(msg.data, dtype=np.uint8)
-        if step < row or data.size < step * (h - 1) + row:
-            raise SequenceError(self.bag, f"topic {topic}: the message of frame {index} holds {data.size} bytes, "
-                                          f"too few for {w}x{h} {msg.encoding} with step {step}")
-        rows = np.lib.stride_tricks.as_strided(data, (h, row), (step, 1))
-        if dtype.itemsize > 1 and msg.is_bigendian:
-            dtype = dtype.newbyteorder(">")
-        return np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels).astype(dtype.newbyteorder("="))
+        try:
+            return image_pixels(msg, dtype, channels)
+        except ValueError as e:
+            raise SequenceError(self.bag, f"topic {topic}: the message of frame {index} {e}") from None
 
     def _read_frame(self, i: int) -> Frame:
         c, d = self._rgb[i], self._depth[i]
@@ -585,17 +579,53 @@ class RosbagSequence(Sequence):
                 raise SequenceError(self.bag, f"topic {rgb_topic}: the image of frame {i} is {rgb.shape[1]}x"
                                               f"{rgb.shape[0]}, the topic's first is {self.width}x{self.height}")
         else:
-            channels, order = COLOUR_ENCODINGS[c.encoding]
-            px = self._pixels(cm, rgb_topic, i, np.dtype(np.uint8), channels)
-            rgb = np.ascontiguousarray(px[:, :, order])
+            try:
+                rgb = colour_pixels(cm)
+            except ValueError as e:
+                raise SequenceError(self.bag, f"topic {rgb_topic}: the message of frame {i} {e}") from None
         dm = self._message(depth_topic, d, i)
-        raw = self._pixels(dm, depth_topic, i, DEPTH_ENCODINGS[d.encoding], 1)[:, :, 0]
-        if d.encoding == "16UC1":
-            depth = depth_to_m(raw, 1000.0)
-        else:
-            depth = np.where(np.isfinite(raw) & (raw > 0), raw, 0).astype(np.float32)
+        try:
+            depth = depth_metres(dm)
+        except ValueError as e:
+            raise SequenceError(self.bag, f"topic {depth_topic}: the message of frame {i} {e}") from None
         return Frame(seq=i, stamp=self._stamps[i], rgb=rgb, depth=depth, K=np.array(self.K),
                      T_map_cam=self._T[i].copy())
+
+
+def image_pixels(msg, dtype: np.dtype, channels: int) -> np.ndarray:
+    """A sensor_msgs/Image's pixels as (H, W, channels) of ``dtype`` in this machine's byte order
+    (its ``step`` and ``is_bigendian`` honoured); ValueError saying what is wrong."""
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    row = w * channels * dtype.itemsize
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if step < row or data.size < step * (h - 1) + row:
+        raise ValueError(f"holds {data.size} bytes, too few for {w}x{h} {msg.encoding} with step {step}")
+    rows = np.lib.stride_tricks.as_strided(data, (h, row), (step, 1))
+    if dtype.itemsize > 1 and msg.is_bigendian:
+        dtype = dtype.newbyteorder(">")
+    return np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels).astype(dtype.newbyteorder("="))
+
+
+def colour_pixels(msg) -> np.ndarray:
+    """A colour sensor_msgs/Image (:data:`COLOUR_ENCODINGS`) as (H, W, 3) uint8 RGB; ValueError
+    for another encoding or too few bytes."""
+    encoding = str(msg.encoding)
+    if encoding not in COLOUR_ENCODINGS:
+        raise ValueError(f"has image encoding {encoding!r}; one of {', '.join(COLOUR_ENCODINGS)} is read")
+    channels, order = COLOUR_ENCODINGS[encoding]
+    return np.ascontiguousarray(image_pixels(msg, np.dtype(np.uint8), channels)[:, :, order])
+
+
+def depth_metres(msg) -> np.ndarray:
+    """A depth sensor_msgs/Image (16UC1 millimetres, 32FC1 metres) as (H, W) float32 metres, 0
+    where there is no return; ValueError for another encoding or too few bytes."""
+    encoding = str(msg.encoding)
+    if encoding not in DEPTH_ENCODINGS:
+        raise ValueError(f"has image encoding {encoding!r}; one of {', '.join(DEPTH_ENCODINGS)} is read")
+    raw = image_pixels(msg, DEPTH_ENCODINGS[encoding], 1)[:, :, 0]
+    if encoding == "16UC1":
+        return depth_to_m(raw, 1000.0)
+    return np.where(np.isfinite(raw) & (raw > 0), raw, 0).astype(np.float32)
 
 
 def _close_quietly(reader) -> None:

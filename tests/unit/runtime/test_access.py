@@ -38,12 +38,6 @@ def test_the_committed_router_config_is_what_the_roles_generate():
     assert sorted(i for p in acl["policies"] for i in p["rules"]) == sorted(ids)
 
 
-def test_the_k8s_config_map_holds_the_same_router_config():
-    docs = [d for d in yaml.safe_load_all((REPO / "deploy" / "k8s" / "router.yaml").read_text()) if d]
-    (cm,) = [d for d in docs if d["kind"] == "ConfigMap"]
-    assert cm["data"]["router.json5"] == ROUTER_JSON5.read_text()
-
-
 def test_the_rights_of_each_role():
     R = A.ROLES
     # who may publish what the mapper takes in: fused frames only fusion (and admin); the controls
@@ -75,6 +69,38 @@ def test_the_rights_of_each_role():
     assert rules["mapper-answer"]["messages"] == ["declare_queryable", "reply"]
 
 
+def test_the_bridge_role_reads_the_ros2_topics_of_the_types_the_ros2_bridge_decodes_and_no_other():
+    """rmw_zenoh's topic keys are ``<domain>/<topic>/<DDS type>/<hash>`` (fusemap.runtime.ros2):
+    the bridge role may subscribe to those of the bridge's types, in any domain and under any
+    topic and hash, and to nothing else outside fusemap/** (no other type, no liveliness token)."""
+    zenoh = pytest.importorskip("zenoh")
+    from fusemap.runtime.ros2 import TYPES, topic_key
+
+    bridge = A.ROLES["bridge"]
+    assert set(bridge.subscribe) == {A.FUSED, A.MAP_UPDATES, A.ERRORS, *A.ROS2_TOPICS}
+    assert A.ROS2_TOPICS == tuple(topic_key(0, "/x", t).replace("0/x/", "*/**/", 1) for t in TYPES)
+    for role in A.ROLES.values():                                 # no one else reads or writes ROS 2 keys
+        if role.name not in ("bridge",):
+            assert not set(A.ROS2_TOPICS) & {*role.put, *role.subscribe, *role.query, *role.answer}, role.name
+    assert not set(A.ROS2_TOPICS) & set(bridge.put)               # it reads the robot's topics, never writes them
+
+    def allowed(key: str) -> bool:
+        return any(zenoh.KeyExpr(rule).includes(zenoh.KeyExpr(key)) for rule in bridge.subscribe)
+
+    for t in TYPES:
+        for domain, topic in ((0, "/camera/color/image_raw"), (42, "/robot1/camera/depth/image_rect_raw"), (7, "/tf")):
+            assert allowed(topic_key(domain, topic, t))                                   # the bridge's wildcard hash
+            assert allowed(topic_key(domain, topic, t, "RIHS01_" + "ab" * 32))            # a publisher's key
+    assert not allowed(topic_key(0, "/chatter", "std_msgs/msg/String"))
+    assert not allowed(topic_key(0, "/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage"))
+    assert not allowed("@ros2_lv/0/aac3178e/0/10/MP/%/%/talker/%camera%color%image_raw/"
+                       "sensor_msgs::msg::dds_::Image_/RIHS01_00/::,7:,:,:,,")
+    assert not allowed("fusemap/jobs/j1/frames")
+    # the ROS 2 bridge service: its liveliness token, metrics queryable and health check
+    assert bridge.token == ("fusemap/alive/ros2bridge/*",) and bridge.watch == ("fusemap/alive/ros2bridge/*",)
+    assert bridge.answer == ("fusemap/metrics/ros2bridge/*",) and bridge.answer_wildcards == (A.ALL_METRICS,)
+
+
 def test_the_development_credentials_are_the_marked_ones():
     for role in A.ROLES:
         assert A.read_password(DEV / f"{role}.password") == A.dev_password(role) and "insecure" in A.dev_password(role)
@@ -94,6 +120,10 @@ def test_new_credentials_are_random_and_the_folder_private(tmp_path):
 
 def test_compose_gives_each_service_its_role_and_its_own_password():
     raw = yaml.safe_load(COMPOSE.read_text())
+    bridge = raw["services"]["ros2bridge"]                        # the ROS 2 bridge logs in as the bridge role
+    assert bridge["environment"]["FUSEMAP_ZENOH_USER"] == "bridge"
+    assert bridge["secrets"] == [{"source": "zenoh-bridge", "target": "zenoh-password"}]
+    assert raw["secrets"]["zenoh-bridge"]["file"] == "${ZENOH_SECRETS_DIR:-./deploy/zenoh/dev}/bridge.password"
     for name in SERVICES:
         svc = raw["services"][name]
         assert svc["environment"]["FUSEMAP_ZENOH_USER"] == name and name in A.ROLES

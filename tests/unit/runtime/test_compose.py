@@ -31,7 +31,7 @@ def compose():
 
 def test_the_compose_file_declares_the_router_and_the_services(compose):
     assert list(compose["services"]) == ["router", "detector2d", "detector3d", "fusion", "mapper", "source",
-                                         "coordinator", "api"]
+                                         "coordinator", "api", "ros2bridge"]
     assert compose["name"] == "fusemap"
     assert compose["volumes"] == {"data": {}, "mapper-state": {}, "coordinator-state": {}}
     router = compose["services"]["router"]

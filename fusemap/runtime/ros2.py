@@ -1,0 +1,289 @@
+"""ROS 2 over zenoh as rmw_zenoh puts it on the wire, and the camera frames a live job is made of.
+
+Key expressions (rmw_zenoh_cpp, ``docs/design.md`` "Topic and Service name mapping to Zenoh key
+expressions" and ``TopicInfo`` in ``rmw_zenoh_cpp/src/detail/liveliness_utils.cpp``; docs/ros2.md
+says which versions)::
+
+    <domain_id>/<fully qualified topic name, leading and trailing '/' removed>/<DDS type name>/<type hash>
+    0/camera/color/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9...
+
+The topic name keeps its inner ``/`` in a data key (only the liveliness tokens under
+``@ros2_lv`` mangle ``/`` to ``%``); the type name is the DDS one (``pkg::msg::dds_::Name_``);
+the hash is REP-2016's ``RIHS01_<sha256>``, which differs between distributions when a message
+definition changes, so :func:`topic_key` matches any hash by default. The payload is the
+message in CDR (little-endian, with its 4-byte encapsulation header), decoded here with
+``rosbags``' typestore; each put carries an attachment (:func:`attachment`: sequence number,
+source timestamp, publisher GID), which a subscriber may ignore.
+
+:class:`FrameAssembler` is the bridge's logic without I/O: feed it decoded messages (colour,
+depth, CameraInfo, poses) and read back the frames they make: colour and depth paired by stamp
+within ``max_difference`` (as TUM's ``associate.py``, nearest first), K from the latest
+CameraInfo, the pose interpolated at the colour stamp (a pose topic, or the tf chain
+``world_frame`` -> ``camera_frame``). A frame waits until a pose at or after its stamp arrives.
+Bad input raises :class:`Refused` naming the topic and the reason (the caller counts it): an
+unknown encoding, a depth image whose size differs from the colour's, no CameraInfo yet, a
+CameraInfo whose K is no camera matrix, a pose that cannot be interpolated.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose
+from fusemap.sequence.errors import SequenceError
+from fusemap.sequence.rosbag import (CAMERA_INFO, IMAGE, ODOMETRY, POSE_STAMPED, PoseTrack, TfTree, _quat,
+                                     _xyz, colour_pixels, depth_metres, frame_name)
+from fusemap.types.frame import Frame
+
+TF = "tf2_msgs/msg/TFMessage"
+#: what the pose topic carries, by the bridge's ``ros2_pose_type``
+POSE_TYPES = {"tf": TF, "pose_stamped": POSE_STAMPED, "odometry": ODOMETRY}
+#: the message types the bridge reads (the router's access control lets the bridge role
+#: subscribe to topics of these types only: fusemap.runtime.access)
+TYPES = (IMAGE, CAMERA_INFO, TF, POSE_STAMPED, ODOMETRY)
+GID_SIZE = 16
+KEEP = 64                       # colour and depth images, pending pairs and pose samples kept
+
+
+class Refused(ValueError):
+    """A message (or a pair) the bridge will not use: its topic and a short reason (a metric
+    label) and what is wrong."""
+
+    def __init__(self, topic: str, reason: str, problem: str):
+        self.topic, self.reason, self.problem = topic, reason, problem
+        super().__init__(f"{topic}: {problem}")
+
+
+def dds_type_name(ros_type: str) -> str:
+    """``sensor_msgs/msg/Image`` -> ``sensor_msgs::msg::dds_::Image_`` (rmw_zenoh's type chunk)."""
+    parts = ros_type.split("/")
+    if len(parts) != 3 or not all(parts):
+        raise ValueError(f"{ros_type!r} is not a ROS 2 type name such as sensor_msgs/msg/Image")
+    package, kind, name = parts
+    return f"{package}::{kind}::dds_::{name}_"
+
+
+def topic_key(domain_id: int, topic: str, ros_type: str, type_hash: str = "*", key_format: str = "rmw_zenoh") -> str:
+    """The key rmw_zenoh publishes ``topic`` (a fully qualified name, ``/camera/color/image_raw``)
+    of ``ros_type`` on in ROS domain ``domain_id``; ``type_hash`` ``*`` matches any hash.
+    ``key_format`` ``ros2dds``: zenoh-bridge-ros2dds's key instead, the topic name alone
+    (``camera/color/image_raw``: no domain, type or hash; its bridge's namespace, if it has one,
+    is part of the name given)."""
+    name = topic.strip("/")
+    if not topic.startswith("/") or not name or "//" in name or any(c in name for c in "*$?#"):
+        raise ValueError(f"{topic!r} is not a fully qualified ROS 2 topic name such as /camera/color/image_raw")
+    if key_format == "ros2dds":
+        return name
+    if key_format != "rmw_zenoh":
+        raise ValueError(f"key format {key_format!r}: rmw_zenoh or ros2dds")
+    if not 0 <= int(domain_id) <= 232:
+        raise ValueError(f"ROS domain id {domain_id} is outside 0..232")
+    return f"{int(domain_id)}/{name}/{dds_type_name(ros_type)}/{type_hash}"
+
+
+def attachment(sequence: int, stamp_ns: int, gid: bytes) -> bytes:
+    """rmw_zenoh's attachment of a put: the sequence number and the source timestamp (ns since
+    the epoch), each int64 little-endian, the GID's length (one byte) and the GID (16 bytes)."""
+    if len(gid) != GID_SIZE:
+        raise ValueError(f"a publisher GID is {GID_SIZE} bytes, not {len(gid)}")
+    return struct.pack("<qqB", int(sequence), int(stamp_ns), GID_SIZE) + bytes(gid)
+
+
+def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
+    """(sequence number, source timestamp ns, GID) of an :func:`attachment`; ValueError otherwise."""
+    if len(data) < 17 or len(data) != 17 + data[16]:
+        raise ValueError(f"an rmw_zenoh attachment is 17 bytes and the GID, not {len(data)} bytes")
+    sequence, stamp = struct.unpack_from("<qq", data)
+    return sequence, stamp, bytes(data[17:])
+
+
+def typestore():
+    """rosbags' typestore of ROS 2 Jazzy's message definitions (the bridge's types are the same
+    in Humble, Jazzy, Kilted and Rolling)."""
+    from rosbags.typesys import Stores, get_typestore  # lazy: rosbags, only the bridge and bags need it
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def stamp_of(msg) -> float:
+    s = msg.header.stamp
+    return int(s.sec) + int(s.nanosec) * 1e-9
+
+
+@dataclass
+class _Colour:
+    stamp: float
+    rgb: np.ndarray
+    frame_id: str
+
+
+@dataclass
+class FrameAssembler:
+    """Camera messages in, frames out (see the module docstring). ``pose_type``: ``tf``,
+    ``pose_stamped`` or ``odometry``; ``camera_frame`` / ``world_frame`` for tf (empty: the
+    colour images' frame id, the tf tree's root above it)."""
+
+    rgb_topic: str
+    depth_topic: str
+    info_topic: str
+    pose_topic: str
+    pose_type: str = "tf"
+    camera_frame: str = ""
+    world_frame: str = ""
+    max_difference: float = 0.02
+    K: np.ndarray | None = None
+    size: tuple[int, int] | None = None                      # the CameraInfo's (width, height), if given
+    colours: deque = field(default_factory=lambda: deque(maxlen=KEEP))
+    depths: deque = field(default_factory=lambda: deque(maxlen=KEEP))
+    pending: deque = field(default_factory=lambda: deque(maxlen=KEEP))   # paired, waiting for a pose
+    poses: deque = field(default_factory=lambda: deque(maxlen=4 * KEEP))  # (stamp, t, q)
+    tf: dict = field(default_factory=dict)                   # (parent, child) -> deque of (stamp, t, q)
+    tf_static: dict = field(default_factory=dict)            # (parent, child) -> (t, q)
+    dropped: int = 0                                         # colour images with no depth image in time
+
+    # -- feeding --------------------------------------------------------------------------------
+
+    def colour(self, msg) -> list[Frame]:
+        try:
+            rgb = colour_pixels(msg)
+        except ValueError as e:
+            raise Refused(self.rgb_topic, _reason(e), f"image {e}") from None
+        self.colours.append(_Colour(stamp_of(msg), rgb, frame_name(str(msg.header.frame_id))))
+        return self._pair()
+
+    def depth(self, msg) -> list[Frame]:
+        try:
+            depth = depth_metres(msg)
+        except ValueError as e:
+            raise Refused(self.depth_topic, _reason(e), f"image {e}") from None
+        self.depths.append((stamp_of(msg), depth))
+        return self._pair()
+
+    def camera_info(self, msg) -> list[Frame]:
+        try:
+            K = check_intrinsics(np.asarray(msg.k, dtype=np.float64).reshape(3, 3))
+        except (GeometryError, ValueError, TypeError) as e:
+            raise Refused(self.info_topic, "bad_camera_info", f"CameraInfo K is not a camera matrix: {e}") from None
+        self.K = K
+        self.size = (int(msg.width), int(msg.height)) if int(msg.width) and int(msg.height) else None
+        return self._resolve()
+
+    def pose(self, msg, topic: str | None = None) -> list[Frame]:
+        """A pose message: PoseStamped, Odometry, or a TFMessage (``topic`` ``/tf_static`` for
+        the static ones)."""
+        if self.pose_type == "tf":
+            static = topic == "/tf_static"
+            for tr in msg.transforms:
+                edge = (frame_name(str(tr.header.frame_id)), frame_name(str(tr.child_frame_id)))
+                sample = (_xyz(tr.transform.translation), _quat(tr.transform.rotation))
+                if static:
+                    self.tf_static[edge] = sample
+                else:
+                    self.tf.setdefault(edge, deque(maxlen=4 * KEEP)).append((stamp_of(tr), *sample))
+        else:
+            pose = msg.pose.pose if self.pose_type == "odometry" else msg.pose
+            self.poses.append((stamp_of(msg), _xyz(pose.position), _quat(pose.orientation)))
+        return self._resolve()
+
+    # -- pairing --------------------------------------------------------------------------------
+
+    def _pair(self) -> list[Frame]:
+        """Pair each colour image with the nearest depth image within ``max_difference``; a
+        colour image older than the newest depth by more than that finds none and is dropped."""
+        while self.colours and self.depths:
+            c = self.colours[0]
+            best = min(range(len(self.depths)), key=lambda k: abs(self.depths[k][0] - c.stamp))
+            ds, depth = self.depths[best]
+            if abs(ds - c.stamp) <= self.max_difference:
+                self.colours.popleft()
+                for _ in range(best + 1):                # depth images up to the one used are spent
+                    self.depths.popleft()
+                if depth.shape != c.rgb.shape[:2]:
+                    raise Refused(self.depth_topic, "depth_size",
+                                  f"depth image at {ds:.6f} is {depth.shape[1]}x{depth.shape[0]}, the colour "
+                                  f"image it pairs with ({self.rgb_topic} at {c.stamp:.6f}) is "
+                                  f"{c.rgb.shape[1]}x{c.rgb.shape[0]}; depth must be registered to colour")
+                self.pending.append((c, depth))
+            elif self.depths[-1][0] > c.stamp + self.max_difference:
+                self.colours.popleft()                   # no depth will come for it
+                self.dropped += 1
+            else:
+                break
+        return self._resolve()
+
+    def _resolve(self) -> list[Frame]:
+        """The pending pairs whose pose is known, as frames (seq 0: the caller numbers them)."""
+        out = []
+        while self.pending:
+            c, depth = self.pending[0]
+            if self.K is None:
+                self.pending.popleft()
+                raise Refused(self.info_topic, "no_camera_info",
+                              f"no CameraInfo yet: the colour image at {c.stamp:.6f} is dropped")
+            if self.size is not None and self.size != (c.rgb.shape[1], c.rgb.shape[0]):
+                self.pending.popleft()
+                raise Refused(self.rgb_topic, "image_size",
+                              f"image at {c.stamp:.6f} is {c.rgb.shape[1]}x{c.rgb.shape[0]}, its CameraInfo "
+                              f"({self.info_topic}) says {self.size[0]}x{self.size[1]}")
+            T = self._pose_at(c)
+            if T is None:
+                break                                    # the pose after it has not come yet
+            self.pending.popleft()
+            if T is False:
+                raise Refused(self.pose_topic, "no_pose", f"no pose at or before {c.stamp:.6f}: the frame is dropped")
+            out.append(Frame(seq=0, stamp=c.stamp, rgb=c.rgb, depth=depth, K=np.array(self.K), T_map_cam=T))
+        return out
+
+    def _pose_at(self, c: _Colour):
+        """T_world_camera at the colour stamp; None: not yet known; False: never will be."""
+        try:
+            if self.pose_type != "tf":
+                return self._interpolated(self.poses, c.stamp, self.pose_topic)
+            return self._tf_at(c)
+        except SequenceError as e:
+            raise Refused(self.pose_topic, "bad_pose", e.problem) from None
+        except GeometryError as e:
+            raise Refused(self.pose_topic, "bad_pose", f"pose at {c.stamp:.6f}: {e}") from None
+
+    @staticmethod
+    def _track(samples, where: str) -> PoseTrack:
+        s, t, q = zip(*samples)
+        return PoseTrack(s, t, q, where)
+
+    def _interpolated(self, samples, stamp: float, where: str):
+        if not samples or samples[-1][0] < stamp:
+            return None
+        if samples[0][0] > stamp:
+            return False
+        T, valid = self._track(samples, where).at([stamp])
+        return check_pose(T[0]) if valid[0] else False
+
+    def _tf_at(self, c: _Colour):
+        edges = {}
+        for edge, (t, q) in self.tf_static.items():
+            edges[edge] = PoseTrack([0.0], [t], [q], f"/tf_static {edge[0]} -> {edge[1]}", static=True)
+        for edge, samples in self.tf.items():
+            if samples[-1][0] < c.stamp:
+                return None                              # an edge not yet known at this stamp
+            edges[edge] = self._track(samples, f"/tf {edge[0]} -> {edge[1]}")
+        if not edges:
+            return None
+        tree = TfTree(edges, "tf")
+        camera = frame_name(self.camera_frame) or c.frame_id
+        if not camera:
+            raise SequenceError(None, f"the images on {self.rgb_topic} carry no frame_id: set the camera frame")
+        if camera not in tree.frames():
+            return None
+        world = frame_name(self.world_frame) or tree.root(camera)
+        if world not in tree.frames():
+            return None
+        T, valid = tree.chain(world, camera, [c.stamp])
+        return check_pose(T[0]) if valid[0] else False
+
+
+def _reason(error: ValueError) -> str:
+    return "encoding" if "encoding" in str(error) else "bad_image"

@@ -1,0 +1,150 @@
+"""rmw_zenoh's key format and attachment (fusemap/runtime/ros2.py) against rmw_zenoh's own
+documented examples, and the frame assembler without a bus: colour and depth paired by stamp,
+the pose interpolated (PoseStamped, tf chains with static edges), bad input refused naming
+the topic and the reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from fusemap.runtime.ros2 import (FrameAssembler, Refused, attachment, dds_type_name,  # noqa: E402
+                                  parse_attachment, topic_key, typestore)
+
+TS = typestore()
+K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+
+
+def test_the_topic_key_is_rmw_zenohs_documented_example():
+    # rmw_zenoh docs/design.md: "chatter" with ROS_DOMAIN_ID=0, and under the /robot1 namespace
+    chatter = "0/chatter/std_msgs::msg::dds_::String_/RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
+    assert topic_key(0, "/chatter", "std_msgs/msg/String", TS.hash_rihs01("std_msgs/msg/String")) == chatter
+    assert topic_key(0, "/robot1/chatter", "std_msgs/msg/String", "H") == "0/robot1/chatter/std_msgs::msg::dds_::String_/H"
+    assert topic_key(2, "/camera/color/image_raw", "sensor_msgs/msg/Image") == \
+        "2/camera/color/image_raw/sensor_msgs::msg::dds_::Image_/*"
+    assert topic_key(0, "/camera/color/image_raw", "sensor_msgs/msg/Image", key_format="ros2dds") == "camera/color/image_raw"
+    assert dds_type_name("tf2_msgs/msg/TFMessage") == "tf2_msgs::msg::dds_::TFMessage_"
+    for bad in ("chatter", "/", "/a//b", "/a/*"):
+        with pytest.raises(ValueError):
+            topic_key(0, bad, "std_msgs/msg/String")
+    with pytest.raises(ValueError):
+        topic_key(233, "/chatter", "std_msgs/msg/String")
+
+
+def test_the_attachment_is_sequence_timestamp_and_gid_little_endian():
+    gid = bytes(range(16))
+    a = attachment(7, 1_718_000_000_123_456_789, gid)
+    assert len(a) == 33 and a[:8] == (7).to_bytes(8, "little") and a[16] == 16 and a[17:] == gid
+    assert parse_attachment(a) == (7, 1_718_000_000_123_456_789, gid)
+    with pytest.raises(ValueError):
+        parse_attachment(a[:20])
+
+
+def header(stamp, frame_id="cam"):
+    sec = int(np.floor(stamp))
+    return TS.types["std_msgs/msg/Header"](
+        stamp=TS.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id=frame_id)
+
+
+def image(stamp, pixels, encoding):
+    pixels = np.ascontiguousarray(pixels)
+    h, w = pixels.shape[:2]
+    return TS.types["sensor_msgs/msg/Image"](header=header(stamp), height=h, width=w, encoding=encoding,
+                                             is_bigendian=0, step=pixels.nbytes // h,
+                                             data=pixels.view(np.uint8).reshape(-1))
+
+
+def info(k=K, w=8, h=6):
+    ROI = TS.types["sensor_msgs/msg/RegionOfInterest"]
+    return TS.types["sensor_msgs/msg/CameraInfo"](
+        header=header(0.0), height=h, width=w, distortion_model="plumb_bob", d=np.zeros(5),
+        k=np.asarray(k, float).reshape(-1), r=np.eye(3).reshape(-1), p=np.zeros(12), binning_x=0, binning_y=0,
+        roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+
+
+def pose(stamp, x):
+    T = TS.types
+    return T["geometry_msgs/msg/PoseStamped"](header=header(stamp, "map"), pose=T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=x, y=0.0, z=0.0),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+
+
+def tf(stamp, parent, child, x):
+    T = TS.types
+    tr = T["geometry_msgs/msg/TransformStamped"](
+        header=header(stamp, parent), child_frame_id=child, transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=x, y=0.0, z=0.0),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+    return T["tf2_msgs/msg/TFMessage"](transforms=[tr])
+
+
+def roundtrip(msg, msgtype):
+    return TS.deserialize_cdr(TS.serialize_cdr(msg, msgtype), msgtype)
+
+
+RGB = np.arange(6 * 8 * 3, dtype=np.uint8).reshape(6, 8, 3)
+MM = np.full((6, 8), 1500, np.uint16)
+
+
+def assembler(**kw):
+    return FrameAssembler("/rgb", "/depth", "/info", kw.pop("pose_topic", "/pose"), **kw)
+
+
+def test_colour_and_depth_pair_by_stamp_and_the_pose_is_interpolated_at_the_colour_stamp():
+    a = assembler(pose_type="pose_stamped")
+    assert a.camera_info(roundtrip(info(), "sensor_msgs/msg/CameraInfo")) == []
+    assert a.pose(pose(10.0, 0.0)) == []
+    assert a.colour(image(10.5, RGB[:, :, ::-1], "bgr8")) == []
+    assert a.depth(image(10.49, MM, "16UC1")) == []                  # paired, waiting for a pose after 10.5
+    (frame,) = a.pose(pose(11.0, 1.0))
+    assert frame.stamp == pytest.approx(10.5) and np.array_equal(frame.rgb, RGB)
+    assert np.allclose(frame.depth, 1.5) and np.allclose(frame.K, K)
+    assert frame.T_map_cam[0, 3] == pytest.approx(0.5)
+    # a colour image whose depth never comes within 0.02 s is dropped once a later depth shows it
+    assert a.colour(image(10.6, RGB, "rgb8")) == [] and a.depth(image(10.7, MM, "16UC1")) == []
+    assert a.dropped == 1 and not a.colours
+
+
+def test_tf_chains_with_static_edges_give_the_pose():
+    a = assembler(pose_type="tf", pose_topic="/tf", world_frame="map")
+    a.camera_info(info())
+    a.pose(tf(0.0, "base", "cam", 0.25), "/tf_static")
+    a.pose(tf(1.0, "map", "base", 0.0), "/tf")
+    a.colour(image(1.5, RGB, "rgb8"))
+    assert a.depth(image(1.5, MM, "16UC1")) == []
+    (frame,) = a.pose(tf(2.0, "map", "base", 1.0), "/tf")
+    assert frame.T_map_cam[0, 3] == pytest.approx(0.75)
+
+
+@pytest.mark.parametrize("feed,topic,reason", [
+    (lambda a: a.colour(image(1.0, RGB[:, :, :2].copy(), "yuv422")), "/rgb", "encoding"),
+    (lambda a: a.depth(image(1.0, MM.astype(np.float64), "64FC1")), "/depth", "encoding"),
+    (lambda a: (a.colour(image(1.0, RGB, "rgb8")), a.depth(image(1.0, MM[:3].copy(), "16UC1"))), "/depth", "depth_size"),
+    (lambda a: a.camera_info(info(k=np.zeros((3, 3)))), "/info", "bad_camera_info"),
+])
+def test_bad_input_is_refused_naming_the_topic_and_the_reason(feed, topic, reason):
+    a = assembler(pose_type="pose_stamped")
+    with pytest.raises(Refused) as e:
+        feed(a)
+    assert (e.value.topic, e.value.reason) == (topic, reason)
+
+
+def test_a_frame_before_any_camera_info_or_any_pose_is_refused():
+    a = assembler(pose_type="pose_stamped")
+    a.colour(image(1.0, RGB, "rgb8"))
+    with pytest.raises(Refused) as e:
+        a.depth(image(1.0, MM, "16UC1"))
+    assert e.value.reason == "no_camera_info" and not a.pending
+    a.camera_info(info())
+    a.pose(pose(2.0, 0.0))
+    a.colour(image(1.5, RGB, "rgb8"))
+    with pytest.raises(Refused) as e:
+        a.depth(image(1.5, MM, "16UC1"))
+    assert e.value.reason == "no_pose"
+    a.camera_info(info(w=16, h=12))                                 # the images are 8x6
+    a.colour(image(1.9, RGB, "rgb8"))
+    with pytest.raises(Refused) as e:
+        a.depth(image(1.9, MM, "16UC1"))
+    assert e.value.reason == "image_size"
