@@ -60,7 +60,10 @@ def register(sub) -> None:
     job.add_argument("--mode", default="fused+propsel", choices=MODES,
                      help="the pipeline mode (default: %(default)s)")
     job.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                     help="source option (seed=1, frames=60, size=320x240, time=night); repeat for more")
+                     help="source option (seed=1, frames=60, size=320x240, time=night, pose_noise=odometry); repeat for more")
+    job.add_argument("--poses", default=None, choices=("recording", "odometry"),
+                     help="the frames' poses: the recording's, or estimated by RGB-D odometry from the first "
+                          "frame's (options.poses; default: recording)")
     job.add_argument("--out", default=None, metavar="DIR",
                      help="folder for results.json, map.png (the map over the ground truth), map.ply and map.glb")
     job.add_argument("--rerun", default=None, metavar="FILE.rrd",
@@ -279,6 +282,8 @@ def _report(job: JobDetail, api: Client, scores: Evaluation | None, files: list[
 def run_job(args) -> int:
     try:
         options = dict(_option(o) for o in args.option)
+        if args.poses is not None:
+            options["poses"] = args.poses
         settings = load(ClientSettings)
     except ValueError as e:
         return _fail(str(e))

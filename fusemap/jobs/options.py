@@ -6,7 +6,8 @@ before it asks), and the coordinator checks every :class:`proto.JobCommand` it i
 (:func:`check_request`), so a job created on the bus is held to the same rules, refused with the
 same words. A value that breaks a rule is a ``bad_value`` error (the API answers 400 naming the
 field); a value of the wrong JSON type keeps pydantic's error (422). What depends on the source
-(``seed``, ``frames``, ``size`` and ``time`` only for a synthetic scene) is :func:`check_request`'s.
+(``seed``, ``frames``, ``size``, ``time`` and ``pose_noise`` only for a synthetic scene, ``reader`` only
+for a recorded sequence, ``poses`` not for a live job) is :func:`check_request`'s.
 """
 
 from __future__ import annotations
@@ -198,8 +199,9 @@ SIZE_PATTERN = (r"^(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-8][0-9]{2}|19[01][0-9]|1
 
 
 class JobOptions(_Request):
-    """A job's options: ``window`` and ``fusion`` for every source; ``seed``, ``frames``, ``size``
-    and ``time`` for a synthetic scene only."""
+    """A job's options: ``window`` and ``fusion`` for every source; ``reader`` for a recorded
+    sequence only; ``seed``, ``frames``, ``size``, ``time`` and ``pose_noise`` for a synthetic
+    scene only; ``poses`` for a sequence or a synthetic scene (a live job's poses are its bridge's)."""
 
     window: json_int(1, 64, "must be an integer from 1 to 64 (frames in flight)") = Field(
         None, description="frames in flight (sent, not yet fused); default FUSEMAP_JOB_WINDOW")
@@ -214,6 +216,13 @@ class JobOptions(_Request):
         None, description="synthetic scene: WIDTHxHEIGHT, each at least 16, at most 1920x1440 (320x240)")
     time: Annotated[TimeOfDay, rule("must be 'day' or 'night'")] = Field(
         None, description="synthetic scene: day or night (default: by variation)")
+    poses: Annotated[Literal["recording", "odometry"], rule("must be 'recording' or 'odometry'")] = Field(
+        None, description="sequence or synthetic scene: the frames' poses, the recording's (or the scene's reported "
+                          "ones) or estimated from the images by RGB-D odometry, starting at the first frame's "
+                          "recorded pose (recording); a live job's poses are its bridge's")
+    pose_noise: Annotated[Literal["none", "odometry"], rule("must be 'none' or 'odometry'")] = Field(
+        None, description="synthetic scene: the poses reported with the true images, the true ones or those a "
+                          "robot's odometry would report, drifting (none; fusemap.sim.pose_noise)")
 
     @model_validator(mode="before")
     @classmethod
@@ -226,8 +235,9 @@ class JobOptions(_Request):
         return self.model_dump(mode="json", exclude_unset=True)
 
 
-SYNTHETIC_OPTIONS = frozenset({"seed", "frames", "size", "time"})     # what only a synthetic scene takes
+SYNTHETIC_OPTIONS = frozenset({"seed", "frames", "size", "time", "pose_noise"})   # what only a synthetic scene takes
 SEQUENCE_OPTIONS = frozenset({"reader"})                              # what only a recorded sequence takes
+RECORDED_OPTIONS = frozenset({"poses"})                               # what a live job does not take
 SOURCE_HELP = "must be a scene name (office:2), a sequence path under the data root, or 'live'"
 
 
@@ -269,8 +279,12 @@ def check_request(source: str, mode: str, options: dict) -> SourceKind:
     fusion_mode = options.get("fusion", {}).get("mode")
     if fusion_mode is not None and fusion_mode != mode:
         raise BadRequest("options.fusion.mode", f"when given, must be the job's mode ({mode!r}), not {fusion_mode!r}")
+    if kind is SourceKind.LIVE and "poses" in checked.model_fields_set:
+        raise BadRequest("options.poses", "a live job's poses are its bridge's (each frame's T_map_cam); "
+                                          "poses applies to sequence and synthetic jobs")
     foreign = ((SEQUENCE_OPTIONS if kind is not SourceKind.SEQUENCE else frozenset())
-               | (SYNTHETIC_OPTIONS if kind is not SourceKind.SYNTHETIC else frozenset()))
+               | (SYNTHETIC_OPTIONS if kind is not SourceKind.SYNTHETIC else frozenset())
+               | (RECORDED_OPTIONS if kind is SourceKind.LIVE else frozenset()))
     given = sorted(foreign & set(checked.model_fields_set))
     if given:
         raise BadRequest("options", f"unknown option(s) {given}; {kind.value} sources take "

@@ -26,6 +26,7 @@ from fusemap.sim.layout import Placed, Room
 from fusemap.sim.mesh import Mesh, box, merge
 from fusemap.sim.render import Light, Renderer
 from fusemap.sim.clutter import add_clutter
+from fusemap.sim.pose_noise import POSE_NOISE, drift_poses
 from fusemap.sim.sensor import check_look
 from fusemap.sim.scenes import FURNISH, SceneName, new_room, parse_scene, scene_rng
 from fusemap.sim.trajectory import default_frame_count, passive_trajectory
@@ -153,6 +154,17 @@ class World:
         n = self.default_frame_count() if n_frames is None else int(n_frames)
         return passive_trajectory(self.room.path_radii, n, scene_rng(self.scene, self.seed, "trajectory"))
 
+    def reported_trajectory(self, n_frames: int | None = None, pose_noise: str = "none") -> np.ndarray:
+        """The poses (n, 4, 4) a robot driving the trajectory reports: the true ones
+        (``"none"``), or its odometry's, drifting (``"odometry"``: fusemap.sim.pose_noise, drawn
+        from this world's ``pose_noise`` stream, so the same for the same scene and seed)."""
+        if pose_noise not in POSE_NOISE:
+            raise ValueError(f"pose noise must be one of {POSE_NOISE}, got {pose_noise!r}")
+        poses, _ = self.trajectory(n_frames)
+        if pose_noise == "none":
+            return poses
+        return drift_poses(poses, scene_rng(self.scene, self.seed, "pose_noise"))
+
     @cached_property
     def renderer(self) -> Renderer:
         parts, tri_instance, tri_material, materials = [], [], [], []
@@ -195,14 +207,17 @@ class World:
         flow = (uv_i[0] - uv_j[0]) * check_look(self.sensor).exposure / dt
         return float(flow[0]), float(flow[1])
 
-    def frames(self, n_frames: int | None = None, width: int = DEFAULT_SIZE[0], height: int = DEFAULT_SIZE[1]) -> Iterator[Frame]:
-        """Render the passive trajectory frame by frame."""
+    def frames(self, n_frames: int | None = None, width: int = DEFAULT_SIZE[0], height: int = DEFAULT_SIZE[1],
+               pose_noise: str = "none") -> Iterator[Frame]:
+        """Render the passive trajectory frame by frame. The images are rendered from the true
+        poses; each frame's ``T_map_cam`` is the reported one (:meth:`reported_trajectory`)."""
         if width < 16 or height < 16:
             raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
         poses, stamps = self.trajectory(n_frames)
+        reported = self.reported_trajectory(len(poses), pose_noise)
         K = self.intrinsics(width, height)
         for i, (T, stamp) in enumerate(zip(poses, stamps)):
             motion = self.exposure_motion(poses, stamps, i, K) if self.sensor != "render" else (0.0, 0.0)
             out = self.render(T, width, height, i, motion)
-            yield Frame(seq=i, stamp=float(stamp), rgb=out.rgb, depth=out.depth, K=K, T_map_cam=T,
+            yield Frame(seq=i, stamp=float(stamp), rgb=out.rgb, depth=out.depth, K=K, T_map_cam=reported[i],
                         instance=out.instance, semantic=out.semantic)

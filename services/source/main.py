@@ -66,7 +66,9 @@ import numpy as np
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
 from fusemap.sequence import OutsideRoot, SequenceError, UnknownReaderOption, open_sequence
+from fusemap.sequence.odometry import OdometrySequence, ReposedSequence
 from fusemap.sim.generate import GenerationCancelled, generate_sequence
+from fusemap.sim.pose_noise import POSE_NOISE
 from fusemap.sim.scenes import parse_scene
 from fusemap.sim.world import World
 from fusemap.runtime.service import Service, run_service
@@ -75,7 +77,8 @@ from fusemap.runtime.wire import frame_message, job_control
 from fusemap.types.units import parse_size
 from proto import ErrorReply, FrameError, FusedProgress, ProtoError, SourceRequest, SourceStatus, keys
 
-SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time", "window", "fusion"}
+SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time", "window", "fusion", "poses", "pose_noise"}
+POSES = ("recording", "odometry")        # options.poses: the recording's, or RGB-D odometry's (fusemap.sequence.odometry)
 DEFAULT_SIZE = "320x240"         # a scene's frame size when the job names none
 KEEP_ENDED = 256                 # ended streams kept to answer status queries
 REPUBLISH_AFTER = 5.0            # seconds a full window waits with nothing fused before its frames go out again
@@ -151,6 +154,7 @@ class Stream:
     # sender waits on it for the window to free, instead of polling
     changed: threading.Condition = field(default_factory=threading.Condition)
     resends: list = field(default_factory=list)  # the re-sends under way
+    poses: list | None = None                    # with options.poses "odometry": the poses streamed, for re-sends
 
     def wake(self) -> None:
         with self.changed:
@@ -200,6 +204,9 @@ def check_synthetic(request: SourceRequest, max_pixels: int | None = None) -> tu
         raise Refused("bad_request", "options.size", str(e)) from None
     if "time" in o and o["time"] not in ("day", "night"):
         raise Refused("bad_request", "options.time", "must be 'day' or 'night'")
+    if "pose_noise" in o and o["pose_noise"] not in POSE_NOISE:
+        raise Refused("bad_request", "options.pose_noise", "must be 'none' or 'odometry'")
+    check_poses(o)
     # the default frame count is the room's loop length: the layout only (tens of ms), no rendering
     frames = o["frames"] if "frames" in o else World.build(request.source, o.get("seed", 0),
                                                            o.get("time")).default_frame_count()
@@ -207,6 +214,26 @@ def check_synthetic(request: SourceRequest, max_pixels: int | None = None) -> tu
         where = "options.frames" if "frames" in o else "options.size" if "size" in o else "source"
         check_pixels(frames, *size, max_pixels, where, request.source)
     return frames, size
+
+
+def check_poses(options: dict) -> None:
+    """Refused(bad_request, ``options.poses``) unless it is absent, "recording" or "odometry"."""
+    if "poses" in options and options["poses"] not in POSES:
+        raise Refused("bad_request", "options.poses", "must be 'recording' or 'odometry'")
+
+
+def with_poses(request: SourceRequest, seq, poses: list | None = None):
+    """The job's frames with the poses its options ask for: a synthetic scene's reported ones
+    drifting (``pose_noise: "odometry"``), then, with ``poses: "odometry"``, RGB-D odometry's
+    from the first frame's reported pose on (``poses``: those an earlier stream of the job
+    estimated, so a re-send gives the frames the poses they had)."""
+    o = request.options
+    if request.kind == "synthetic" and o.get("pose_noise", "none") != "none":
+        world = World.build(request.source, o.get("seed", 0), o.get("time"))
+        seq = ReposedSequence(seq, world.reported_trajectory(len(seq), o["pose_noise"]))
+    if o.get("poses", "recording") == "odometry":
+        seq = ReposedSequence(seq, poses) if poses is not None and len(poses) == len(seq) else OdometrySequence(seq)
+    return seq
 
 
 class SourceService(Service):
@@ -274,6 +301,7 @@ class SourceService(Service):
     def _open(self, request: SourceRequest) -> Stream:
         """A new stream, its request checked (and a sequence opened); Refused otherwise."""
         stream = Stream(request)
+        check_poses(request.options)
         if request.kind == "synthetic":
             stream.frames_total, _ = check_synthetic(request, self.max_pixels)
             return stream
@@ -359,14 +387,17 @@ class SourceService(Service):
             if stream.sequence is None:
                 stream.path = self._synthetic(request, lambda: stream.cancel.is_set() or self.stopped.is_set())
                 stream.sequence = open_sequence(stream.path, within=self.data_root)
-            seq = stream.sequence
+            seq = with_poses(request, stream.sequence)
             stream.frames_total = len(seq)
             stream.ground_truth = seq.ground_truth
             if stream.cancel.is_set():
                 raise Cancelled()
             stream.state = "streaming"
             self._announce(stream)
-            if not self._send_frames(stream, seq):
+            sent = self._send_frames(stream, seq)
+            if isinstance(seq, OdometrySequence):
+                stream.poses = seq.poses
+            if not sent:
                 raise Cancelled()
             self.metrics.inc("jobs_streamed_total", help="jobs streamed to their end")
             self._finish(stream, "ended")
@@ -487,13 +518,15 @@ class SourceService(Service):
 
     def _resend_source(self, stream: Stream, resend: Resend):
         """The source to re-send from: the one the request opened, the sequence, or the cache."""
-        if resend.sequence is not None:
-            return resend.sequence
         request = resend.request
-        if request.kind == "synthetic":
+        if resend.sequence is not None:
+            seq = resend.sequence
+        elif request.kind == "synthetic":
             path = self._synthetic(request, lambda: resend.cancel.is_set() or self.stopped.is_set())
-            return open_sequence(path, within=self.data_root)
-        return self._open_sequence(self._resolve(request.source), request.options.get("reader"))
+            seq = open_sequence(path, within=self.data_root)
+        else:
+            seq = self._open_sequence(self._resolve(request.source), request.options.get("reader"))
+        return with_poses(request, seq, stream.poses)
 
     def _run_resend(self, stream: Stream, resend: Resend) -> None:
         request, sent = resend.request, 0

@@ -1,0 +1,182 @@
+"""Poses from RGB-D odometry (fusemap.sequence.odometry), measured as the field does: ATE RMSE
+(after a rigid Umeyama alignment, no scale) and RPE (translation and rotation over 1 s, TUM's
+convention) against the ground truth, with ``evo`` when it is installed (requirements-train.txt)
+and with our own Umeyama ATE always (the two printed side by side as a cross-check); then the
+map's OMQ on the synthetic test scenes with the true, the noisy (fusemap.sim.pose_noise) and
+the odometry-corrected poses.
+
+    python bench/bench_odometry.py [--sequence /work/data/rgbd_dataset_freiburg1_rpy] [--first-half]
+                                   [--step 1] [--split test] [--scenes miniroom:5 ...] [--frames 60]
+                                   [--dense 4] [--size 320x240] [--no-omq] [--no-tum]
+
+TUM: every ``--step``-th frame of the whole sequence (``--first-half``: the first half, where
+parameters are chosen). Synthetic: each scene's loop rendered at ``--dense`` times ``--frames``
+frames for the odometry (it needs small steps), every ``--dense``-th frame mapped (day).
+Choose nothing on the test split (variation 5) or the second half of fr1_rpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+from machine import describe  # noqa: E402
+from fusemap.sequence import open_sequence  # noqa: E402
+from fusemap.sequence.odometry import RgbdOdometry  # noqa: E402
+from fusemap.sim.dataset import split_scenes  # noqa: E402
+from fusemap.sim.world import World  # noqa: E402
+from fusemap.types.frame import Frame  # noqa: E402
+from fusemap.types.units import parse_size  # noqa: E402
+
+TUM_DEFAULT = Path("/work/data/rgbd_dataset_freiburg1_rpy")
+
+
+def umeyama(src, dst) -> tuple[np.ndarray, np.ndarray]:
+    """R (3, 3), t (3,) minimising |R src + t - dst| over the rows of src, dst (n, 3) (no scale)."""
+    ms, md = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((dst - md).T @ (src - ms) / len(src))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    return R, md - R @ ms
+
+
+def ate_rmse(est, gt) -> float:
+    """Absolute trajectory error (m), RMSE of the positions after rigid alignment."""
+    R, t = umeyama(est[:, :3, 3], gt[:, :3, 3])
+    return float(np.sqrt(np.mean(np.sum((est[:, :3, 3] @ R.T + t - gt[:, :3, 3]) ** 2, axis=1))))
+
+
+def rpe(est, gt, stamps, delta: float = 1.0) -> tuple[float, float]:
+    """Relative pose error over ``delta`` seconds: RMSE translation (m) and rotation (deg)."""
+    j = np.searchsorted(stamps, stamps + delta)
+    i = np.nonzero(j < len(stamps))[0]
+    if not len(i):
+        return float("nan"), float("nan")
+    j = j[i]
+    e = np.einsum("nij,njk->nik", np.linalg.inv(np.einsum("nij,njk->nik", np.linalg.inv(gt[i]), gt[j])),
+                  np.einsum("nij,njk->nik", np.linalg.inv(est[i]), est[j]))
+    ang = np.degrees(np.arccos(np.clip((np.trace(e[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return float(np.sqrt(np.mean(np.sum(e[:, :3, 3] ** 2, axis=1)))), float(np.sqrt(np.mean(ang ** 2)))
+
+
+def evo_numbers(est, gt, stamps):
+    """(ATE RMSE, RPE translation RMSE over 1 s) by evo, or None when evo is not installed."""
+    try:
+        from evo.core import metrics, sync  # noqa: F401
+        from evo.core.trajectory import PoseTrajectory3D
+    except ImportError:
+        return None
+    a = PoseTrajectory3D(poses_se3=list(gt), timestamps=stamps)
+    b = PoseTrajectory3D(poses_se3=list(est), timestamps=stamps)
+    b.align(a, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((a, b))
+    rel = metrics.RPE(metrics.PoseRelation.translation_part, delta=1.0, delta_unit=metrics.Unit.seconds,
+                      all_pairs=False)
+    rel.process_data((a, b))
+    return ape.get_statistic(metrics.StatisticsType.rmse), rel.get_statistic(metrics.StatisticsType.rmse)
+
+
+def run_tum(args) -> None:
+    seq = open_sequence(args.sequence)
+    n = len(seq) // 2 if args.first_half else len(seq)
+    track = RgbdOdometry()
+    est, gt, stamps = [], [], []
+    t0 = time.perf_counter()
+    for i in range(0, n, args.step):
+        f = seq.frame(i)
+        est.append(track.track(f))
+        gt.append(f.T_map_cam)
+        stamps.append(f.stamp)
+    secs = time.perf_counter() - t0
+    est, gt, stamps = np.array(est), np.array(gt), np.array(stamps)
+    rt, rr = rpe(est, gt, stamps)
+    ev = evo_numbers(est, gt, stamps)
+    part = "first half" if args.first_half else "whole sequence"
+    print(f"\nTUM {seq.name} ({part}, every {args.step}. frame: {len(est)} of {len(seq)} frames; "
+          f"{1000 * secs / len(est):.0f} ms a frame)")
+    print(f"  ATE RMSE {ate_rmse(est, gt):.4f} m   RPE (1 s) {rt:.4f} m, {rr:.2f} deg   "
+          f"keyframes {track.keyframes}, fallbacks {track.fallbacks}, lost {track.lost}")
+    print("  evo: " + ("not installed" if ev is None else f"ATE RMSE {ev[0]:.4f} m, RPE (1 s) {ev[1]:.4f} m"))
+
+
+def run_scene(args, scene: str, pipe) -> dict:
+    world = World.build(scene, 0, "day")
+    dense = args.frames * args.dense
+    poses, stamps = world.trajectory(dense)
+    noisy = world.reported_trajectory(dense, "odometry")
+    K = world.intrinsics(args.width, args.height)
+    track = RgbdOdometry()
+    est, mapped = [], {"true": [], "noisy": [], "odometry": []}
+    for i in range(dense):
+        out = world.render(poses[i], args.width, args.height, i)
+        f = Frame(seq=i, stamp=float(stamps[i]), rgb=out.rgb, depth=out.depth, K=K, T_map_cam=noisy[i],
+                  instance=out.instance, semantic=out.semantic)
+        est.append(track.track(f))                      # corrects the noisy recording from its first pose on
+        if i % args.dense == 0:
+            for name, T in (("true", poses[i]), ("noisy", noisy[i]), ("odometry", est[-1])):
+                mapped[name].append(Frame(seq=i // args.dense, stamp=f.stamp, rgb=f.rgb, depth=f.depth, K=K,
+                                          T_map_cam=np.array(T), instance=f.instance, semantic=f.semantic))
+    est = np.array(est)
+    row = {"scene": scene, "ate_noisy": ate_rmse(noisy, poses), "ate_odometry": ate_rmse(est, poses),
+           "rpe_odometry": rpe(est, poses, stamps)[0], "lost": track.lost}
+    if pipe is not None:
+        from fusemap.eval import evaluate
+        gt = world.ground_truth()
+        for name, frames in mapped.items():
+            res = pipe.run(frames, job=f"{scene}:{name}")
+            row[f"omq_{name}"] = evaluate(res["fused+propsel"].map.object_map(), gt).OMQ
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sequence", type=Path, default=TUM_DEFAULT)
+    ap.add_argument("--first-half", action="store_true")
+    ap.add_argument("--step", type=int, default=1)
+    ap.add_argument("--split", default="test", choices=("val", "test"))
+    ap.add_argument("--scenes", nargs="+", default=None)
+    ap.add_argument("--frames", type=int, default=60, help="frames mapped per scene")
+    ap.add_argument("--dense", type=int, default=4, help="odometry frames per mapped frame")
+    ap.add_argument("--size", default="320x240")
+    ap.add_argument("--no-omq", action="store_true")
+    ap.add_argument("--no-tum", action="store_true")
+    ap.add_argument("--no-synthetic", action="store_true")
+    args = ap.parse_args(argv)
+    args.width, args.height = parse_size(args.size)
+    print(f"machine: {describe()}")
+    if not args.no_tum:
+        if args.sequence.exists():
+            run_tum(args)
+        else:
+            print(f"\nno TUM sequence at {args.sequence} (download fr1_rpy from TUM and pass --sequence)")
+    if args.no_synthetic:
+        return 0
+    pipe = None
+    if not args.no_omq:
+        from choose_models import chosen_models
+        from fusemap.pipeline import Pipeline
+        ns = argparse.Namespace(model_2d=None, model_2d_kind=None, model_3d=None)
+        pipe = Pipeline(modes=["fused+propsel"], **chosen_models(ns))
+    scenes = args.scenes or split_scenes(args.split)
+    print(f"\nsynthetic {args.split} scenes, day, {args.frames * args.dense} frames of odometry, every {args.dense}. "
+          f"mapped, {args.width}x{args.height}")
+    print(f"{'scene':12s} {'ATE noisy':>10s} {'ATE odo':>10s} {'RPE odo':>10s} {'lost':>5s}"
+          + ("" if pipe is None else f" {'OMQ true':>9s} {'OMQ noisy':>9s} {'OMQ odo':>9s}"))
+    for scene in scenes:
+        r = run_scene(args, scene, pipe)
+        print(f"{scene:12s} {r['ate_noisy']:10.4f} {r['ate_odometry']:10.4f} {r['rpe_odometry']:10.4f} {r['lost']:5d}"
+              + ("" if pipe is None else f" {r['omq_true']:9.3f} {r['omq_noisy']:9.3f} {r['omq_odometry']:9.3f}"),
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

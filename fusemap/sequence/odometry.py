@@ -1,0 +1,238 @@
+"""Poses from the images: RGB-D odometry for a recording that has no poses, or bad ones.
+
+    track = RgbdOdometry()                       # one per stream of frames
+    for frame in frames:
+        posed = track(frame)                     # the same frame, T_map_cam estimated
+
+    seq = OdometrySequence(open_sequence(path))  # a Sequence whose poses are the odometry's
+
+The method (chosen by measurement, ``docs/architecture.md`` "Poses"): Open3D's
+``compute_rgbd_odometry`` with the hybrid Jacobian term (photometric plus depth residuals,
+Steinbruecker et al. 2011 / Kerl et al. 2013), on a three-level image pyramid, tracked against
+the last **keyframe** rather than the previous frame: each frame is registered to the keyframe,
+started from the previous frame's estimate (so the small inter-frame motion is the initial
+guess), and becomes the new keyframe once it has moved more than ``keyframe_translation``
+metres or ``keyframe_rotation`` degrees from it, or when its registration fails or overlaps too
+little. Between keyframes errors do not accumulate (each frame is one registration from the
+keyframe), so the drift grows with the number of keyframes, not of frames. When a registration
+against the keyframe fails, the frame is registered against the previous frame instead, and
+when that fails too it keeps the constant-velocity prediction (``lost`` counts them).
+
+The first frame's pose is the recording's when it has one (the map stays in the recording's
+frame), else identity (``first_pose="identity"``). The class is a streaming wrapper: it holds
+only the keyframe and the previous frame, so a live job can use it frame by frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Iterable, Iterator
+
+import numpy as np
+import open3d as o3d
+
+from fusemap.ops.geometry import invert_pose
+from fusemap.sequence.base import Sequence
+from fusemap.types.frame import Frame
+
+KEYFRAME_TRANSLATION = 0.10     # metres from the keyframe that make a new one
+KEYFRAME_ROTATION = 10.0        # degrees from the keyframe that make a new one
+MIN_INLIER_SHARE = 0.30         # pixels of the frame with a correspondence in the keyframe, below which it becomes one
+DEPTH_DIFF_MAX = 0.07           # metres: a correspondence's depths may differ by this much
+DEPTH_MAX = 4.0                 # metres: depth beyond is not used
+ITERATIONS = (20, 10, 5)        # Gauss-Newton iterations per pyramid level, coarse last (Open3D's order: fine first)
+
+
+def rotation_angle(R) -> float:
+    """The angle (radians) of a rotation matrix (3, 3)."""
+    return float(np.arccos(np.clip((np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+@dataclasses.dataclass
+class _Keyframe:
+    rgbd: "o3d.geometry.RGBDImage"
+    T_map_cam: np.ndarray
+
+
+class RgbdOdometry:
+    """Frame in, posed frame out: keyframe-based RGB-D odometry (the module docstring).
+
+    ``first_pose``: ``"recording"`` (the first frame keeps its ``T_map_cam``) or ``"identity"``.
+    Counters after a run: ``keyframes``, ``fallbacks`` (frames registered to the previous frame
+    because the keyframe failed), ``lost`` (frames given the constant-velocity prediction).
+    """
+
+    def __init__(self, first_pose: str = "recording", keyframe_translation: float = KEYFRAME_TRANSLATION,
+                 keyframe_rotation: float = KEYFRAME_ROTATION, min_inlier_share: float = MIN_INLIER_SHARE,
+                 depth_diff_max: float = DEPTH_DIFF_MAX, depth_max: float = DEPTH_MAX,
+                 iterations: tuple[int, ...] = ITERATIONS):
+        if first_pose not in ("recording", "identity"):
+            raise ValueError(f"first_pose must be 'recording' or 'identity', got {first_pose!r}")
+        self.first_pose = first_pose
+        self.keyframe_translation = float(keyframe_translation)
+        self.keyframe_rotation = np.radians(float(keyframe_rotation))
+        self.min_inlier_share = float(min_inlier_share)
+        self.option = o3d.pipelines.odometry.OdometryOption(
+            o3d.utility.IntVector(list(iterations)), float(depth_diff_max), 0.0, float(depth_max))
+        self.jacobian = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
+        self.keyframe: _Keyframe | None = None
+        self.previous: _Keyframe | None = None
+        self.velocity = np.eye(4)            # T_prev_cur of the last step: the next step's prediction
+        self._intrinsic: tuple | None = None
+        self.frames = self.keyframes = self.fallbacks = self.lost = 0
+
+    # -- one frame -----------------------------------------------------------------------------
+    def __call__(self, frame: Frame) -> Frame:
+        return dataclasses.replace(frame, T_map_cam=self.track(frame))
+
+    def track(self, frame: Frame) -> np.ndarray:
+        """The frame's estimated T_map_cam (4, 4)."""
+        rgbd = self._rgbd(frame)
+        intrinsic = self._camera(frame)
+        self.frames += 1
+        if self.keyframe is None:
+            T = np.array(frame.T_map_cam, np.float64) if self.first_pose == "recording" else np.eye(4)
+            self.keyframe = self.previous = _Keyframe(rgbd, T)
+            self.keyframes = 1
+            return T.copy()
+        kf, prev = self.keyframe, self.previous
+        predicted = prev.T_map_cam @ self.velocity
+        T_kf_cur_init = invert_pose(kf.T_map_cam) @ predicted
+        ok, T_kf_cur, share = self._register(rgbd, kf.rgbd, intrinsic, T_kf_cur_init)
+        if ok:
+            T = kf.T_map_cam @ T_kf_cur
+        else:
+            ok, T_prev_cur, share = (False, None, 0.0) if prev is kf else self._register(
+                rgbd, prev.rgbd, intrinsic, self.velocity)
+            if ok:
+                self.fallbacks += 1
+                T = prev.T_map_cam @ T_prev_cur
+            else:
+                self.lost += 1
+                T = predicted
+        T = _orthonormal(T)
+        self.velocity = invert_pose(prev.T_map_cam) @ T
+        current = _Keyframe(rgbd, T)
+        rel = invert_pose(kf.T_map_cam) @ T
+        if (not ok or share < self.min_inlier_share or np.linalg.norm(rel[:3, 3]) > self.keyframe_translation
+                or rotation_angle(rel) > self.keyframe_rotation):
+            self.keyframe = current
+            self.keyframes += 1
+        self.previous = current
+        return T.copy()
+
+    def _register(self, source, target, intrinsic, init) -> tuple[bool, np.ndarray, float]:
+        """(success, T_target_source, share of the source's pixels with a correspondence)."""
+        ok, T, info = o3d.pipelines.odometry.compute_rgbd_odometry(
+            source, target, intrinsic, np.asarray(init, np.float64), self.jacobian, self.option)
+        if not ok or not np.all(np.isfinite(T)):
+            return False, np.eye(4), 0.0
+        # the information matrix's translation block scales with the correspondences used
+        n = float(info[5, 5]) if info is not None else 0.0
+        share = n / max(self._pixels, 1)
+        return True, np.asarray(T, np.float64), share
+
+    # -- images --------------------------------------------------------------------------------
+    def _rgbd(self, frame: Frame):
+        depth = np.ascontiguousarray(frame.depth, np.float32)
+        color = o3d.geometry.Image(np.ascontiguousarray(frame.rgb, np.uint8))
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(
+            color, o3d.geometry.Image(depth), depth_scale=1.0, depth_trunc=float(self.option.depth_max),
+            convert_rgb_to_intensity=True)
+
+    def _camera(self, frame: Frame):
+        K = np.asarray(frame.K, np.float64)
+        key = (frame.width, frame.height, *K[[0, 1, 0, 1], [0, 1, 2, 2]].tolist())
+        if self._intrinsic is None or self._intrinsic[0] != key:
+            self._intrinsic = (key, o3d.camera.PinholeCameraIntrinsic(frame.width, frame.height, *key[2:]))
+            self._pixels = frame.width * frame.height
+        return self._intrinsic[1]
+
+
+def _orthonormal(T) -> np.ndarray:
+    """``T`` with its rotation snapped back onto SO(3) (composition rounds it off over thousands of frames)."""
+    T = np.array(T, np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    T[:3, :3] = R
+    T[3] = (0.0, 0.0, 0.0, 1.0)
+    return T
+
+
+def odometry_frames(frames: Iterable[Frame], **kw) -> Iterator[Frame]:
+    """The frames with their poses replaced by :class:`RgbdOdometry`'s (``kw`` its settings)."""
+    track = RgbdOdometry(**kw)
+    for frame in frames:
+        yield track(frame)
+
+
+class _Reposed(Sequence):
+    """A sequence whose frames carry other poses than the recording's (the images, intrinsics,
+    labels and ground truth are the inner sequence's)."""
+
+    def __init__(self, inner: Sequence):
+        self.within = inner.within
+        super().__init__(inner.path, inner.name, inner.width, inner.height, inner.K, inner.class_list,
+                         inner.metadata)
+        self.inner = inner
+        self.layout = inner.layout
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    @property
+    def instance_classes(self) -> dict[int, str]:
+        return self.inner.instance_classes
+
+    @property
+    def ground_truth(self) -> dict | None:
+        return self.inner.ground_truth
+
+
+class ReposedSequence(_Reposed):
+    """``inner``'s frames with the poses ``poses`` (n, 4, 4) given for them (say, a synthetic
+    scene's drifting reported poses, or the poses an odometry run gave before)."""
+
+    def __init__(self, inner: Sequence, poses):
+        super().__init__(inner)
+        self.poses = np.asarray(poses, np.float64)
+        if self.poses.shape != (len(inner), 4, 4):
+            raise ValueError(f"poses must be ({len(inner)}, 4, 4) for a sequence of {len(inner)} frames, "
+                             f"got {self.poses.shape}")
+
+    def _read_frame(self, i: int) -> Frame:
+        return dataclasses.replace(self.inner.frame(i), T_map_cam=self.poses[i].copy())
+
+
+class OdometrySequence(_Reposed):
+    """A sequence whose frames carry odometry's poses instead of the recording's.
+
+    Iterating streams (one registration per frame); ``frame(i)`` runs the odometry forward to
+    ``i`` when it has not got there yet, and answers earlier frames from the poses it keeps
+    (16 floats a frame, :attr:`poses`), so a re-send of any frame gives the pose the stream gave it.
+    """
+
+    def __init__(self, inner: Sequence, **kw):
+        super().__init__(inner)
+        self._track = RgbdOdometry(**kw)
+        self._poses: list[np.ndarray] = []
+
+    @property
+    def tracker(self) -> RgbdOdometry:
+        return self._track
+
+    @property
+    def poses(self) -> list[np.ndarray]:
+        """The poses estimated so far, frame 0 first."""
+        return list(self._poses)
+
+    def _read_frame(self, i: int) -> Frame:
+        while len(self._poses) < i:
+            self._poses.append(self._track.track(self.inner.frame(len(self._poses))))
+        frame = self.inner.frame(i)
+        if i == len(self._poses):
+            self._poses.append(self._track.track(frame))
+        return dataclasses.replace(frame, T_map_cam=self._poses[i].copy())

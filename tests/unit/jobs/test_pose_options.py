@@ -1,0 +1,41 @@
+"""``options.poses`` and ``options.pose_noise``: allowed where they apply, refused naming the
+field everywhere else (the coordinator's check_request, which the API and the bus share, and
+the source service's own check)."""
+
+from __future__ import annotations
+
+import pytest
+
+from fusemap.jobs.errors import BadRequest
+from fusemap.jobs.model import SourceKind
+from fusemap.jobs.options import check_request
+from proto import SourceRequest
+from services.source.main import Refused, check_synthetic
+
+
+def test_poses_are_taken_by_sequence_and_synthetic_jobs():
+    assert check_request("office:5", "3d", {"poses": "odometry", "pose_noise": "odometry"}) is SourceKind.SYNTHETIC
+    assert check_request("seqs/desk", "3d", {"poses": "recording"}) is SourceKind.SEQUENCE
+
+
+@pytest.mark.parametrize("source, options, field, words", [
+    ("seqs/desk", {"poses": "gps"}, "options.poses", "must be 'recording' or 'odometry'"),
+    ("office:5", {"poses": 3}, "options.poses", "must be 'recording' or 'odometry'"),
+    ("live", {"poses": "odometry"}, "options.poses", "a live job's poses are its bridge's"),
+    ("office:5", {"pose_noise": "wheel"}, "options.pose_noise", "must be 'none' or 'odometry'"),
+    ("seqs/desk", {"pose_noise": "odometry"}, "options", "unknown option(s) ['pose_noise']"),
+])
+def test_a_bad_pose_option_is_refused_naming_it(source, options, field, words):
+    with pytest.raises(BadRequest) as e:
+        check_request(source, "3d", options)
+    assert e.value.field == field and words in e.value.problem
+
+
+def test_the_source_service_refuses_a_bad_pose_option_itself():
+    ok = SourceRequest("j1", "miniroom:1", "synthetic", "3d", {"frames": 2, "poses": "odometry", "pose_noise": "odometry"})
+    assert check_synthetic(ok)[0] == 2
+    for options, field in (({"frames": 2, "poses": "gps"}, "options.poses"),
+                           ({"frames": 2, "pose_noise": "gps"}, "options.pose_noise")):
+        with pytest.raises(Refused) as e:
+            check_synthetic(SourceRequest("j1", "miniroom:1", "synthetic", "3d", options))
+        assert e.value.field == field and e.value.code == "bad_request"
