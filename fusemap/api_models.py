@@ -111,12 +111,12 @@ class JobSummary(_Model):
     late_branches: dict[str, int]
     error: str | None
     has_ground_truth: bool
+    owners: dict[str, str] = Field({}, description="the fusion and mapper instances that own the job (its frames "
+                                                   "go to that fusion, its map is that mapper's)")
 
 
 class JobDetail(JobSummary):
     workers: dict[str, int] = Field(description="live workers of each kind")
-    owners: dict[str, str] = Field({}, description="the fusion and mapper instances that own the job (its frames "
-                                                   "go to that fusion, its map is that mapper's)")
 
 
 class Page(_Model):

@@ -160,7 +160,7 @@ class JobCoordinator:
         token = secrets.token_urlsafe(32)
         job = Job(id=uuid.uuid4().hex[:12], source=source, source_kind=kind, mode=mode, options=options,
                   token_sha256=hashlib.sha256(token.encode()).hexdigest())
-        entry = Entry(job, Delivery(self.timing, time.monotonic(), live=kind is SourceKind.LIVE), token=token)
+        entry = Entry(job, token=token)
         self._reserve(entry)
         try:                                # written before anything is started: a store that cannot be
             if self.store is not None:      # written refuses the job (StoreUnavailable) with nothing begun
@@ -169,6 +169,7 @@ class JobCoordinator:
             self._unreserve(job.id)
             raise
         self._assign(entry)                 # its owners hold its keys before any frame is sent
+        entry.delivery = Delivery(self.timing, time.monotonic(), live=kind is SourceKind.LIVE)   # its clocks start now
         if kind is SourceKind.LIVE:
             job.state, job.started = JobState.RUNNING, time.time()
             self._add(entry)

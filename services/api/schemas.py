@@ -137,12 +137,12 @@ def job_summary(job: "Job", model: type[JobSummary] = JobSummary, **extra) -> Jo
                  frames=frame_counts(job),
                  stage_seconds_per_frame={k: v / fused for k, v in sorted(job.stage_seconds.items())},
                  late_branches=dict(job.late_branches), error=job.error,
-                 has_ground_truth=job.ground_truth is not None, **extra)
+                 has_ground_truth=job.ground_truth is not None, owners=dict(job.owners), **extra)
 
 
 def job_detail(job: "Job", workers: dict[str, int]) -> JobDetail:
     """One job, with the live workers of each kind."""
-    return job_summary(job, JobDetail, workers=workers, owners=dict(job.owners))
+    return job_summary(job, JobDetail, workers=workers)
 
 
 def page_bounds(total: int, offset: int, limit: int) -> dict[str, Any]:

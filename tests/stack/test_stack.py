@@ -190,7 +190,8 @@ def test_a_mapper_killed_is_restarted_by_the_supervisor_with_every_map(stack, ap
     out = fusemap("status", cwd=stack.here)              # no --dir: the stack `fusemap up` started from here
     assert out.stdout.startswith(f"stack {stack.root}: {stack.url}, router {stack.router}\n"), out.stdout
     assert out.stdout == fusemap("status", "--dir", str(stack.root)).stdout
-    rows = {line.split()[1]: line.split() for line in out.stdout.splitlines()[3:]}
+    processes = out.stdout.split("running jobs by owner")[0]    # the process table, not the owners' after it
+    rows = {line.split()[1]: line.split() for line in processes.splitlines()[3:]}
     assert rows["mapper-1"][2:6] == [str(stack.process("mapper-1")["pid"]), "yes", "1", "SIGKILL"], out.stdout
     assert rows["fusion-1"][3:5] == ["yes", "0"] and rows["router"][3:5] == ["yes", "0"], out.stdout
     assert out.returncode == 0, out.stdout                 # the supervisor and every process are alive
@@ -207,9 +208,18 @@ def _worker_reply(session, kind, payload):
 
 
 def test_malformed_messages_are_counted_and_skipped(stack, api):
+    """Garbage on a running job's keys is counted by its owners (fusion, the mapper) and skipped,
+    and the job completes; garbage for a job nobody owns reaches no one; the workers answer
+    garbage with an error naming it."""
     session = stack.session("admin")          # any key: it puts what no service would
     try:
         for key in (keys.frames("junk"), keys.fused("junk"), keys.control("junk")):
+            session.put(key, b"\x00\x01 not msgpack")
+        body = {**SOURCE, "options": {**SOURCE["options"], "frames": 12, "window": 1}, "mode": "fused+propsel"}
+        r = api.post("/jobs", json=body)
+        assert r.status_code == 202, r.text
+        running = r.json()["id"]
+        for key in (keys.frames(running), keys.fused(running)):              # its owners hear these
             session.put(key, b"\x00\x01 not msgpack")
         for kind in ("detector2d", "detector3d"):
             err = _worker_reply(session, kind, b"garbage")
@@ -220,10 +230,11 @@ def test_malformed_messages_are_counted_and_skipped(stack, api):
             assert isinstance(answer, (bytes, ErrorReply))
             if isinstance(answer, ErrorReply):
                 assert answer.field == "frame" and answer.message
-        job, state = run_job(api, {**SOURCE, "options": {**SOURCE["options"], "frames": 4}, "mode": "fused+propsel"})
+        state = wait_until(lambda: (j := api.get(f"/jobs/{running}").json())["state"] in JOB_ENDED and j, 600,
+                           interval=0.3, what=f"job {running} finished")
     finally:
         session.close()
-    assert state["state"] == "completed" and state["frames"]["fused"] == 4
+    assert state["state"] == "completed" and state["frames"]["fused"] == 12, state
     metrics = api.get("/metrics").text
     bad = [line for line in metrics.splitlines() if line.startswith("fusemap_bad_messages_total")]
     assert any('service="fusion"' in line for line in bad) and any('service="mapper"' in line for line in bad)
