@@ -224,7 +224,7 @@ services:
       FUSEMAP_ZENOH_PASSWORD_FILE: "/run/secrets/zenoh-password"
       FUSEMAP_API_PORT: "8000"
       # the names it answers to: localhost (the published port) and api (its name on this network,
-      # and the Service's in deploy/k8s/api.yaml); an IP address always passes (docs/security.md)
+      # and the Service's in deploy/k8s/base/api.yaml); an IP address always passes (docs/security.md)
       FUSEMAP_API_TRUSTED_HOSTS: "localhost,api"
       FUSEMAP_LOG_LEVEL: "WARNING"
     ports:

@@ -168,7 +168,8 @@ def _host_env(svc: dict, router: str, api_port: int, instance: str, volumes: dic
     """A compose service's environment with the host-specific values of one local replica: a
     value naming a path in a mounted volume names it in that volume's folder here, one naming a
     mounted secret or config file names that file (``volumes``, ``files``: container path →
-    host path)."""
+    host path), and one naming the API by its compose name (``http://api:8000``) names this
+    stack's API."""
     env = {k: str(v) for k, v in (svc.get("environment") or {}).items()}
     env[CONNECT] = router
     for key, value in env.items():
@@ -176,6 +177,9 @@ def _host_env(svc: dict, router: str, api_port: int, instance: str, volumes: dic
     if API_PORT in env:
         env[API_PORT] = str(api_port)
         env[API_HOST] = "127.0.0.1"
+    for key, value in env.items():                  # the API by its compose name (the ROS 2 bridge's)
+        if re.fullmatch(r"https?://api(:\d+)?/?", value):
+            env[key] = f"http://127.0.0.1:{api_port}"
     env[INSTANCE] = instance
     return env
 

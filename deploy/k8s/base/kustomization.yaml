@@ -16,4 +16,5 @@ resources:
   - fusion.yaml
   - mapper.yaml
   - detector3d.yaml
+  - ros2bridge.yaml
   - network-policies.yaml

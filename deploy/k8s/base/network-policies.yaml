@@ -16,7 +16,7 @@ spec:
     matchLabels: {app.kubernetes.io/name: fusemap}
   policyTypes: [Ingress]
 ---
-# The router (port 7447) only from the pods of the bus's roles in this namespace: the services
+# The router (port 7447) only from the pods of the bus's roles in this namespace: the services, the ROS 2 bridge
 # and the detector workers, CPU and GPU. A robot bridge outside the cluster (the bridge role,
 # docs/security.md) needs a rule of its own here, an ipBlock with its addresses, besides a
 # Service that reaches it.
@@ -36,7 +36,7 @@ spec:
               - {key: app.kubernetes.io/name, operator: In, values: [fusemap]}
               - key: app.kubernetes.io/component
                 operator: In
-                values: [api, coordinator, source, fusion, mapper, detector2d, detector2d-gpu, detector3d]
+                values: [api, coordinator, source, fusion, mapper, detector2d, detector2d-gpu, detector3d, ros2bridge]
       ports:
         - {protocol: TCP, port: 7447}
 ---

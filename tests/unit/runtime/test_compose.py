@@ -96,6 +96,14 @@ def test_the_local_stack_keeps_the_environment_and_overrides_only_the_host(compo
     assert specs["mapper-1"].env["FUSEMAP_MAPPER_GRACE"] == "20"
 
 
+def test_the_ros2_bridge_scaled_up_locally_reaches_this_stacks_api(tmp_path):
+    """The compose file names the API by its service name (``http://api:8000``), which no local
+    process could resolve: `fusemap up --scale ros2bridge=1` gives the bridge this stack's API."""
+    specs = {s.name: s for s in plan(tmp_path, "tcp/127.0.0.1:17447", 8123, scale={"ros2bridge": 1})}
+    assert specs["ros2bridge-1"].env["FUSEMAP_ROS2_API"] == "http://127.0.0.1:8123"
+    assert "ros2bridge-1" not in {s.name for s in plan(tmp_path, "tcp/127.0.0.1:17447", 8123)}   # none by default
+
+
 def test_fusion_and_the_mapper_scale_to_instances_with_their_own_ids_and_state(tmp_path):
     """`fusemap up --scale mapper=2 --scale fusion=2`: each replica its own stable instance id, each
     mapper its own state folder on the volume they share (a taker-over reads a lost one's there)."""
