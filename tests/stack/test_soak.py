@@ -93,7 +93,11 @@ def test_a_lying_peer_changes_no_jobs_result_and_every_lie_is_refused(tmp_path, 
     not_live = through["eos-no-token"] + through["eos-wrong-token"] + through["eos-short"]
     malformed = through["eos-count-2^63"] + through["cancel-control"] + through["delete-control"] + through["control-other-job"]
     assert not_live > 0 and malformed > 0 and through["frame-seq-2^63"] > 0, through
-    assert refused["controls_refused_total"] == {"coordinator": {"not-live": not_live, "malformed": malformed}}, refused
+    # a control lie on a job that ended just before it (the liar's list of running jobs is up to
+    # 0.5 s old) is refused as "unknown" (no such job running) rather than "not-live"
+    controls = refused["controls_refused_total"]["coordinator"]
+    assert set(controls) <= {"not-live", "malformed", "unknown"} and controls["malformed"] == malformed, refused
+    assert controls["not-live"] >= 1 and controls["not-live"] + controls.get("unknown", 0) == not_live, refused
     # a frame lie reaches its job's owner fusion while the job runs (one put just as the job ended,
     # from the liar's list of running jobs up to 0.5 s old, reaches no one): refused and counted
     bad = refused["bad_messages_total"]

@@ -103,7 +103,7 @@ def test_killing_the_coordinator_mid_job_loses_no_job(stack, api):
     assert after[done] == {k: v for k, v in before.items() if k != "workers"}
     assert after[running]["state"] == "failed" and after[running]["error"] == RESTARTED
     assert api.get(f"/jobs/{done}/evaluation").status_code == 200
-    store_file = stack.root / "volumes" / "mapper-state" / "mapper" / MapStore.FILE
+    store_file = stack.root / "volumes" / "mapper-state" / "mapper" / "mapper-1" / MapStore.FILE   # its instance's
 
     def stored() -> list[str]:
         store = MapStore.open(store_file)
