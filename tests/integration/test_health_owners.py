@@ -16,49 +16,23 @@ from fastapi.testclient import TestClient
 
 from services.api.app import create_app
 from services.api.routes.system import OWNERS_TIMEOUT
-from services.coordinator.main import CoordinatorService
-from services.detector3d.main import Detector3DService
-from services.fusion.main import FusionService
-from services.mapper.main import MapperService
-from services.source.main import SourceService
 from fusemap.cli import main as fusemap
 from fusemap.runtime.process_table import STATE_FILE, write_json
 from tests.conftest import serving, wait_state
+from tests.services import start_services
 from tests.waiting import wait_until
 
 FUSIONS, MAPPERS = ("fusion-a", "fusion-b"), ("mapper-a", "mapper-b")
-FAST = {"eos_interval": 0.5, "resend_wait": 1.0, "resend_rounds": 3, "map_timeout": 30.0}
 
 
 @pytest.fixture
 def stack(bus_config, tmp_path):
-    """The services and the API (a TestClient); everything closed at the end, the API first."""
-    data = tmp_path / "data"
-    data.mkdir()
+    """The services and the API (a TestClient); everything closed at the end, the API first (the
+    test may close the coordinator before: closing it again does nothing)."""
     with ExitStack() as s:
-        def keep(service):
-            s.callback(service.close)
-            return service
-
-        keep(Detector3DService(bus=bus_config, instance="d3"))
-        keep(SourceService(bus=bus_config, data_root=data, instance="src"))
-        for i in FUSIONS:
-            keep(FusionService(bus=bus_config, instance=i, branch_deadline=30.0))
-        for i in MAPPERS:
-            keep(MapperService(bus=bus_config, instance=i, state_dir=str(tmp_path / "mapper" / "{instance}"),
-                               mapper_grace=5.0))
-        coordinator = CoordinatorService(bus=bus_config, delivery=FAST, job_stall_timeout=5.0,
-                                         map_query_timeout=2.0, jobs_max_active=8, jobs_owner_lost=1.0)
-        closed = []
-
-        def close_coordinator():                 # once: the test closes it before the end
-            if not closed:
-                closed.append(True)
-                coordinator.close()
-
-        s.callback(close_coordinator)
-        client = s.enter_context(TestClient(create_app(bus=bus_config, data_root=data)))
-        yield client, coordinator, close_coordinator
+        services = start_services(s, bus_config, tmp_path, fusions=FUSIONS, mappers=MAPPERS)
+        client = s.enter_context(TestClient(create_app(bus=bus_config, data_root=services.data)))
+        yield client, services.coordinator, services.coordinator.close
 
 
 def health(client) -> tuple[dict, float]:

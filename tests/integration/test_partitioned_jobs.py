@@ -19,14 +19,8 @@ from fusemap.runtime.bus import open_session, wait_for
 from fusemap.runtime.wire import frame_message
 from fusemap.sim.world import World
 from services.api.app import create_app
-from services.coordinator.main import CoordinatorService
-from services.detector3d.main import Detector3DService
-from services.fusion.main import FusionService
-from services.mapper.main import MapperService
-from services.source.main import SourceService
 from tests.conftest import wait_state
-
-FAST = {"eos_interval": 0.5, "resend_wait": 1.0, "resend_rounds": 3, "map_timeout": 30.0}
+from tests.services import start_services
 
 
 def body(frames: int, window: int = 2, source: str = "miniroom:1") -> dict:
@@ -35,31 +29,14 @@ def body(frames: int, window: int = 2, source: str = "miniroom:1") -> dict:
 
 
 class Partitioned:
-    """Two fusion and two mapper instances, a 3D worker, a source, the coordinator and the API."""
+    """Two fusion and two mapper instances (``mappers``: their ids; none, for mappers run as
+    processes of their own), a 3D worker, a source, the coordinator and the API (a TestClient)."""
 
-    def __init__(self, bus_config, tmp_path, shared_state: bool = True):
-        self.bus_config, self.tmp = bus_config, tmp_path
-        self.data = tmp_path / "data"
-        self.data.mkdir()
-        self.state = str(tmp_path / "mapper" / "{instance}") if shared_state else None
-        self.stack = ExitStack()
-        self.worker = self._keep(Detector3DService(bus=bus_config, instance="d3"))
-        self.source = self._keep(SourceService(bus=bus_config, data_root=self.data, instance="src"))
-        self.fusions = {i: self._keep(FusionService(bus=bus_config, instance=i, branch_deadline=30.0))
-                        for i in ("fusion-a", "fusion-b")}
-        self.mappers = {i: self._mapper(i) for i in ("mapper-a", "mapper-b")}
-        self.coordinator = self._keep(CoordinatorService(bus=bus_config, delivery=FAST, job_stall_timeout=5.0,
-                                                         map_query_timeout=2.0, jobs_max_active=8,
-                                                         jobs_owner_lost=1.0))
+    def __init__(self, bus_config, tmp_path, shared_state: bool = True, mappers=("mapper-a", "mapper-b")):
+        self.bus_config, self.stack = bus_config, ExitStack()
+        s = start_services(self.stack, bus_config, tmp_path, mappers=mappers, shared_state=shared_state)
+        self.data, self.fusions, self.mappers, self.coordinator = s.data, s.fusions, s.mappers, s.coordinator
         self.client = self.stack.enter_context(TestClient(create_app(bus=bus_config, data_root=self.data)))
-
-    def _keep(self, service):
-        self.stack.callback(service.close)
-        return service
-
-    def _mapper(self, instance: str) -> MapperService:
-        folder = self.state or str(self.tmp / "own" / instance)
-        return self._keep(MapperService(bus=self.bus_config, instance=instance, state_dir=folder, mapper_grace=5.0))
 
     def create(self, payload: dict) -> dict:
         r = self.client.post("/jobs", json=payload)
@@ -176,22 +153,12 @@ def test_a_mapper_process_sigkilled_mid_job_its_jobs_complete_on_the_other(route
     touched (it integrates every frame once, and stays its owner)."""
     from tests.integration.test_delivery_mapper import _mapper_process, _stop
 
-    p = Partitioned.__new__(Partitioned)          # the partitioned stack, its mappers processes of their own
-    p.bus_config, p.tmp, p.state = bus_config, tmp_path, str(tmp_path / "mapper" / "{instance}")
-    (tmp_path / "data").mkdir()
-    p.data = tmp_path / "data"
-    p.stack = ExitStack()
-    procs = {i: _mapper_process(router, p.state, i, save_interval=0.2) for i in ("mapper-a", "mapper-b")}
+    state = str(tmp_path / "mapper" / "{instance}")            # the volume the two processes share
+    procs = {i: _mapper_process(router, state, i, save_interval=0.2) for i in ("mapper-a", "mapper-b")}
+    p = Partitioned(bus_config, tmp_path, mappers=())
     for proc in procs.values():
         p.stack.callback(_stop, proc)
     try:
-        p.worker = p._keep(Detector3DService(bus=bus_config, instance="d3"))
-        p.source = p._keep(SourceService(bus=bus_config, data_root=p.data, instance="src"))
-        p.fusions = {i: p._keep(FusionService(bus=bus_config, instance=i, branch_deadline=30.0))
-                     for i in ("fusion-a", "fusion-b")}
-        p.coordinator = p._keep(CoordinatorService(bus=bus_config, delivery=FAST, job_stall_timeout=5.0,
-                                                   map_query_timeout=2.0, jobs_max_active=8, jobs_owner_lost=1.0))
-        p.client = p.stack.enter_context(TestClient(create_app(bus=bus_config, data_root=p.data)))
         alive = p.coordinator.coordinator._owners["mapper"]
         assert wait_for(lambda: alive.ids("mapper") == ["mapper-a", "mapper-b"], 60)
         jobs = [p.create(body(30, window=1))["id"] for _ in range(2)]

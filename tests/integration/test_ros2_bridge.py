@@ -23,15 +23,10 @@ from fusemap.sim.world import World  # noqa: E402
 from fusemap.types.units import depth_to_units  # noqa: E402
 from proto import FrameMessage, keys  # noqa: E402
 from services.api.app import create_app  # noqa: E402
-from services.coordinator.main import CoordinatorService  # noqa: E402
-from services.detector3d.main import Detector3DService  # noqa: E402
-from services.fusion.main import FusionService  # noqa: E402
-from services.mapper.main import MapperService  # noqa: E402
 from services.ros2bridge.main import Ros2BridgeService  # noqa: E402
-from services.source.main import SourceService  # noqa: E402
 from tests.conftest import serving  # noqa: E402
+from tests.services import start_services  # noqa: E402
 
-FAST = {"eos_interval": 0.5, "resend_wait": 1.0, "resend_rounds": 3, "map_timeout": 30.0}
 RGB, DEPTH, INFO, POSE = ("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw",
                           "/camera/color/camera_info", "/camera/pose")
 EPOCH = 1718000000.0
@@ -154,22 +149,17 @@ def declare_all(robot: Robot, pose: str = "pose_stamped") -> None:
 @pytest.mark.parametrize("pose", ["pose_stamped", "tf"])
 def test_a_live_job_fed_by_the_ros2_bridge_completes_with_every_frame(bus_config, tmp_path, pose):
     frames = list(World.build("miniroom:1", 0, "day").frames(8, 64, 48))
-    data = tmp_path / "data"
-    data.mkdir()
     with ExitStack() as stack:
         def keep(service):
             stack.callback(service.close)
             return service
 
-        keep(Detector3DService(bus=bus_config, instance="d3"))
-        keep(SourceService(bus=bus_config, data_root=data, instance="src"))
-        keep(FusionService(bus=bus_config, instance="f1", branch_deadline=30.0))
-        mapper = keep(MapperService(bus=bus_config, instance="m1", state_dir=str(tmp_path / "mapper"),
-                                    mapper_grace=5.0))
-        keep(CoordinatorService(bus=bus_config, delivery=FAST, job_stall_timeout=10.0, map_query_timeout=2.0))
+        services = start_services(stack, bus_config, tmp_path, fusions=("f1",), mappers=("m1",), shared_state=False,
+                                  job_stall_timeout=10.0)
+        mapper, data = services.mappers["m1"], services.data
         url = stack.enter_context(serving(create_app(bus=bus_config, data_root=data)))
         bridge = keep(Ros2BridgeService(bus=bus_config, instance="b1", ros2_api=url, ros2_mode="3d",
-                                        ros2_idle_timeout=2.0, ros2_pose_type=pose,
+                                        ros2_idle_timeout=5.0, ros2_pose_type=pose,
                                         ros2_pose_topic="/tf" if pose == "tf" else POSE))
         robot_session = open_session(bus_config)
         stack.callback(robot_session.close)
@@ -188,7 +178,7 @@ def test_a_live_job_fed_by_the_ros2_bridge_completes_with_every_frame(bus_config
         with Client(url) as api:
             done = api.wait_for_job(job, timeout=120)
         assert done.state.value == "completed", done
-        assert not bridge.refused
+        assert not bridge.refused and bridge.jobs == [job]     # one job: no idle end split the stream
         assert np.array_equal(sorted(mapper.maps[job].seqs), np.arange(len(frames)))
 
 
