@@ -20,28 +20,30 @@ class Instance(NamedTuple):
 
 def give(session, service, job: str, mode: str = "fused+propsel", token_sha256: str = "", previous: str = "",
          timeout: float = 10.0, **options) -> Owned:
-    """Hand ``job`` to ``service`` (a running FusionService or MapperService) with a ``start``
-    Control naming it the job's owner (``mode`` and fusion ``options`` as the coordinator puts
-    them); returns its :class:`proto.Owned` once it has declared the job's keys."""
+    """Hand ``job`` to ``service`` (a running FusionService or MapperService, or an
+    :class:`Instance`) with a ``start`` Control naming it the job's owner (``mode`` and fusion
+    ``options`` as the coordinator puts them); returns its :class:`proto.Owned` once it has
+    declared the job's keys."""
     control = Control(job, "start", {"mode": mode, **options}, token_sha256=token_sha256,
                       owners={service.name: service.instance}, previous=previous)
-    return hand_over(session, service.name, service.instance, control, timeout)
+    return _ask(session, service, control, timeout)
 
 
 def tell(session, service, job: str, action: str, timeout: float = 10.0) -> Owned:
     """Tell ``service`` that ``job`` ``ended`` or is to be dropped (``delete``) on its owner key."""
-    return hand_over(session, service.name, service.instance, Control(job, action), timeout)
+    return _ask(session, service, Control(job, action), timeout)
 
 
-def give_once_up(session, service, job: str, within: float = 30.0, **kw) -> Owned:
-    """:func:`give`, tried again until ``service`` answers on its owner key (a process just started
-    has not declared it yet) or ``within`` seconds have passed (then its NotHandedOver)."""
-    end = time.monotonic() + within
+def _ask(session, service, control: Control, timeout: float) -> Owned:
+    """The hand-over, asked again while nobody answers (a service just started: the router may not
+    know its owner key yet; the coordinator waits for its liveliness token instead) until
+    ``timeout`` seconds have passed; a refusal is raised at once."""
+    end = time.monotonic() + timeout
     while True:
         try:
-            return give(session, service, job, **kw)
-        except NotHandedOver:
-            if time.monotonic() >= end:
+            return hand_over(session, service.name, service.instance, control, max(0.5, min(2.0, end - time.monotonic())))
+        except NotHandedOver as e:
+            if "did not answer" not in str(e) or time.monotonic() >= end:
                 raise
             time.sleep(0.1)
 

@@ -23,7 +23,7 @@ from fusemap.runtime.bus import payload_bytes, publish, wait_for
 from fusemap.types.classes import CLASS_IDS, CLASS_LIST
 from proto import Control, ErrorReply, FusedDetections, MapSnapshot, keys
 from services.mapper.main import MapperService
-from tests.owners import Instance, give, give_once_up
+from tests.owners import Instance, give
 from tests.waiting import assert_stays
 
 C = len(CLASS_LIST)
@@ -97,7 +97,7 @@ def test_a_killed_mapper_process_names_the_frames_it_lost_and_completes_when_the
     first = _mapper_process(router, tmp_path, "mp-1")
     try:
         assert _ask(client, job) is None                                    # nobody holds the job yet
-        owned = give_once_up(client, Instance("mapper", "mp-1"), job)       # up: the hand-over saves the (empty) map
+        owned = give(client, Instance("mapper", "mp-1"), job, timeout=30.0)       # up: the hand-over saves the (empty) map
         assert owned.frames == 0 and isinstance(_ask(client, job), MapSnapshot)
         db = sqlite3.connect(tmp_path / MapStore.FILE)                      # saved at once (the process reads on)
         try:
