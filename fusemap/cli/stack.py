@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from fusemap.runtime import compose
 from fusemap.runtime import health as health_check
 from fusemap.runtime.compose_plan import compose_path, plan
 from fusemap.runtime.process_table import (DEFAULT_DIR, default_dir, forget_stack, pid_alive, read_state,
@@ -95,7 +96,8 @@ def run_up(args) -> int:
         compose_file = compose_path(args.file)
         router = load(ClientSettings).router if args.router is None else args.router
         scale = parse_scale(args.scale)
-        names = {s.service for s in plan(args.dir, router, args.api_port, compose_file=compose_file)}
+        plan(args.dir, router, args.api_port, compose_file=compose_file)      # refuses what it cannot run
+        names = set(compose.load(compose_file)["services"]) - {"router"}    # those with no replica too
         unknown = set(scale) - names
         if unknown:
             raise ValueError(f"unknown service(s) {sorted(unknown)}; services are {sorted(names)}")
