@@ -34,6 +34,7 @@ import numpy as np
 from fusemap.api_models import Evaluation, JobDetail, JobState, MapObjectList, ObjectEvaluation, ObjectMapDocument
 from fusemap.cli.job_progress import JobProgress
 from fusemap.client import ApiError, ApiUnreachable, Client, ClientError, JobTimeout
+from fusemap.jobs.options import GRAVITY, POSES
 from fusemap.perception.modes import MODES
 from fusemap.runtime.settings import ClientSettings, load
 from fusemap.sim.world import World
@@ -61,9 +62,13 @@ def register(sub) -> None:
                      help="the pipeline mode (default: %(default)s)")
     job.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                      help="source option (seed=1, frames=60, size=320x240, time=night, pose_noise=odometry); repeat for more")
-    job.add_argument("--poses", default=None, choices=("recording", "odometry"),
+    job.add_argument("--poses", default=None, choices=POSES,
                      help="the frames' poses: the recording's, or estimated by RGB-D odometry from the first "
                           "frame's (options.poses; default: recording)")
+    job.add_argument("--gravity", default=None, choices=GRAVITY,
+                     help="the map frame: the poses' own (recording), or turned so that z is up, 'up' from the "
+                          "depth's horizontal planes, TUM's accelerometer.txt (imu) or planes then the "
+                          "accelerometer (auto); applied after --poses (options.gravity; default: recording)")
     job.add_argument("--out", default=None, metavar="DIR",
                      help="folder for results.json, map.png (the map over the ground truth), map.ply and map.glb")
     job.add_argument("--rerun", default=None, metavar="FILE.rrd",
@@ -284,6 +289,8 @@ def run_job(args) -> int:
         options = dict(_option(o) for o in args.option)
         if args.poses is not None:
             options["poses"] = args.poses
+        if args.gravity is not None:
+            options["gravity"] = args.gravity
         settings = load(ClientSettings)
     except ValueError as e:
         return _fail(str(e))

@@ -7,7 +7,8 @@ before it asks), and the coordinator checks every :class:`proto.JobCommand` it i
 same words. A value that breaks a rule is a ``bad_value`` error (the API answers 400 naming the
 field); a value of the wrong JSON type keeps pydantic's error (422). What depends on the source
 (``seed``, ``frames``, ``size``, ``time`` and ``pose_noise`` only for a synthetic scene, ``reader`` only
-for a recorded sequence, ``poses`` not for a live job) is :func:`check_request`'s.
+for a recorded sequence, ``poses`` and ``gravity`` not for a live job) is :func:`check_request`'s.
+The values of ``poses`` and ``gravity`` (:data:`POSES`, :data:`GRAVITY`) are the source service's too.
 """
 
 from __future__ import annotations
@@ -193,6 +194,19 @@ class ReaderOptions(_Request):
         return data
 
 
+def one_of(values) -> str:
+    """``values`` in words: "must be 'a', 'b' or 'c'"."""
+    quoted = [repr(v) for v in values]
+    return "must be " + (", ".join(quoted[:-1]) + " or " + quoted[-1] if len(quoted) > 1 else quoted[0])
+
+
+# options.poses: the recording's, or RGB-D odometry's (fusemap.sequence.odometry)
+POSES = ("recording", "odometry")
+# options.gravity: the poses as given, or re-expressed in a gravity-aligned map frame with "up"
+# estimated by fusemap.sequence.gravity (from the depth's planes, TUM's accelerometer, or either)
+GRAVITY = ("recording", "planes", "imu", "auto")
+
+
 # WIDTHxHEIGHT, 16 to 1920 by 16 to 1440
 SIZE_PATTERN = (r"^(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-8][0-9]{2}|19[01][0-9]|1920)"
                 r"x(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-3][0-9]{2}|14[0-3][0-9]|1440)$")
@@ -201,7 +215,8 @@ SIZE_PATTERN = (r"^(1[6-9]|[2-9][0-9]|[1-9][0-9]{2}|1[0-8][0-9]{2}|19[01][0-9]|1
 class JobOptions(_Request):
     """A job's options: ``window`` and ``fusion`` for every source; ``reader`` for a recorded
     sequence only; ``seed``, ``frames``, ``size``, ``time`` and ``pose_noise`` for a synthetic
-    scene only; ``poses`` for a sequence or a synthetic scene (a live job's poses are its bridge's)."""
+    scene only; ``poses`` and ``gravity`` for a sequence or a synthetic scene (a live job's poses
+    are its bridge's)."""
 
     window: json_int(1, 64, "must be an integer from 1 to 64 (frames in flight)") = Field(
         None, description="frames in flight (sent, not yet fused); default FUSEMAP_JOB_WINDOW")
@@ -216,10 +231,15 @@ class JobOptions(_Request):
         None, description="synthetic scene: WIDTHxHEIGHT, each at least 16, at most 1920x1440 (320x240)")
     time: Annotated[TimeOfDay, rule("must be 'day' or 'night'")] = Field(
         None, description="synthetic scene: day or night (default: by variation)")
-    poses: Annotated[Literal["recording", "odometry"], rule("must be 'recording' or 'odometry'")] = Field(
+    poses: Annotated[Literal[POSES], rule(one_of(POSES))] = Field(
         None, description="sequence or synthetic scene: the frames' poses, the recording's (or the scene's reported "
                           "ones) or estimated from the images by RGB-D odometry, starting at the first frame's "
                           "recorded pose (recording); a live job's poses are its bridge's")
+    gravity: Annotated[Literal[GRAVITY], rule(one_of(GRAVITY))] = Field(
+        None, description="sequence or synthetic scene: the map frame, the poses' own (recording) or turned so "
+                          "that z is up, 'up' estimated from the depth's horizontal planes (planes), from TUM's "
+                          "accelerometer.txt (imu), or planes with the accelerometer as fallback (auto); applied "
+                          "after poses (recording); a live job's frame is its bridge's")
     pose_noise: Annotated[Literal["none", "odometry"], rule("must be 'none' or 'odometry'")] = Field(
         None, description="synthetic scene: the poses reported with the true images, the true ones or those a "
                           "robot's odometry would report, drifting (none; fusemap.sim.pose_noise)")
@@ -237,7 +257,7 @@ class JobOptions(_Request):
 
 SYNTHETIC_OPTIONS = frozenset({"seed", "frames", "size", "time", "pose_noise"})   # what only a synthetic scene takes
 SEQUENCE_OPTIONS = frozenset({"reader"})                              # what only a recorded sequence takes
-RECORDED_OPTIONS = frozenset({"poses"})                               # what a live job does not take
+RECORDED_OPTIONS = frozenset({"poses", "gravity"})                    # what a live job does not take
 SOURCE_HELP = "must be a scene name (office:2), a sequence path under the data root, or 'live'"
 
 
@@ -282,6 +302,10 @@ def check_request(source: str, mode: str, options: dict) -> SourceKind:
     if kind is SourceKind.LIVE and "poses" in checked.model_fields_set:
         raise BadRequest("options.poses", "a live job's poses are its bridge's (each frame's T_map_cam); "
                                           "poses applies to sequence and synthetic jobs")
+    if kind is SourceKind.LIVE and "gravity" in checked.model_fields_set:
+        raise BadRequest("options.gravity", "a live job's map frame is its bridge's (each frame's T_map_cam: "
+                                            "publish it gravity aligned); gravity applies to sequence and "
+                                            "synthetic jobs")
     foreign = ((SEQUENCE_OPTIONS if kind is not SourceKind.SEQUENCE else frozenset())
                | (SYNTHETIC_OPTIONS if kind is not SourceKind.SYNTHETIC else frozenset())
                | (RECORDED_OPTIONS if kind is SourceKind.LIVE else frozenset()))

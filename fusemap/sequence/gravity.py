@@ -24,6 +24,9 @@ else the accelerometer). :func:`gravity_aligned` wraps a sequence (or any iterab
 and yields each frame with ``T_map_cam`` re-expressed as ``[R 0; 0 1] @ T_map_cam``: ``R`` is
 the smallest rotation taking ``up`` to +z (no yaw is added, the map origin stays where it was,
 so positions rotate about it). Images, intrinsics, stamps and labels are unchanged.
+:class:`AlignedSequence` is the same as a Sequence (random access): one estimate, one rotation
+for every frame, so a frame read again (a job's re-send) gets the pose it had; it is how the
+source service applies a job's ``options.gravity``.
 
 Shapes: normals and points (N, 3) float64, map frame, metres; ``up`` (3,) unit.
 """
@@ -37,6 +40,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from fusemap.sequence.base import Sequence
 from fusemap.types.frame import Frame
 
 METHODS = ("planes", "imu", "auto")
@@ -388,6 +392,57 @@ def gravity_aligned(frames, method: str = "auto", accelerometer=None,
     R = est.rotation
     for f in frames:
         yield align_frame(f, R)
+
+
+class AlignedSequence(Sequence):
+    """``inner``'s frames with their poses in the gravity-aligned map frame of ``estimate``
+    (:meth:`UpEstimate.align`: one rotation for all of them, so ``frame(i)`` read twice gives
+    the same pose). The images, intrinsics, labels and stamps are ``inner``'s; the ground
+    truth's object centroids are turned into the aligned frame too (their extents are kept:
+    BenchBot boxes are axis-aligned in a level world, where the rotation is about a degree at
+    most, as on the synthetic scenes)."""
+
+    def __init__(self, inner: Sequence, estimate: UpEstimate):
+        self.within = inner.within
+        super().__init__(inner.path, inner.name, inner.width, inner.height, inner.K, inner.class_list,
+                         inner.metadata)
+        self.inner = inner
+        self.layout = inner.layout
+        self.estimate = estimate
+        self.R = estimate.rotation
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def _read_frame(self, i: int) -> Frame:
+        return align_frame(self.inner.frame(i), self.R)
+
+    @property
+    def instance_classes(self) -> dict[int, str]:
+        return self.inner.instance_classes
+
+    @property
+    def ground_truth(self) -> dict | None:
+        gt = self.inner.ground_truth
+        if not gt or not isinstance(gt.get("objects"), list):
+            return gt
+        objects = []
+        for o in gt["objects"]:
+            if isinstance(o, dict) and isinstance(o.get("centroid"), list) and len(o["centroid"]) == 3:
+                o = {**o, "centroid": (self.R @ np.asarray(o["centroid"], float)).round(6).tolist()}
+            objects.append(o)
+        return {**gt, "objects": objects}
+
+
+def estimate_sequence_up(seq: Sequence, method: str = "auto", accelerometer=None, first: bool = False,
+                         params: PlaneParams = PlaneParams(), max_frames: int = 60) -> UpEstimate:
+    """:func:`estimate_up` on a Sequence: from up to ``max_frames`` frames spread over it, or,
+    with ``first``, its first ``max_frames`` (for a sequence whose poses are only known as it is
+    read in order, such as odometry's: spreading would run it over the whole sequence before a
+    frame is sent). The accelerometer is only the one given (no ``accelerometer.txt`` is picked
+    up beside the sequence: a server checks where the file lies before it is read)."""
+    frames = [seq.frame(i) for i in range(min(len(seq), max_frames))] if first else sample_frames(seq, max_frames)
+    return estimate_up(frames, method, accelerometer, params, max_frames)
 
 
 # -- checking an alignment ---------------------------------------------------------------------

@@ -20,6 +20,15 @@ Resource cap: a job's frames x width x height may not exceed ``FUSEMAP_SOURCE_MA
 ``options.size`` when only the size was given; ``source`` when neither), a larger sequence
 naming ``source``; the message states the cap and the variable.
 
+Poses and gravity (``docs/architecture.md`` "Poses", "Gravity"): a synthetic scene's reported
+poses drift with ``pose_noise: "odometry"``; ``poses: "odometry"`` replaces them by RGB-D
+odometry's; then ``gravity`` (``planes``, ``imu``, ``auto``) turns the map frame so that z is up,
+"up" estimated once per job (from 60 frames spread over the sequence; with odometry, its first
+60) before the first frame is sent, and kept, so that a re-send gives each frame the pose it
+had. ``imu`` is refused at once, naming ``options.gravity``, unless the sequence has TUM's
+``accelerometer.txt`` (checked inside the data root like its other files); a sequence whose
+depth gives no estimate fails the job with an error naming ``options.gravity``.
+
 Then, on a thread of its own, the job's stream: the synthetic scene is rendered if it is not
 cached, then the frames (uint16-millimetre depth) are published on ``fusemap/jobs/{job}/frames``
 with back-pressure (at most ``window`` frames sent and not yet seen on
@@ -63,9 +72,13 @@ from typing import Callable
 
 import numpy as np
 
+from fusemap.jobs.options import GRAVITY, POSES, one_of
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
 from fusemap.sequence import OutsideRoot, SequenceError, UnknownReaderOption, open_sequence
+from fusemap.sequence.gravity import (
+    AlignedSequence, GravityError, UpEstimate, estimate_sequence_up, read_accelerometer,
+)
 from fusemap.sequence.odometry import OdometrySequence, ReposedSequence
 from fusemap.sim.generate import GenerationCancelled, generate_sequence
 from fusemap.sim.pose_noise import POSE_NOISE
@@ -77,8 +90,8 @@ from fusemap.runtime.wire import frame_message, job_control
 from fusemap.types.units import parse_size
 from proto import ErrorReply, FrameError, FusedProgress, ProtoError, SourceRequest, SourceStatus, keys
 
-SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time", "window", "fusion", "poses", "pose_noise"}
-POSES = ("recording", "odometry")        # options.poses: the recording's, or RGB-D odometry's (fusemap.sequence.odometry)
+SYNTHETIC_OPTIONS = {"seed", "frames", "size", "time", "window", "fusion", "poses", "pose_noise", "gravity"}
+ACCELEROMETER_FILE = "accelerometer.txt"  # TUM's, beside rgb.txt: what options.gravity "imu" reads
 DEFAULT_SIZE = "320x240"         # a scene's frame size when the job names none
 KEEP_ENDED = 256                 # ended streams kept to answer status queries
 REPUBLISH_AFTER = 5.0            # seconds a full window waits with nothing fused before its frames go out again
@@ -155,6 +168,7 @@ class Stream:
     changed: threading.Condition = field(default_factory=threading.Condition)
     resends: list = field(default_factory=list)  # the re-sends under way
     poses: list | None = None                    # with options.poses "odometry": the poses streamed, for re-sends
+    gravity: UpEstimate | None = None            # with options.gravity: the job's "up", for re-sends
 
     def wake(self) -> None:
         with self.changed:
@@ -217,22 +231,61 @@ def check_synthetic(request: SourceRequest, max_pixels: int | None = None) -> tu
 
 
 def check_poses(options: dict) -> None:
-    """Refused(bad_request, ``options.poses``) unless it is absent, "recording" or "odometry"."""
-    if "poses" in options and options["poses"] not in POSES:
-        raise Refused("bad_request", "options.poses", "must be 'recording' or 'odometry'")
+    """Refused(bad_request) naming ``options.poses`` or ``options.gravity`` unless each is absent or
+    one of the values :class:`fusemap.jobs.options.JobOptions` takes."""
+    for name, values in (("poses", POSES), ("gravity", GRAVITY)):
+        if name in options and options[name] not in values:
+            raise Refused("bad_request", f"options.{name}", one_of(values))
 
 
-def with_poses(request: SourceRequest, seq, poses: list | None = None):
+def accelerometer_of(seq) -> Path | None:
+    """The sequence's ``accelerometer.txt`` (TUM's), when it has one inside its root (OutsideRoot
+    when it is a link out of it); None otherwise."""
+    path = Path(seq.path) / ACCELEROMETER_FILE
+    if not path.is_file():
+        return None
+    return seq.within.check_now(path, "accelerometer")
+
+
+def job_gravity(seq, method: str, first: bool = False) -> UpEstimate:
+    """The job's "up" in ``seq``'s map frame by ``method`` (options.gravity), from the
+    sequence's accelerometer.txt too where it has one; Refused naming ``options.gravity`` when
+    it cannot be estimated (the stream fails with those words)."""
+    try:
+        path = accelerometer_of(seq)
+        accelerometer = read_accelerometer(path) if path is not None else None
+        return estimate_sequence_up(seq, method, accelerometer, first=first)
+    except (GravityError, OutsideRoot) as e:
+        text = e.relative_to(seq.within.root) if isinstance(e, OutsideRoot) and seq.within else str(e)
+        raise Refused("bad_sequence", "options.gravity", f"options.gravity {method!r}: {text}") from None
+
+
+def with_poses(request: SourceRequest, seq, poses: list | None = None, gravity: UpEstimate | None = None):
     """The job's frames with the poses its options ask for: a synthetic scene's reported ones
     drifting (``pose_noise: "odometry"``), then, with ``poses: "odometry"``, RGB-D odometry's
     from the first frame's reported pose on (``poses``: those an earlier stream of the job
-    estimated, so a re-send gives the frames the poses they had)."""
+    estimated, so a re-send gives the frames the poses they had), then, with ``gravity``, in a
+    gravity-aligned map frame (:class:`AlignedSequence`; ``gravity``: the estimate an earlier
+    stream of the job made, else estimated now, Refused naming ``options.gravity`` when it cannot be)."""
     o = request.options
     if request.kind == "synthetic" and o.get("pose_noise", "none") != "none":
         world = World.build(request.source, o.get("seed", 0), o.get("time"))
         seq = ReposedSequence(seq, world.reported_trajectory(len(seq), o["pose_noise"]))
-    if o.get("poses", "recording") == "odometry":
+    odometry = o.get("poses", "recording") == "odometry"
+    if odometry:
         seq = ReposedSequence(seq, poses) if poses is not None and len(poses) == len(seq) else OdometrySequence(seq)
+    method = o.get("gravity", "recording")
+    if method != "recording":
+        # odometry's poses are known in order: its first frames give the estimate
+        seq = AlignedSequence(seq, gravity if gravity is not None else
+                              job_gravity(seq, method, first=isinstance(seq, OdometrySequence)))
+    return seq
+
+
+def odometry_of(seq) -> OdometrySequence | None:
+    """The OdometrySequence ``with_poses`` put under ``seq``, if any."""
+    while seq is not None and not isinstance(seq, OdometrySequence):
+        seq = getattr(seq, "inner", None)
     return seq
 
 
@@ -302,7 +355,11 @@ class SourceService(Service):
         """A new stream, its request checked (and a sequence opened); Refused otherwise."""
         stream = Stream(request)
         check_poses(request.options)
+        imu = request.options.get("gravity") == "imu"
         if request.kind == "synthetic":
+            if imu:
+                raise Refused("bad_request", "options.gravity", "'imu' reads a recording's accelerometer: a "
+                                                                "synthetic scene has none (its world is level)")
             stream.frames_total, _ = check_synthetic(request, self.max_pixels)
             return stream
         stream.path = self._resolve(request.source)
@@ -310,6 +367,15 @@ class SourceService(Service):
         stream.frames_total = len(stream.sequence)
         check_pixels(stream.frames_total, stream.sequence.width, stream.sequence.height, self.max_pixels,
                      "source", request.source)
+        if imu:
+            try:
+                found = accelerometer_of(stream.sequence)
+            except OutsideRoot as e:
+                raise Refused("refused", "options.gravity", e.relative_to(self.data_root)) from None
+            if found is None:
+                raise Refused("bad_request", "options.gravity",
+                              f"'imu' reads TUM's {ACCELEROMETER_FILE}: {request.source} has none "
+                              f"(use 'planes' or 'auto')")
         return stream
 
     def _open_sequence(self, path: Path, reader: dict | None = None):
@@ -388,6 +454,11 @@ class SourceService(Service):
                 stream.path = self._synthetic(request, lambda: stream.cancel.is_set() or self.stopped.is_set())
                 stream.sequence = open_sequence(stream.path, within=self.data_root)
             seq = with_poses(request, stream.sequence)
+            if isinstance(seq, AlignedSequence):
+                stream.gravity = seq.estimate
+                log_event(self.log, logging.INFO, "gravity", job=request.job, method=seq.estimate.method,
+                          tilt_deg=round(float(np.degrees(np.arccos(np.clip(seq.estimate.up[2], -1, 1)))), 3),
+                          support=seq.estimate.support)
             stream.frames_total = len(seq)
             stream.ground_truth = seq.ground_truth
             if stream.cancel.is_set():
@@ -395,8 +466,8 @@ class SourceService(Service):
             stream.state = "streaming"
             self._announce(stream)
             sent = self._send_frames(stream, seq)
-            if isinstance(seq, OdometrySequence):
-                stream.poses = seq.poses
+            if odometry_of(seq) is not None:
+                stream.poses = odometry_of(seq).poses
             if not sent:
                 raise Cancelled()
             self.metrics.inc("jobs_streamed_total", help="jobs streamed to their end")
@@ -526,7 +597,7 @@ class SourceService(Service):
             seq = open_sequence(path, within=self.data_root)
         else:
             seq = self._open_sequence(self._resolve(request.source), request.options.get("reader"))
-        return with_poses(request, seq, stream.poses)
+        return with_poses(request, seq, stream.poses, stream.gravity)
 
     def _run_resend(self, stream: Stream, resend: Resend) -> None:
         request, sent = resend.request, 0

@@ -1,4 +1,4 @@
-"""``options.poses`` and ``options.pose_noise``: allowed where they apply, refused naming the
+"""``options.poses``, ``options.gravity`` and ``options.pose_noise``: allowed where they apply, refused naming the
 field everywhere else (the coordinator's check_request, which the API and the bus share, and
 the source service's own check)."""
 
@@ -8,9 +8,9 @@ import pytest
 
 from fusemap.jobs.errors import BadRequest
 from fusemap.jobs.model import SourceKind
-from fusemap.jobs.options import check_request
+from fusemap.jobs.options import GRAVITY, JobOptions, check_request
 from proto import SourceRequest
-from services.source.main import Refused, check_synthetic
+from services.source.main import Refused, check_poses, check_synthetic
 
 
 def test_poses_are_taken_by_sequence_and_synthetic_jobs():
@@ -39,3 +39,40 @@ def test_the_source_service_refuses_a_bad_pose_option_itself():
         with pytest.raises(Refused) as e:
             check_synthetic(SourceRequest("j1", "miniroom:1", "synthetic", "3d", options))
         assert e.value.field == field and e.value.code == "bad_request"
+
+
+# -- options.gravity -------------------------------------------------------------------------------
+
+def test_gravity_is_taken_by_sequence_and_synthetic_jobs_and_documented_with_its_values():
+    for value in GRAVITY:
+        assert check_request("seqs/desk", "3d", {"gravity": value}) is SourceKind.SEQUENCE
+    assert check_request("office:5", "3d", {"poses": "odometry", "gravity": "planes"}) is SourceKind.SYNTHETIC
+    assert GRAVITY == ("recording", "planes", "imu", "auto")
+    schema = JobOptions.model_json_schema()["properties"]["gravity"]
+    assert schema["enum"] == list(GRAVITY)
+    assert "z is up" in schema["description"] and "after poses" in schema["description"]
+
+
+@pytest.mark.parametrize("source, options, field, words", [
+    ("seqs/desk", {"gravity": "down"}, "options.gravity", "must be 'recording', 'planes', 'imu' or 'auto'"),
+    ("office:5", {"gravity": 3}, "options.gravity", "must be 'recording', 'planes', 'imu' or 'auto'"),
+    ("seqs/desk", {"gravity": None}, "options.gravity", "must be 'recording', 'planes', 'imu' or 'auto'"),
+    ("live", {"gravity": "planes"}, "options.gravity", "a live job's map frame is its bridge's"),
+    ("live", {"gravity": "recording"}, "options.gravity", "gravity applies to sequence and synthetic jobs"),
+])
+def test_a_bad_gravity_option_is_refused_naming_it(source, options, field, words):
+    with pytest.raises(BadRequest) as e:
+        check_request(source, "3d", options)
+    assert e.value.field == field and words in e.value.problem, (e.value.field, e.value.problem)
+
+
+def test_the_source_service_refuses_a_bad_gravity_option_with_the_schemas_words():
+    ok = SourceRequest("j1", "miniroom:1", "synthetic", "3d", {"frames": 2, "poses": "odometry", "gravity": "auto"})
+    assert check_synthetic(ok)[0] == 2
+    with pytest.raises(Refused) as e:
+        check_synthetic(SourceRequest("j1", "miniroom:1", "synthetic", "3d", {"frames": 2, "gravity": "up"}))
+    assert (e.value.code, e.value.field, e.value.problem) == \
+        ("bad_request", "options.gravity", "must be 'recording', 'planes', 'imu' or 'auto'")
+    with pytest.raises(Refused) as e:
+        check_poses({"poses": "gps"})
+    assert (e.value.field, e.value.problem) == ("options.poses", "must be 'recording' or 'odometry'")

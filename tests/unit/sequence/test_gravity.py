@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from fusemap.sequence import TumSequence
+from fusemap.sequence.base import Sequence
 from fusemap.sequence import gravity as g
 from fusemap.sim.world import World
 from fusemap.types.frame import Frame
@@ -155,3 +156,63 @@ def test_rotation_to_z_is_the_smallest_rotation():
         if abs(u[2]) < 1:                      # the axis is horizontal: no yaw added
             axis = np.cross(u, Z)
             np.testing.assert_allclose(R @ axis, axis, atol=1e-12)
+
+
+# -- a sequence in the aligned frame (how the source service applies options.gravity) -----------
+
+
+class _Listed(Sequence):
+    """Frames in memory as a Sequence, counting the reads of each position."""
+
+    def __init__(self, frames, path, ground_truth=None):
+        f = frames[0]
+        super().__init__(path, "listed", f.width, f.height, f.K)
+        self.frames, self.reads = frames, []
+        self._ground_truth, self._ground_truth_loaded = ground_truth, True
+
+    def __len__(self):
+        return len(self.frames)
+
+    def _read_frame(self, i):
+        self.reads.append(i)
+        return self.frames[i]
+
+
+def test_aligned_sequence_gives_a_frame_read_again_the_same_pose(synthetic_frames, tmp_path):
+    T = tilt_transform()
+    tilted = [replace(f, T_map_cam=T @ f.T_map_cam) for f in synthetic_frames]
+    gt = {"objects": [{"class": "chair", "centroid": [1.0, 2.0, 0.5], "extent": [0.5, 0.5, 1.0]}], "class_list": []}
+    inner = _Listed(tilted, tmp_path, gt)
+    est = g.estimate_sequence_up(inner, "planes")
+    seq = g.AlignedSequence(inner, est)
+    assert len(seq) == len(inner) and seq.estimate is est
+    first = list(seq)
+    again = seq.frame(3)
+    assert np.array_equal(again.T_map_cam, first[3].T_map_cam) and again.depth is tilted[3].depth
+    np.testing.assert_allclose(first[3].T_map_cam[:3, :], np.c_[est.rotation, np.zeros(3)] @ tilted[3].T_map_cam)
+    for a, f in zip(first, synthetic_frames):              # z is the world's up again
+        assert g.angle_deg(a.T_map_cam[:3, :3] @ f.T_map_cam[:3, :3].T @ Z, Z) < 2.0
+    (obj,) = seq.ground_truth["objects"]
+    np.testing.assert_allclose(obj["centroid"], est.rotation @ [1.0, 2.0, 0.5], atol=1e-6)
+    assert obj["extent"] == [0.5, 0.5, 1.0] and inner.ground_truth["objects"][0]["centroid"] == [1.0, 2.0, 0.5]
+
+
+def test_estimate_from_a_sequences_first_frames_reads_only_those(synthetic_frames, tmp_path):
+    inner = _Listed(synthetic_frames, tmp_path)
+    first = g.estimate_sequence_up(inner, "planes", first=True, max_frames=5)
+    assert inner.reads == [0, 1, 2, 3, 4]
+    inner.reads.clear()
+    spread = g.estimate_sequence_up(inner, "planes", max_frames=5)
+    assert inner.reads == [0, 2, 4, 5, 7]                  # spread over the sequence
+    assert g.angle_deg(first.up, Z) < 2.0 and g.angle_deg(spread.up, Z) < 2.0
+
+
+def test_a_sequences_estimate_reads_no_accelerometer_file_it_was_not_given(synthetic_frames, tmp_path):
+    (tmp_path / "accelerometer.txt").write_text("not a reading\n")     # estimate_up would read it
+    inner = _Listed([replace(f, depth=np.zeros_like(f.depth)) for f in synthetic_frames[:2]], tmp_path)
+    with pytest.raises(g.GravityError, match="needs accelerometer samples"):
+        g.estimate_sequence_up(inner, "imu")
+    with pytest.raises(g.GravityError, match="none of the 2 frames has valid depth"):
+        g.estimate_sequence_up(inner, "auto")
+    with pytest.raises(g.GravityError, match="accelerometer.txt:1"):
+        g.estimate_up(inner, "imu")
