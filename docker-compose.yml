@@ -256,6 +256,24 @@ services:
       FUSEMAP_ZENOH_PASSWORD_FILE: "/run/secrets/zenoh-password"
       FUSEMAP_ROS2_API: "http://api:8000"
       FUSEMAP_LOG_LEVEL: "WARNING"
+      # the robot and its topics: taken from the shell that runs `docker compose up` or `fusemap
+      # up` when set there, the defaults of docs/configuration.md otherwise (docs/ros2.md)
+      FUSEMAP_ROS2_CONNECT:
+      FUSEMAP_ROS2_KEY_FORMAT:
+      FUSEMAP_ROS2_DOMAIN_ID:
+      FUSEMAP_ROS2_RGB_TOPIC:
+      FUSEMAP_ROS2_DEPTH_TOPIC:
+      FUSEMAP_ROS2_INFO_TOPIC:
+      FUSEMAP_ROS2_POSE_TOPIC:
+      FUSEMAP_ROS2_POSE_TYPE:
+      FUSEMAP_ROS2_CAMERA_FRAME:
+      FUSEMAP_ROS2_WORLD_FRAME:
+      FUSEMAP_ROS2_MAX_DIFFERENCE:
+      FUSEMAP_ROS2_IDLE_TIMEOUT:
+      FUSEMAP_ROS2_JOB:
+      FUSEMAP_ROS2_BRIDGE_TOKEN:
+      FUSEMAP_ROS2_MODE:
+      FUSEMAP_API_TOKEN:
     deploy:
       replicas: 0
     secrets:

@@ -20,6 +20,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+import yaml
 
 pytest.importorskip("rosbags")
 
@@ -27,13 +28,13 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from fusemap.runtime.bus import BusConfig, open_router, open_session, wait_for  # noqa: E402
 from fusemap.runtime.ros2 import attachment, topic_key, typestore  # noqa: E402
+from fusemap.runtime.settings import Ros2BridgeSettings, env_name  # noqa: E402
 from fusemap.sequence.tum import TumSequence  # noqa: E402
 from fusemap.types.units import depth_to_units  # noqa: E402
 from tests.conftest import JOB_ENDED, free_port  # noqa: E402
 from tests.stack.test_stack import COMPOSE_FILE, fusemap  # noqa: E402
 from tests.waiting import wait_until  # noqa: E402
 
-pytestmark = pytest.mark.slow
 TUM_SAMPLE = Path(__file__).resolve().parents[1] / "data" / "tum_freiburg1_rpy"
 RGB, DEPTH, INFO, ODOM = ("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw",
                           "/camera/color/camera_info", "/odom")
@@ -104,6 +105,18 @@ class Robot:
         self.image(DEPTH, f.stamp - 0.003, depth_to_units(f.depth, 1000.0), "16UC1")
 
 
+def test_the_compose_bridge_takes_every_setting_of_the_robot_from_the_shell():
+    """docker compose passes a container only the variables its service names: the ros2bridge
+    service names each of the bridge's settings but its API (the compose file's own) with no
+    value, so that `X=... docker compose up` gives it as `X=... fusemap up` does."""
+    env = yaml.safe_load(COMPOSE_FILE.read_text())["services"]["ros2bridge"]["environment"]
+    settings = {env_name(Ros2BridgeSettings, f) for f in Ros2BridgeSettings.model_fields
+                if f.startswith("ros2_") or f == "api_token"}
+    assert {k for k, v in env.items() if v is None} == settings - {"FUSEMAP_ROS2_API"}
+    assert env["FUSEMAP_ROS2_API"] == "http://api:8000"
+
+
+@pytest.mark.slow
 def test_a_live_job_fed_by_the_ros2_bridge_through_fusemap_up_completes_with_every_frame(tmp_path):
     frames = list(TumSequence(TUM_SAMPLE))
     robot_router = f"tcp/127.0.0.1:{free_port()}"      # the robot's rmw_zenohd
