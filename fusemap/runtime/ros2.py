@@ -156,6 +156,8 @@ class FrameAssembler:
         return self._pair()
 
     def depth(self, msg) -> list[Frame]:
+        """A depth sensor_msgs/Image, or a compressedDepth sensor_msgs/CompressedImage: decoded as
+        the bag reader decodes it (:func:`fusemap.sequence.rosbag.depth_metres`)."""
         try:
             depth = depth_metres(msg)
         except ValueError as e:

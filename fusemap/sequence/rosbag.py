@@ -5,22 +5,29 @@ SQLite 3 or MCAP storage) or a ROS 2 storage file alone (``.mcap``, ``.db3``), r
 What is read::
 
     colour   sensor_msgs/msg/Image, encoding rgb8, bgr8, rgba8, bgra8 or mono8, or
-             sensor_msgs/msg/CompressedImage, JPEG or PNG (not compressedDepth)
-    depth    sensor_msgs/msg/Image, 16UC1 (millimetres) or 32FC1 (metres; NaN = no return),
+             sensor_msgs/msg/CompressedImage, JPEG or PNG
+    depth    sensor_msgs/msg/Image, 16UC1 (millimetres) or 32FC1 (metres; NaN = no return), or
+             sensor_msgs/msg/CompressedImage of compressed_depth_image_transport (format
+             "16UC1; compressedDepth [png]" or "32FC1; ...": a 12-byte header, int32 format and
+             float32 depthParam A, B, then a 16-bit PNG of millimetres, or of 32FC1's quantised
+             inverse depth v, depth = A / (v - B), v = 0 none; "compressedDepth rvl": RVL instead of PNG),
              registered to the colour image (same size and K)
     camera   sensor_msgs/msg/CameraInfo: K of its first message
-    pose     geometry_msgs/msg/PoseStamped or nav_msgs/msg/Odometry (the camera's optical frame in
-             the map), or tf (tf2_msgs/msg/TFMessage on /tf and /tf_static, ROS 1's
-             tf/msg/tfMessage too): the chain from ``world_frame`` to ``camera_frame``
+    pose     geometry_msgs/msg/PoseStamped or nav_msgs/msg/Odometry (a frame in the map: the
+             camera's, or ``pose_frame`` / the Odometry's ``child_frame_id``, composed with tf's
+             chain from it to the camera frame, T_map_cam = T_map_base @ T_base_cam), or tf
+             (tf2_msgs/msg/TFMessage on /tf and /tf_static, ROS 1's tf/msg/tfMessage too): the
+             chain from ``world_frame`` to ``camera_frame``
 
 Topics are named by the options ``rgb_topic``, ``depth_topic``, ``info_topic`` and
 ``pose_topic``, or detected when the bag has exactly one candidate of a kind (an Image topic is
 a colour or a depth candidate by its first message's encoding, a CompressedImage topic a colour
-one unless its format says compressedDepth; of several CameraInfo topics the
+one unless its format says compressedDepth, then a depth one; of several CameraInfo topics the
 one beside the colour topic, ``<namespace>/camera_info``, is taken). Poses come from tf when
-``pose_topic`` names a tf topic, when ``camera_frame`` or ``world_frame`` is given, or when the
-bag has /tf and no PoseStamped or Odometry topic. ``camera_frame`` defaults to the colour
-images' ``header.frame_id``, ``world_frame`` to the root of the tf tree above it.
+``pose_topic`` names a tf topic, when ``camera_frame`` or ``world_frame`` is given (and
+``pose_frame`` is not), or when the bag has /tf and no PoseStamped or Odometry topic.
+``camera_frame`` defaults to the colour images' ``header.frame_id``, ``world_frame`` to the
+root of the tf tree above it.
 
 Every stamp is the message's ``header.stamp`` (the bag's receive time where a header stamp is
 0). Colour and depth are paired as TUM's ``associate.py`` pairs them (:func:`associate`,
@@ -39,6 +46,7 @@ from __future__ import annotations
 import contextlib
 import os
 import posixpath
+import struct
 import tempfile
 import threading
 import weakref
@@ -50,7 +58,7 @@ import numpy as np
 from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose
 from fusemap.sequence.base import Sequence, as_within
 from fusemap.sequence.errors import SequenceError
-from fusemap.sequence.images import JPEG_SIGNATURE, PNG_SIGNATURE, read_rgb
+from fusemap.sequence.images import JPEG_SIGNATURE, PNG_SIGNATURE, read_gray16, read_rgb
 from fusemap.sequence.tum import MAX_DIFFERENCE, associate
 from fusemap.types.classes import CLASS_LIST
 from fusemap.types.frame import Frame
@@ -69,6 +77,11 @@ COLOUR_ENCODINGS = {"rgb8": (3, [0, 1, 2]), "bgr8": (3, [2, 1, 0]), "rgba8": (4,
 DEPTH_ENCODINGS = {"16UC1": np.dtype("<u2"), "32FC1": np.dtype("<f4")}
 #: a CompressedImage's format names its codec: "jpeg", "png", "rgb8; jpeg compressed bgr8"
 CODECS = ("jpeg", "png")
+#: compressed_depth_image_transport's header before the image: the int32 compression format
+#: (0, INV_DEPTH) and the float32 depthParam[2] (32FC1's quantisation A, B), little-endian
+DEPTH_HEADER = struct.Struct("<iff")
+#: the largest RVL image read (its size is in the message: a bound on what a bad one allocates)
+RVL_MAX_PIXELS = 4096 * 4096
 METADATA_FILE = "metadata.yaml"
 #: the files that are bags by themselves: ROS 1, and ROS 2's storage without its metadata.yaml
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
@@ -86,7 +99,8 @@ class _Image:
     nth: int           # which message of its topic at that receive time
     width: int         # a CompressedImage's: its topic's first image's (decoded at open)
     height: int
-    encoding: str      # an Image's encoding; "compressed" for a CompressedImage
+    encoding: str      # an Image's encoding; "compressed" for a colour CompressedImage, "compressedDepth"
+    index: int = 0     # which message of its topic (errors name it)
 
 
 def _codec(msg) -> str | None:
@@ -95,6 +109,120 @@ def _codec(msg) -> str | None:
     if "compresseddepth" in fmt:
         return None
     return next((c for c in CODECS if c in fmt), None)
+
+
+def depth_codec(msg) -> tuple[str, str] | None:
+    """(encoding, codec: "png", "rvl" or what else it names) of a compressedDepth CompressedImage
+    (compressed_depth_image_transport's format ``"16UC1; compressedDepth"``, ``"32FC1;
+    compressedDepth png"``, ``"...; compressedDepth rvl"``); None for another format."""
+    encoding, _, rest = str(msg.format).partition(";")
+    words = rest.lower().split()
+    if "compresseddepth" not in words:
+        return None
+    after = words[words.index("compresseddepth") + 1:]
+    return encoding.strip(), after[0] if after else "png"
+
+
+def _depth_payload(msg) -> tuple[str, str, float, float, bytes, tuple[int, int]]:
+    """(encoding, codec, A, B, image bytes, (width, height)) of a compressedDepth message, read off
+    its header and its PNG's IHDR or RVL's size (nothing decoded); ValueError saying what is wrong."""
+    encoding, codec = depth_codec(msg) or ("", "")
+    if not codec:
+        raise ValueError(f"has format {msg.format!r}, not compressedDepth")
+    if encoding not in DEPTH_ENCODINGS:
+        raise ValueError(f"has format {msg.format!r}: compressedDepth of {encoding!r}; one of "
+                         f"{', '.join(DEPTH_ENCODINGS)} is read")
+    data = np.asarray(msg.data, dtype=np.uint8).tobytes()
+    if len(data) <= DEPTH_HEADER.size:
+        raise ValueError(f"holds {len(data)} bytes, too few for compressedDepth's {DEPTH_HEADER.size}-byte "
+                         "header and an image")
+    _, a, b = DEPTH_HEADER.unpack_from(data)
+    image = data[DEPTH_HEADER.size:]
+    if codec not in ("png", "rvl"):
+        raise ValueError(f"has format {msg.format!r}: compressedDepth {codec} is not supported (png and rvl are)")
+    if encoding == "32FC1" and not (np.isfinite(a) and np.isfinite(b) and a > 0):
+        raise ValueError(f"has compressedDepth quantisation A={a}, B={b}: A must be finite and positive")
+    if codec == "rvl":
+        if len(image) < 8:
+            raise ValueError(f"holds {len(image)} bytes after its header, too few for RVL's width and height")
+        width, height = struct.unpack_from("<II", image)
+        if not 0 < width * height <= RVL_MAX_PIXELS:
+            raise ValueError(f"holds an RVL image of {width}x{height}: 1 to {RVL_MAX_PIXELS} pixels are read")
+        return encoding, codec, a, b, image, (width, height)
+    if not image.startswith(PNG_SIGNATURE) or len(image) < 26 or image[12:16] != b"IHDR":
+        raise ValueError(f"has format {msg.format!r} but holds no PNG image after its {DEPTH_HEADER.size}-byte "
+                         "header")
+    width, height, bits, colour = struct.unpack_from(">IIBB", image, 16)
+    if (bits, colour) != (16, 0):
+        raise ValueError(f"holds a PNG of {bits} bits, colour type {colour}; compressedDepth is 16-bit gray")
+    return encoding, codec, a, b, image, (width, height)
+
+
+def rvl_decode(data: bytes, n: int) -> np.ndarray:
+    """``n`` uint16 pixels of an RVL stream (Wilson's run-length variable-length coding, as
+    compressed_depth_image_transport writes it): little-endian 32-bit words read a nibble at a
+    time from the top, each nibble 3 bits of a number (lowest first) and a high bit saying more
+    follow; the numbers are runs of (zeros, nonzeros, then each nonzero pixel's zigzag-coded
+    difference from the previous nonzero). ValueError where the stream ends early or overruns ``n``."""
+    words = np.frombuffer(data[: len(data) // 4 * 4], dtype="<u4")
+    nibbles = ((words[:, None] >> np.arange(28, -1, -4, dtype=np.uint32)) & 0xF).reshape(-1).astype(np.int64)
+    ends = np.flatnonzero((nibbles & 8) == 0)              # the last nibble of each number
+    if not len(ends):
+        raise ValueError("holds an RVL stream of no whole number")
+    nibbles = nibbles[: ends[-1] + 1]
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    place = np.arange(len(nibbles)) - np.repeat(starts, ends - starts + 1)
+    if place.max(initial=0) > 20:                          # 63 bits: no pixel count or difference is longer
+        raise ValueError("holds an RVL number longer than 63 bits")
+    numbers = np.add.reduceat((nibbles & 7) << (3 * place), starts).tolist()
+    where = np.zeros(n, dtype=bool)                         # the nonzero pixels
+    taken = np.zeros(len(numbers), dtype=bool)              # the numbers that are their differences
+    i = done = 0
+    while done < n:
+        if i + 2 > len(numbers):
+            raise ValueError(f"holds an RVL stream that ends after {done} of {n} pixels")
+        zeros, nonzeros = numbers[i], numbers[i + 1]
+        i, done = i + 2, done + zeros
+        if done + nonzeros > n:
+            raise ValueError(f"holds an RVL stream whose runs overrun its {n} pixels")
+        if i + nonzeros > len(numbers):
+            raise ValueError(f"holds an RVL stream that ends after {done + len(numbers) - i} of {n} pixels")
+        where[done:done + nonzeros] = True
+        taken[i:i + nonzeros] = True
+        i, done = i + nonzeros, done + nonzeros
+    zigzag = np.asarray(numbers, dtype=np.int64)[taken]
+    out = np.zeros(n, dtype=np.uint16)
+    out[where] = (np.cumsum((zigzag >> 1) ^ -(zigzag & 1)) & 0xFFFF).astype(np.uint16)
+    return out
+
+
+def _decode_file(data: bytes, suffix: str, read):
+    """``read`` (an image reader of fusemap.sequence.images, open3d's) of ``data`` as a file."""
+    with tempfile.TemporaryDirectory(prefix="fusemap-bag-") as folder:
+        path = Path(folder) / f"image{suffix}"
+        path.write_bytes(data)
+        return read(path)
+
+
+def compressed_depth_metres(msg) -> np.ndarray:
+    """A compressedDepth CompressedImage as (H, W) float32 metres, 0 where there is no return:
+    16UC1's PNG holds millimetres; 32FC1's holds quantised inverse depth v, depth = A / (v - B)
+    with A, B from the header, v = 0 none. ValueError saying what is wrong."""
+    encoding, codec, a, b, image, size = _depth_payload(msg)
+    if codec == "rvl":
+        raw = rvl_decode(image[8:], size[0] * size[1]).reshape(size[1], size[0])
+    else:
+        try:
+            raw = _decode_file(image, ".png", lambda path: read_gray16(path, "compressedDepth"))
+        except SequenceError as e:
+            raise ValueError(f"holds a bad compressedDepth PNG: {e.problem}") from None
+    if raw.shape[::-1] != size:
+        raise ValueError(f"holds a PNG of {raw.shape[1]}x{raw.shape[0]}, its header says {size[0]}x{size[1]}")
+    if encoding == "16UC1":
+        return depth_to_m(raw, 1000.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.float32(a) / (raw.astype(np.float32) - np.float32(b))
+    return np.where((raw > 0) & np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
 
 
 @contextlib.contextmanager
@@ -237,8 +365,8 @@ class RosbagSequence(Sequence):
 
     def __init__(self, path: str | Path, rgb_topic: str | None = None, depth_topic: str | None = None,
                  info_topic: str | None = None, pose_topic: str | None = None, camera_frame: str | None = None,
-                 world_frame: str | None = None, max_difference: float = MAX_DIFFERENCE, name: str | None = None,
-                 class_list=CLASS_LIST, within=None):
+                 world_frame: str | None = None, pose_frame: str | None = None, max_difference: float = MAX_DIFFERENCE,
+                 name: str | None = None, class_list=CLASS_LIST, within=None):
         from rosbags.highlevel import AnyReader  # lazy: rosbags, only the source service and the CLI read bags
 
         root = Path(path)
@@ -260,7 +388,7 @@ class RosbagSequence(Sequence):
         self._finalizer = weakref.finalize(self, _close_quietly, reader)
         try:
             self._open(root, rgb_topic, depth_topic, info_topic, pose_topic, camera_frame, world_frame,
-                       max_difference, name, class_list)
+                       pose_frame, max_difference, name, class_list)
         except BaseException:
             self.close()
             raise
@@ -268,7 +396,7 @@ class RosbagSequence(Sequence):
     # -- opening --------------------------------------------------------------------------------
 
     def _open(self, root, rgb_topic, depth_topic, info_topic, pose_topic, camera_frame, world_frame,
-              max_difference, name, class_list):
+              pose_frame, max_difference, name, class_list):
         self.bag = root
         self._firsts: dict[str, object] = {}
         with _bag_errors(root, "listing its topics"):
@@ -279,13 +407,17 @@ class RosbagSequence(Sequence):
             raise SequenceError(root, f"topic {rgb_topic} is both the colour and the depth topic: name the other "
                                       "one with rgb_topic or depth_topic")
         info_topic = self._pick_info(info_topic, rgb_topic)
-        pose_kind, pose_topics = self._pick_pose(pose_topic, camera_frame, world_frame)
+        pose_kind, pose_topics = self._pick_pose(pose_topic, camera_frame, world_frame, pose_frame)
         self.topics = {"rgb": rgb_topic, "depth": depth_topic, "info": info_topic,
                        "pose": ",".join(pose_topics)}
+        # a pose topic of another frame than the camera's (an Odometry's base_link): tf's edges to the camera
+        mount = self._mount(pose_topics[0], rgb_topic, camera_frame, pose_frame) if pose_kind == "pose" else None
+        mount_topics = [t for t in ("/tf", "/tf_static") if mount and t in self._of_type(TF_TYPES)]
 
         rgb, depth, infos, poses, tf_msgs = [], [], [], [], []
         by_topic = {rgb_topic: rgb, depth_topic: depth, info_topic: infos}
         by_topic.update({t: (tf_msgs if pose_kind == "tf" else poses) for t in pose_topics})
+        by_topic.update({t: tf_msgs for t in mount_topics})
         counts: dict[tuple[str, int], int] = {}
         compressed_size = (0, 0)
         connections = [c for t in by_topic for c in self._topics[t].connections]
@@ -300,33 +432,46 @@ class RosbagSequence(Sequence):
                 if topic in (rgb_topic, depth_topic):
                     key = (topic, time_ns)
                     nth = counts[key] = counts.get(key, -1) + 1
-                    if conn.msgtype == COMPRESSED:
+                    index = len(by_topic[topic])
+                    if conn.msgtype == COMPRESSED and topic == depth_topic:
+                        try:
+                            size = _depth_payload(msg)[-1]
+                        except ValueError as e:
+                            raise SequenceError(root, f"topic {topic}: message {index} {e}") from None
+                        image = _Image(_stamp(msg, time_ns), time_ns, nth, *size, "compressedDepth", index)
+                    elif conn.msgtype == COMPRESSED:
                         if _codec(msg) is None:
                             raise SequenceError(root, f"topic {topic}: message {len(by_topic[topic])} has "
                                                       f"format {msg.format!r}; jpeg or png is read")
                         if not by_topic[topic]:
                             compressed_size = self._decode(msg, topic, "its first message").shape[1::-1]
-                        image = _Image(_stamp(msg, time_ns), time_ns, nth, *compressed_size, "compressed")
+                        image = _Image(_stamp(msg, time_ns), time_ns, nth, *compressed_size, "compressed", index)
                     else:
                         image = _Image(_stamp(msg, time_ns), time_ns, nth, int(msg.width), int(msg.height),
-                                       str(msg.encoding))
+                                       str(msg.encoding), index)
                     by_topic[topic].append(image)
                 elif topic == info_topic:
                     if not infos:
                         infos.append(msg)
-                elif pose_kind == "tf":
+                elif pose_kind == "tf" or topic in mount_topics:
                     tf_msgs.append((topic, msg))
                 else:
+                    if mount and conn.msgtype == ODOMETRY and pose_frame is None and \
+                            frame_name(str(msg.child_frame_id)) != mount[0]:
+                        raise SequenceError(root, f"topic {topic}: message {len(poses)} is of child frame "
+                                                  f"{frame_name(str(msg.child_frame_id))!r}, its first of "
+                                                  f"{mount[0]!r}; name the frame with pose_frame")
                     pose = msg.pose.pose if conn.msgtype == ODOMETRY else msg.pose
                     poses.append((_stamp(msg, time_ns), _xyz(pose.position), _quat(pose.orientation)))
         colour_encodings = {**COLOUR_ENCODINGS, "compressed": None}
-        for topic, images, encodings in ((rgb_topic, rgb, colour_encodings), (depth_topic, depth, DEPTH_ENCODINGS)):
+        depth_encodings = {**DEPTH_ENCODINGS, "compressedDepth": None}
+        for topic, images, encodings in ((rgb_topic, rgb, colour_encodings), (depth_topic, depth, depth_encodings)):
             if not images:
                 raise SequenceError(root, f"topic {topic}: holds no messages")
             for k, im in enumerate(images):
                 if im.encoding not in encodings:
                     raise SequenceError(root, f"topic {topic}: message {k} has image encoding {im.encoding!r}; "
-                                              f"one of {', '.join(e for e in encodings if e != 'compressed')} "
+                                              f"one of {', '.join(e for e in encodings if 'compressed' not in e)} "
                                               "is read")
         if not infos:
             raise SequenceError(root, f"topic {info_topic}: holds no CameraInfo message")
@@ -350,6 +495,10 @@ class RosbagSequence(Sequence):
                 raise SequenceError(root, e.problem) from None
             T, valid = track.at(stamps)
             frames = {}
+            if mount:
+                T_mount, ok = self._tf_chain(tf_msgs, mount_topics, *mount, stamps)
+                T, valid = T @ T_mount, valid & ok
+                frames = {"pose_frame": mount[0], "camera_frame": mount[1]}
         keep = [k for k in range(len(pairs)) if valid[k]]
         if not keep:
             raise SequenceError(root, f"no colour image on {rgb_topic} lies inside the span of the poses "
@@ -405,7 +554,7 @@ class RosbagSequence(Sequence):
 
     def _pick_image(self, kind: str, option: str, topic: str | None, encodings) -> str:
         colour = kind == "colour"
-        types = (IMAGE, COMPRESSED) if colour else (IMAGE,)
+        types = (IMAGE, COMPRESSED)
         if topic is not None:
             return self._named(option, topic, types)
         candidates, others = [], []
@@ -414,7 +563,7 @@ class RosbagSequence(Sequence):
             if first is None:
                 continue
             if self._topics[t].msgtype == COMPRESSED:
-                if colour and _codec(first) is not None:
+                if (_codec(first) if colour else depth_codec(first)) is not None:
                     candidates.append(t)
                 else:
                     others.append(f"{t} ({first.format})")
@@ -426,8 +575,8 @@ class RosbagSequence(Sequence):
             return candidates[0]
         if not candidates:
             raise SequenceError(self.bag, f"no {kind} image topic: no {IMAGE} topic with encoding "
-                                          f"{', '.join(encodings)}" + (f" and no {COMPRESSED} topic in jpeg or png"
-                                                                      if colour else "")
+                                          f"{', '.join(encodings)} and no {COMPRESSED} topic in "
+                                          + ("jpeg or png" if colour else "compressedDepth")
                                           + (f" (the bag has {', '.join(others)})" if others else ""))
         raise SequenceError(self.bag, f"several {kind} image topics ({', '.join(candidates)}): name one "
                                       f"with {option}")
@@ -447,17 +596,24 @@ class RosbagSequence(Sequence):
         raise SequenceError(self.bag, f"several {CAMERA_INFO} topics ({', '.join(candidates)}) and none "
                                       f"is {beside}: name one with info_topic")
 
-    def _pick_pose(self, topic, camera_frame, world_frame) -> tuple[str, list[str]]:
+    def _pick_pose(self, topic, camera_frame, world_frame, pose_frame) -> tuple[str, list[str]]:
         tf_topics = self._of_type(TF_TYPES)
         static = [t for t in tf_topics if t == "/tf_static"]
         if topic is not None:
             self._named("pose_topic", topic, POSE_TYPES + TF_TYPES)
             if self._topics[topic].msgtype in TF_TYPES:
+                if pose_frame is not None:
+                    raise SequenceError(self.bag, f"pose_frame names the frame of a {POSE_STAMPED} or {ODOMETRY} "
+                                                  f"topic; pose_topic {topic!r} is tf (name the frames with "
+                                                  "camera_frame and world_frame)")
                 return "tf", sorted({topic, *static})
             return "pose", [topic]
         candidates = self._of_type(POSE_TYPES)
         dynamic = "/tf" in tf_topics
-        if camera_frame is not None or world_frame is not None:
+        if pose_frame is not None and not candidates:
+            raise SequenceError(self.bag, f"pose_frame names the frame of a {POSE_STAMPED} or {ODOMETRY} topic, "
+                                          "and the bag has none")
+        if (camera_frame is not None or world_frame is not None) and pose_frame is None:
             if not dynamic and not static:
                 raise SequenceError(self.bag, "camera_frame/world_frame name tf frames, but the bag has no /tf "
                                               "or /tf_static topic")
@@ -472,19 +628,44 @@ class RosbagSequence(Sequence):
         raise SequenceError(self.bag, f"no pose source: no {POSE_STAMPED} or {ODOMETRY} topic and no /tf "
                                       "(name one with pose_topic)")
 
-    def _intrinsics(self, info, topic: str, rgb: list[_Image]):
-        k = getattr(info, "k", None)
-        k = getattr(info, "K", None) if k is None else k
-        try:
-            K = check_intrinsics(np.asarray(k, dtype=np.float64).reshape(3, 3))
-        except (GeometryError, ValueError, TypeError) as e:
-            raise SequenceError(self.bag, f"topic {topic}: CameraInfo K is not a camera matrix: {e}") from None
-        width, height = int(info.width), int(info.height)
-        if width == 0 or height == 0:                 # not filled in: the colour images' size
-            width, height = rgb[0].width, rgb[0].height
-        return K, width, height
+    def _mount(self, pose_topic: str, rgb_topic: str, camera_frame, pose_frame) -> tuple[str, str] | None:
+        """(the pose topic's frame, the camera's frame) where they differ, else None: the frame is
+        ``pose_frame``, else an Odometry's ``child_frame_id`` (a PoseStamped's is the camera's);
+        the camera's ``camera_frame``, else the colour images' ``header.frame_id``."""
+        first = self._first(pose_topic)
+        if pose_frame is not None:
+            frame = frame_name(pose_frame)
+        elif self._topics[pose_topic].msgtype == ODOMETRY and first is not None:
+            frame = frame_name(str(first.child_frame_id))
+        else:
+            return None
+        camera = frame_name(camera_frame) if camera_frame is not None else frame_name(
+            str(self._first(rgb_topic).header.frame_id))
+        if not frame or frame == camera:
+            return None
+        if not camera:
+            raise SequenceError(self.bag, f"topic {pose_topic} gives frame {frame!r} and the images on {rgb_topic} "
+                                          "carry no frame_id: name the camera's frame with camera_frame")
+        if not {"/tf", "/tf_static"} & set(self._of_type(TF_TYPES)):
+            raise SequenceError(self.bag, f"topic {pose_topic} gives frame {frame!r}, not the camera's {camera!r}, "
+                                          f"and the bag has no /tf_static or /tf to take {frame!r} -> {camera!r} from")
+        return frame, camera
 
-    def _tf_poses(self, messages, topics, camera_frame, world_frame, first_rgb: _Image, rgb_topic, stamps):
+    def _tf_chain(self, messages, topics, parent: str, child: str, stamps) -> tuple[np.ndarray, np.ndarray]:
+        """(T_parent_child (m, 4, 4), valid (m,)) at each stamp along the tf ``messages`` of ``topics``."""
+        tree = self._tf_tree(messages, topics)
+        known = tree.frames()
+        for frame in (parent, child):
+            if frame not in known:
+                raise SequenceError(self.bag, f"tf ({', '.join(topics)}) never connects the pose's frame {parent!r} "
+                                              f"to the camera's {child!r}: it has no frame {frame!r}; its frames: "
+                                              f"{', '.join(sorted(known))}")
+        try:
+            return tree.chain(parent, child, stamps)
+        except SequenceError as e:
+            raise SequenceError(self.bag, e.problem) from None
+
+    def _tf_tree(self, messages, topics) -> TfTree:
         where = f"tf ({', '.join(topics)})"
         samples: dict[tuple[str, str], tuple[list, list, list, bool]] = {}
         for topic, msg in messages:
@@ -504,7 +685,25 @@ class RosbagSequence(Sequence):
             except SequenceError as e:
                 raise SequenceError(self.bag, e.problem) from None
         try:
-            tree = TfTree(edges, where)
+            return TfTree(edges, where)
+        except SequenceError as e:
+            raise SequenceError(self.bag, e.problem) from None
+
+    def _intrinsics(self, info, topic: str, rgb: list[_Image]):
+        k = getattr(info, "k", None)
+        k = getattr(info, "K", None) if k is None else k
+        try:
+            K = check_intrinsics(np.asarray(k, dtype=np.float64).reshape(3, 3))
+        except (GeometryError, ValueError, TypeError) as e:
+            raise SequenceError(self.bag, f"topic {topic}: CameraInfo K is not a camera matrix: {e}") from None
+        width, height = int(info.width), int(info.height)
+        if width == 0 or height == 0:                 # not filled in: the colour images' size
+            width, height = rgb[0].width, rgb[0].height
+        return K, width, height
+
+    def _tf_poses(self, messages, topics, camera_frame, world_frame, first_rgb: _Image, rgb_topic, stamps):
+        tree = self._tf_tree(messages, topics)
+        try:
             if camera_frame is None:
                 camera_frame = frame_name(self._first(rgb_topic).header.frame_id)
                 if not camera_frame:
@@ -555,13 +754,10 @@ class RosbagSequence(Sequence):
         suffix = ".png" if data.startswith(PNG_SIGNATURE) else ".jpg" if data.startswith(JPEG_SIGNATURE) else None
         if suffix is None:
             raise SequenceError(self.bag, f"topic {topic}: {which} holds no PNG or JPEG image")
-        with tempfile.TemporaryDirectory(prefix="fusemap-bag-") as folder:
-            path = Path(folder) / f"image{suffix}"
-            path.write_bytes(data)
-            try:
-                return read_rgb(path)
-            except SequenceError as e:
-                raise SequenceError(self.bag, f"topic {topic}: {which}: {e.problem}") from None
+        try:
+            return _decode_file(data, suffix, read_rgb)
+        except SequenceError as e:
+            raise SequenceError(self.bag, f"topic {topic}: {which}: {e.problem}") from None
 
     def _pixels(self, msg, topic: str, index: int, dtype: np.dtype, channels: int) -> np.ndarray:
         try:
@@ -587,7 +783,10 @@ class RosbagSequence(Sequence):
         try:
             depth = depth_metres(dm)
         except ValueError as e:
-            raise SequenceError(self.bag, f"topic {depth_topic}: the message of frame {i} {e}") from None
+            raise SequenceError(self.bag, f"topic {depth_topic}: message {d.index} (frame {i}) {e}") from None
+        if depth.shape != (d.height, d.width):
+            raise SequenceError(self.bag, f"topic {depth_topic}: message {d.index} (frame {i}) is "
+                                          f"{depth.shape[1]}x{depth.shape[0]}, at opening {d.width}x{d.height}")
         return Frame(seq=i, stamp=self._stamps[i], rgb=rgb, depth=depth, K=np.array(self.K),
                      T_map_cam=self._T[i].copy())
 
@@ -617,8 +816,11 @@ def colour_pixels(msg) -> np.ndarray:
 
 
 def depth_metres(msg) -> np.ndarray:
-    """A depth sensor_msgs/Image (16UC1 millimetres, 32FC1 metres) as (H, W) float32 metres, 0
+    """A depth sensor_msgs/Image (16UC1 millimetres, 32FC1 metres), or a compressedDepth
+    sensor_msgs/CompressedImage (:func:`compressed_depth_metres`), as (H, W) float32 metres, 0
     where there is no return; ValueError for another encoding or too few bytes."""
+    if hasattr(msg, "format"):              # a CompressedImage (an Image has no format)
+        return compressed_depth_metres(msg)
     encoding = str(msg.encoding)
     if encoding not in DEPTH_ENCODINGS:
         raise ValueError(f"has image encoding {encoding!r}; one of {', '.join(DEPTH_ENCODINGS)} is read")

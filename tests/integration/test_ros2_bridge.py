@@ -25,12 +25,14 @@ from proto import FrameMessage, keys  # noqa: E402
 from services.api.app import create_app  # noqa: E402
 from services.ros2bridge.main import Ros2BridgeService  # noqa: E402
 from tests.conftest import serving  # noqa: E402
+from tests.ros_messages import CAMERA_INFO, IMAGE, ODOMETRY, POSE_STAMPED, Messages  # noqa: E402
 from tests.services import start_services  # noqa: E402
 
 RGB, DEPTH, INFO, POSE = ("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw",
                           "/camera/color/camera_info", "/camera/pose")
 EPOCH = 1718000000.0
 TS = typestore()
+M = Messages(TS)
 
 
 class Robot:
@@ -41,9 +43,6 @@ class Robot:
         self.session, self.domain, self.sequence, self.key_format = session, domain, 0, key_format
         self.publishers = {}
         self.gid = os.urandom(16)
-
-    def t(self, name):
-        return TS.types[name]
 
     def publisher(self, topic: str, msgtype: str):
         if topic not in self.publishers:
@@ -60,61 +59,20 @@ class Robot:
         payload = raw if raw is not None else bytes(TS.serialize_cdr(msg, msgtype))
         self.publisher(topic, msgtype).put(payload, attachment=attachment(self.sequence, 0, self.gid))
 
-    def header(self, stamp: float, frame_id: str):
-        sec = int(np.floor(stamp))
-        time = self.t("builtin_interfaces/msg/Time")(sec=sec, nanosec=int(round((stamp - sec) * 1e9)))
-        return self.t("std_msgs/msg/Header")(stamp=time, frame_id=frame_id)
-
     def image(self, topic: str, stamp: float, pixels: np.ndarray, encoding: str) -> None:
-        pixels = np.ascontiguousarray(pixels)
-        h, w = pixels.shape[:2]
-        msg = self.t("sensor_msgs/msg/Image")(
-            header=self.header(stamp, "camera_color_optical_frame"), height=h, width=w, encoding=encoding,
-            is_bigendian=0, step=pixels.nbytes // h, data=pixels.view(np.uint8).reshape(-1))
-        self.put(topic, "sensor_msgs/msg/Image", msg)
+        self.put(topic, IMAGE, M.image(stamp, "camera_color_optical_frame", pixels, encoding))
 
     def camera_info(self, stamp: float, K, width: int, height: int) -> None:
-        ROI = self.t("sensor_msgs/msg/RegionOfInterest")
-        K = np.asarray(K, np.float64)
-        msg = self.t("sensor_msgs/msg/CameraInfo")(
-            header=self.header(stamp, "camera_color_optical_frame"), height=height, width=width,
-            distortion_model="plumb_bob", d=np.zeros(5), k=K.reshape(-1), r=np.eye(3).reshape(-1),
-            p=np.hstack([K, np.zeros((3, 1))]).reshape(-1), binning_x=0, binning_y=0,
-            roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
-        self.put(INFO, "sensor_msgs/msg/CameraInfo", msg)
-
-    def _pose(self, T):
-        from scipy.spatial.transform import Rotation
-
-        x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-        return (self.t("geometry_msgs/msg/Point")(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                self.t("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w))
+        self.put(INFO, CAMERA_INFO, M.camera_info(stamp, "camera_color_optical_frame", K, width, height))
 
     def pose(self, stamp: float, T) -> None:
-        position, orientation = self._pose(T)
-        msg = self.t("geometry_msgs/msg/PoseStamped")(
-            header=self.header(stamp, "map"),
-            pose=self.t("geometry_msgs/msg/Pose")(position=position, orientation=orientation))
-        self.put(POSE, "geometry_msgs/msg/PoseStamped", msg)
+        self.put(POSE, POSE_STAMPED, M.pose_stamped(stamp, "map", T))
 
     def odometry(self, stamp: float, T) -> None:
-        position, orientation = self._pose(T)
-        pose = self.t("geometry_msgs/msg/PoseWithCovariance")(
-            pose=self.t("geometry_msgs/msg/Pose")(position=position, orientation=orientation), covariance=np.zeros(36))
-        zero = self.t("geometry_msgs/msg/Vector3")(x=0.0, y=0.0, z=0.0)
-        twist = self.t("geometry_msgs/msg/TwistWithCovariance")(
-            twist=self.t("geometry_msgs/msg/Twist")(linear=zero, angular=zero), covariance=np.zeros(36))
-        msg = self.t("nav_msgs/msg/Odometry")(header=self.header(stamp, "map"), child_frame_id="camera",
-                                             pose=pose, twist=twist)
-        self.put("/odom", "nav_msgs/msg/Odometry", msg)
+        self.put("/odom", ODOMETRY, M.odometry(stamp, "map", "camera", T))
 
     def tf(self, stamp: float, parent: str, child: str, T, static: bool = False) -> None:
-        p, q = self._pose(T)
-        tr = self.t("geometry_msgs/msg/TransformStamped")(
-            header=self.header(stamp, parent), child_frame_id=child,
-            transform=self.t("geometry_msgs/msg/Transform")(
-                translation=self.t("geometry_msgs/msg/Vector3")(x=p.x, y=p.y, z=p.z), rotation=q))
-        self.put("/tf_static" if static else "/tf", TF, self.t(TF)(transforms=[tr]))
+        self.put("/tf_static" if static else "/tf", TF, M.tf(stamp, [(parent, child, T)]))
 
     def frame(self, f, stamp: float, pose: str = "pose_stamped") -> None:
         """One camera frame as a RealSense-like driver publishes it: the pose around it, colour

@@ -12,8 +12,10 @@ pytest.importorskip("rosbags")
 
 from fusemap.runtime.ros2 import (FrameAssembler, Refused, attachment, dds_type_name,  # noqa: E402
                                   parse_attachment, topic_key, typestore)
+from tests.ros_messages import Messages, compressed_depth  # noqa: E402
 
 TS = typestore()
+M = Messages(TS)
 K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
 
 
@@ -42,42 +44,26 @@ def test_the_attachment_is_sequence_timestamp_and_gid_little_endian():
         parse_attachment(a[:20])
 
 
-def header(stamp, frame_id="cam"):
-    sec = int(np.floor(stamp))
-    return TS.types["std_msgs/msg/Header"](
-        stamp=TS.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id=frame_id)
-
-
 def image(stamp, pixels, encoding):
-    pixels = np.ascontiguousarray(pixels)
-    h, w = pixels.shape[:2]
-    return TS.types["sensor_msgs/msg/Image"](header=header(stamp), height=h, width=w, encoding=encoding,
-                                             is_bigendian=0, step=pixels.nbytes // h,
-                                             data=pixels.view(np.uint8).reshape(-1))
+    return M.image(stamp, "cam", pixels, encoding)
 
 
 def info(k=K, w=8, h=6):
-    ROI = TS.types["sensor_msgs/msg/RegionOfInterest"]
-    return TS.types["sensor_msgs/msg/CameraInfo"](
-        header=header(0.0), height=h, width=w, distortion_model="plumb_bob", d=np.zeros(5),
-        k=np.asarray(k, float).reshape(-1), r=np.eye(3).reshape(-1), p=np.zeros(12), binning_x=0, binning_y=0,
-        roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+    return M.camera_info(0.0, "cam", k, w, h)
+
+
+def moved(x):
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
 
 
 def pose(stamp, x):
-    T = TS.types
-    return T["geometry_msgs/msg/PoseStamped"](header=header(stamp, "map"), pose=T["geometry_msgs/msg/Pose"](
-        position=T["geometry_msgs/msg/Point"](x=x, y=0.0, z=0.0),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+    return M.pose_stamped(stamp, "map", moved(x))
 
 
 def tf(stamp, parent, child, x):
-    T = TS.types
-    tr = T["geometry_msgs/msg/TransformStamped"](
-        header=header(stamp, parent), child_frame_id=child, transform=T["geometry_msgs/msg/Transform"](
-            translation=T["geometry_msgs/msg/Vector3"](x=x, y=0.0, z=0.0),
-            rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
-    return T["tf2_msgs/msg/TFMessage"](transforms=[tr])
+    return M.tf(stamp, [(parent, child, moved(x))])
 
 
 def roundtrip(msg, msgtype):
@@ -116,6 +102,21 @@ def test_tf_chains_with_static_edges_give_the_pose():
     assert a.depth(image(1.5, MM, "16UC1")) == []
     (frame,) = a.pose(tf(2.0, "map", "base", 1.0), "/tf")
     assert frame.T_map_cam[0, 3] == pytest.approx(0.75)
+
+
+def test_compressed_depth_is_read_as_the_bags_read_it():
+    a = assembler(pose_type="pose_stamped")
+    a.camera_info(info())
+    a.pose(pose(1.0, 0.0))
+    data, fmt = compressed_depth(MM, "16UC1")
+    msg = roundtrip(M.compressed(1.5, "cam", data, fmt), "sensor_msgs/msg/CompressedImage")
+    a.colour(image(1.5, RGB, "rgb8"))
+    assert a.depth(msg) == []
+    (frame,) = a.pose(pose(2.0, 1.0))
+    assert np.array_equal(frame.depth, np.full((6, 8), 1.5, np.float32))
+    with pytest.raises(Refused) as e:              # the bag reader's errors, as a refusal of the topic
+        a.depth(M.compressed(2.5, "cam", data[:8], fmt))
+    assert (e.value.topic, e.value.reason) == ("/depth", "bad_image") and "too few" in e.value.problem
 
 
 @pytest.mark.parametrize("feed,topic,reason", [

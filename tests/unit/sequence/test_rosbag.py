@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,9 @@ from fusemap.sequence import (  # noqa: E402
 from fusemap.sequence.images import read_rgb, write_rgb  # noqa: E402
 from fusemap.sequence.rosbag import PoseTrack  # noqa: E402
 from fusemap.types.units import depth_to_units  # noqa: E402
+from tests.ros_messages import (  # noqa: E402
+    CAMERA_INFO, COMPRESSED, IMAGE, ODOMETRY, POSE_STAMPED, TF2, Messages, compressed_depth, inverse_depth, rvl,
+)
 
 TUM_SAMPLE = Path(__file__).resolve().parents[2] / "data" / "tum_freiburg1_rpy"
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
@@ -48,6 +52,7 @@ class Bag:
         self.ts = ROS1 if self.ros1 else ROS2
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
         self.writer = Writer1(path) if self.ros1 else Writer2(path, version=8, storage_plugin=plugin)
+        self.m = Messages(self.ts, self.ros1)
         self.connections = {}
         if lz4:                                   # ROS 1's compressed chunks
             self.writer.set_compression(Writer1.CompressionFormat.LZ4)
@@ -59,15 +64,6 @@ class Bag:
     def __exit__(self, *exc):
         self.writer.close()
 
-    def t(self, name):
-        return self.ts.types[name]
-
-    def header(self, stamp: float, frame_id: str):
-        sec = int(np.floor(stamp))
-        time = self.t("builtin_interfaces/msg/Time")(sec=sec, nanosec=int(round((stamp - sec) * 1e9)))
-        kw = {"seq": 0} if self.ros1 else {}
-        return self.t("std_msgs/msg/Header")(stamp=time, frame_id=frame_id, **kw)
-
     def write(self, topic: str, msgtype: str, msg, stamp: float) -> None:
         if topic not in self.connections:
             self.connections[topic] = self.writer.add_connection(topic, msgtype, typestore=self.ts)
@@ -75,65 +71,24 @@ class Bag:
         self.writer.write(self.connections[topic], int(round(stamp * 1e9)), data)
 
     def image(self, topic: str, stamp: float, frame_id: str, pixels: np.ndarray, encoding: str) -> None:
-        pixels = np.ascontiguousarray(pixels)
-        h, w = pixels.shape[:2]
-        msg = self.t("sensor_msgs/msg/Image")(
-            header=self.header(stamp, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
-            step=pixels.nbytes // h, data=pixels.view(np.uint8).reshape(-1))
-        self.write(topic, "sensor_msgs/msg/Image", msg, stamp)
+        self.write(topic, IMAGE, self.m.image(stamp, frame_id, pixels, encoding), stamp)
 
     def compressed(self, topic: str, stamp: float, frame_id: str, data: bytes, fmt: str) -> None:
-        msg = self.t("sensor_msgs/msg/CompressedImage")(header=self.header(stamp, frame_id), format=fmt,
-                                                        data=np.frombuffer(data, np.uint8))
-        self.write(topic, "sensor_msgs/msg/CompressedImage", msg, stamp)
+        self.write(topic, COMPRESSED, self.m.compressed(stamp, frame_id, data, fmt), stamp)
 
     def camera_info(self, topic: str, stamp: float, frame_id: str, K, width: int, height: int) -> None:
-        ROI = self.t("sensor_msgs/msg/RegionOfInterest")
-        k, d, r, p = ("K", "D", "R", "P") if self.ros1 else ("k", "d", "r", "p")
-        fields = {k: np.asarray(K, np.float64).reshape(-1), d: np.zeros(5), r: np.eye(3).reshape(-1),
-                  p: np.hstack([np.asarray(K, np.float64), np.zeros((3, 1))]).reshape(-1)}
-        msg = self.t("sensor_msgs/msg/CameraInfo")(
-            header=self.header(stamp, frame_id), height=height, width=width, distortion_model="plumb_bob",
-            binning_x=0, binning_y=0, roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
-            **fields)
-        self.write(topic, "sensor_msgs/msg/CameraInfo", msg, stamp)
-
-    def _pose(self, T):
-        from scipy.spatial.transform import Rotation  # lazy: scipy, the quaternion of a test pose
-
-        x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-        return (self.t("geometry_msgs/msg/Point")(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                self.t("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w))
+        self.write(topic, CAMERA_INFO, self.m.camera_info(stamp, frame_id, K, width, height), stamp)
 
     def pose_stamped(self, topic: str, stamp: float, frame_id: str, T) -> None:
-        position, orientation = self._pose(T)
-        msg = self.t("geometry_msgs/msg/PoseStamped")(
-            header=self.header(stamp, frame_id),
-            pose=self.t("geometry_msgs/msg/Pose")(position=position, orientation=orientation))
-        self.write(topic, "geometry_msgs/msg/PoseStamped", msg, stamp)
+        self.write(topic, POSE_STAMPED, self.m.pose_stamped(stamp, frame_id, T), stamp)
 
     def odometry(self, topic: str, stamp: float, frame_id: str, child: str, T) -> None:
-        position, orientation = self._pose(T)
-        pose = self.t("geometry_msgs/msg/PoseWithCovariance")(
-            pose=self.t("geometry_msgs/msg/Pose")(position=position, orientation=orientation), covariance=np.zeros(36))
-        zero = self.t("geometry_msgs/msg/Vector3")(x=0.0, y=0.0, z=0.0)
-        twist = self.t("geometry_msgs/msg/TwistWithCovariance")(
-            twist=self.t("geometry_msgs/msg/Twist")(linear=zero, angular=zero), covariance=np.zeros(36))
-        msg = self.t("nav_msgs/msg/Odometry")(header=self.header(stamp, frame_id), child_frame_id=child,
-                                             pose=pose, twist=twist)
-        self.write(topic, "nav_msgs/msg/Odometry", msg, stamp)
+        self.write(topic, ODOMETRY, self.m.odometry(stamp, frame_id, child, T), stamp)
 
     def tf(self, topic: str, stamp: float, edges) -> None:
         """``edges``: (parent, child, T_parent_child) triples, one TFMessage."""
-        out = []
-        for parent, child, T in edges:
-            p, q = self._pose(T)
-            out.append(self.t("geometry_msgs/msg/TransformStamped")(
-                header=self.header(stamp, parent), child_frame_id=child,
-                transform=self.t("geometry_msgs/msg/Transform")(
-                    translation=self.t("geometry_msgs/msg/Vector3")(x=p.x, y=p.y, z=p.z), rotation=q)))
-        msgtype = TF1 if self.ros1 else "tf2_msgs/msg/TFMessage"
-        self.write(topic, msgtype, self.t(msgtype)(transforms=out), stamp)
+        msgtype = TF1 if self.ros1 else TF2
+        self.write(topic, msgtype, self.m.tf(stamp, edges, msgtype), stamp)
 
 
 def link_optical() -> np.ndarray:
@@ -159,9 +114,11 @@ def write_tum_layout(path: Path, frames, K, width, height, lz4=False) -> Path:
     return path
 
 
-def write_posed(path: Path, frames, K, width, height, storage="sqlite3", encoding="rgb8", skip=()) -> Path:
+def write_posed(path: Path, frames, K, width, height, storage="sqlite3", encoding="rgb8", skip=(),
+                compressed=None) -> Path:
     """A robot-style bag: colour, 16UC1 depth (mm), CameraInfo, PoseStamped on /camera/pose;
-    ``skip`` leaves kinds out ("info", "pose")."""
+    ``skip`` leaves kinds out ("info", "pose"); ``compressed`` (16UC1 or 32FC1, then png or rvl):
+    the depth as compressedDepth of that encoding, on the image topic's /compressedDepth."""
     with Bag(path, storage) as bag:
         for f in frames:
             if "info" not in skip:
@@ -171,8 +128,15 @@ def write_posed(path: Path, frames, K, width, height, storage="sqlite3", encodin
                 bag.pose_stamped("/camera/pose", f.stamp + 0.001, "map", f.T_map_cam)
             rgb = f.rgb[:, :, ::-1] if encoding == "bgr8" else f.rgb
             bag.image("/camera/color/image_raw", f.stamp, "camera_color_optical_frame", rgb, encoding)
-            bag.image("/camera/aligned_depth_to_color/image_raw", f.stamp - 0.003, "camera_color_optical_frame",
-                      depth_to_units(f.depth, 1000.0), "16UC1")
+            if compressed:
+                depth_encoding, _, codec = compressed.partition(" ")
+                data, fmt = compressed_depth(depth_to_units(f.depth, 1000.0) if depth_encoding == "16UC1" else f.depth,
+                                             depth_encoding, codec or "png")
+                bag.compressed("/camera/aligned_depth_to_color/image_raw/compressedDepth", f.stamp - 0.003,
+                               "camera_color_optical_frame", data, fmt)
+            else:
+                bag.image("/camera/aligned_depth_to_color/image_raw", f.stamp - 0.003, "camera_color_optical_frame",
+                          depth_to_units(f.depth, 1000.0), "16UC1")
     return path
 
 
@@ -269,6 +233,144 @@ def test_compressed_colour_is_decoded_as_a_folders_image_file(synthetic, tmp_pat
         assert np.array_equal(got.rgb, read_rgb(file))       # png: the frame's pixels exactly
     if codec == "png":
         same_frames(list(read), frames)
+
+
+@pytest.mark.parametrize("encoding,codec", [("16UC1", "png"), ("32FC1", "png"), ("16UC1", "rvl"), ("32FC1", "rvl")])
+def test_compressed_depth_reads_back_the_depth_of_plain_images(synthetic, tmp_path, encoding, codec):
+    seq, frames = synthetic
+    plain = list(open_sequence(write_posed(tmp_path / "plain", frames, seq.K, 64, 48)))
+    read = open_sequence(write_posed(tmp_path / "cd", frames, seq.K, 64, 48, compressed=f"{encoding} {codec}"))
+    assert read.topics["depth"] == "/camera/aligned_depth_to_color/image_raw/compressedDepth"    # detected
+    got = list(read)
+    if encoding == "16UC1":                      # millimetres in the PNG: the plain images' depth exactly
+        same_frames(got, plain)
+        same_frames(got, frames)
+        return
+    for g, p, f in zip(got, plain, frames):     # quantised inverse depth: depth = A / (v - B)
+        v, a, b = inverse_depth(f.depth)
+        want = np.where(v > 0, np.float32(a) / (v.astype(np.float32) - np.float32(b)), 0)
+        assert np.allclose(g.depth, want, atol=1e-6, rtol=0)
+        # within one quantisation step, d^2 / A, of the source depth; where it had none, none
+        assert np.all(np.abs(g.depth - f.depth) <= f.depth ** 2 / a + 1e-6)
+        assert np.array_equal(g.depth > 0, f.depth > 0) and (f.depth > 0).any()
+        same_frames([dataclasses.replace(g, depth=p.depth)], [p])     # all else: the plain bag's
+
+
+def test_the_map_from_compressed_depth_is_the_map_from_plain_images(synthetic, tmp_path, pipeline):
+    seq, frames = synthetic
+    plain = write_posed(tmp_path / "plain", frames, seq.K, 64, 48)
+    same_map(pipeline(open_sequence(write_posed(tmp_path / "cd", frames, seq.K, 64, 48, compressed="16UC1"))),
+             pipeline(open_sequence(plain)))
+
+
+def bad_depth_bag(path: Path, seq, frames, data: bytes, fmt: str = "16UC1; compressedDepth") -> Path:
+    """Two frames whose second depth message is ``data`` in ``fmt``."""
+    with Bag(path) as bag:
+        bag.camera_info("/cam/camera_info", frames[0].stamp, "cam", seq.K, 64, 48)
+        for f in frames[:2]:
+            bag.pose_stamped("/pose", f.stamp, "map", f.T_map_cam)
+            bag.image("/cam/image", f.stamp, "cam", f.rgb, "rgb8")
+            good, good_fmt = compressed_depth(depth_to_units(f.depth, 1000.0), "16UC1")
+            bag.compressed("/depth/compressedDepth", f.stamp, "cam", good if f.seq == 0 else data,
+                           good_fmt if f.seq == 0 else fmt)
+    return path
+
+
+def test_a_malformed_compressed_depth_message_is_named_by_topic_and_index(synthetic, tmp_path):
+    seq, frames = synthetic
+    good, _ = compressed_depth(depth_to_units(frames[1].depth, 1000.0), "16UC1")
+    cases = [(b"\x00" * 5, "16UC1; compressedDepth", r"message 1 holds 5 bytes, too few for compressedDepth's 12-byte"),
+             (good[:12] + b"GIF89a" + good[18:], "16UC1; compressedDepth", r"message 1 has format .* but holds no PNG"),
+             (good[:12] + b"\x01", "16UC1; compressedDepth rvl", r"message 1 holds 1 bytes after its header, too "
+                                                                  r"few for RVL's width and height"),
+             (good[:12] + rvl(np.zeros((0, 5), np.uint16)), "16UC1; compressedDepth rvl",
+              r"message 1 holds an RVL image of 5x0: 1 to \d+ pixels"),
+             (good, "16UC1; compressedDepth zstd", r"message 1 has format .*: compressedDepth zstd is not supported"),
+             (good, "8UC3; compressedDepth", r"message 1 has format .*compressedDepth of '8UC3'; one of 16UC1, 32FC1")]
+    for k, (data, fmt, match) in enumerate(cases):
+        bag = bad_depth_bag(tmp_path / f"bad{k}.bag", seq, frames, data, fmt)
+        with pytest.raises(SequenceError, match="topic /depth/compressedDepth: " + match):
+            open_sequence(bag)
+    # a PNG whose header reads and whose image data does not: found when its frame is read
+    corrupt = good[:60] + bytes(len(good) - 72) + good[-12:]
+    read = open_sequence(bad_depth_bag(tmp_path / "corrupt.bag", seq, frames, corrupt))
+    same_frames([read[0]], [frames[0]])
+    with pytest.raises(SequenceError, match=r"topic /depth/compressedDepth: message 1 \(frame 1\) holds a bad "
+                                            r"compressedDepth PNG"):
+        read[1]
+    # an RVL stream cut short, or whose runs overrun its pixels
+    cut = good[:12] + rvl(depth_to_units(frames[1].depth, 1000.0))[:200]
+    read = open_sequence(bad_depth_bag(tmp_path / "cut.bag", seq, frames, cut, "16UC1; compressedDepth rvl"))
+    with pytest.raises(SequenceError, match=r"message 1 \(frame 1\) holds an RVL stream that ends after \d+ of "
+                                            r"3072 pixels"):
+        read[1]
+    over = good[:12] + struct.pack("<II", 64, 48) + rvl(np.zeros((1, 4000), np.uint16))[8:]
+    read = open_sequence(bad_depth_bag(tmp_path / "over.bag", seq, frames, over, "16UC1; compressedDepth rvl"))
+    with pytest.raises(SequenceError, match=r"message 1 \(frame 1\) holds an RVL stream whose runs overrun its "
+                                            r"3072 pixels"):
+        read[1]
+
+
+def mounted_bag(path: Path, seq, frames, pose="odometry", static=True, mount_frame="base_link") -> Path:
+    """Odometry (or PoseStamped) of base_link in odom and tf's base_link -> camera_optical (on
+    /tf_static, or on /tf where ``static`` is False); the images in camera_optical."""
+    mount = link_optical()
+    with Bag(path) as bag:
+        bag.camera_info("/camera/camera_info", frames[0].stamp, "camera_optical", seq.K, 64, 48)
+        bag.tf("/tf_static" if static else "/tf", frames[0].stamp, [(mount_frame, "camera_optical", mount)])
+        for f in frames:
+            T_base = f.T_map_cam @ np.linalg.inv(mount)
+            if pose == "odometry":
+                bag.odometry("/odom", f.stamp, "odom", "base_link", T_base)
+            else:
+                bag.pose_stamped("/base_pose", f.stamp, "odom", T_base)
+            if not static:
+                bag.tf("/tf", f.stamp, [(mount_frame, "camera_optical", mount)])
+            bag.image("/camera/image", f.stamp, "camera_optical", f.rgb, "rgb8")
+            bag.image("/camera/depth", f.stamp, "camera_optical", depth_to_units(f.depth, 1000.0), "16UC1")
+    return path
+
+
+@pytest.mark.parametrize("name,static", [("odom.bag", True), ("odom_ros2", True), ("odom_tf", False)])
+def test_an_odometry_of_the_base_is_composed_with_tf_to_the_camera(synthetic, tmp_path, name, static):
+    seq, frames = synthetic
+    direct = write_posed(tmp_path / "direct", frames, seq.K, 64, 48)
+    read = open_sequence(mounted_bag(tmp_path / name, seq, frames, static=static))
+    assert read.topics["pose"] == "/odom"
+    assert (read.metadata["pose_frame"], read.metadata["camera_frame"]) == ("base_link", "camera_optical")
+    same_frames(list(read), list(open_sequence(direct)))          # T_map_cam = T_map_base @ T_base_cam
+    same_frames(list(read), frames)
+
+
+def test_a_pose_stamped_of_the_base_takes_pose_frame(synthetic, tmp_path):
+    seq, frames = synthetic
+    bag = mounted_bag(tmp_path / "base.bag", seq, frames, pose="pose_stamped")
+    same_frames(list(open_sequence(bag, pose_frame="base_link")), frames)
+    as_camera = open_sequence(bag)            # no pose_frame: the PoseStamped is the camera's own
+    assert "pose_frame" not in as_camera.metadata
+    assert not np.allclose(as_camera[0].T_map_cam, frames[0].T_map_cam, atol=1e-3)
+    with pytest.raises(SequenceError, match=r"pose_frame names the frame of a .*; pose_topic '/tf_static' is tf"):
+        open_sequence(bag, pose_topic="/tf_static", pose_frame="base_link")
+
+
+def test_a_pose_frame_tf_never_connects_to_the_camera_is_refused(synthetic, tmp_path):
+    seq, frames = synthetic
+    bag = mounted_bag(tmp_path / "apart.bag", seq, frames[:2], mount_frame="base_footprint")
+    with pytest.raises(SequenceError, match=r"tf \(/tf_static\) never connects the pose's frame 'base_link' to "
+                                            r"the camera's 'camera_optical': it has no frame 'base_link'"):
+        open_sequence(bag)
+
+    def unrelated(b):
+        b.tf("/tf_static", frames[0].stamp, [("base_link", "arm", np.eye(4)), ("mast", "cam", np.eye(4))])
+
+    apart = one_frame_bag(tmp_path / "apart2.bag", seq, frames[0], extra=unrelated)
+    with pytest.raises(SequenceError, match=r"tf chain from 'base_link' to 'cam' never connects \('cam' reaches "
+                                            r"cam -> mast; 'base_link' reaches base_link\)"):
+        open_sequence(apart, pose_frame="base_link")
+    nothing = one_frame_bag(tmp_path / "notf.bag", seq, frames[0])
+    with pytest.raises(SequenceError, match=r"topic /pose gives frame 'base_link', not the camera's 'cam', and the "
+                                            r"bag has no /tf_static or /tf"):
+        open_sequence(nothing, pose_frame="base_link")
 
 
 def test_options_name_the_topics_and_frames(tum, tmp_path):
