@@ -76,3 +76,19 @@ def test_the_source_service_refuses_a_bad_gravity_option_with_the_schemas_words(
     with pytest.raises(Refused) as e:
         check_poses({"poses": "gps"})
     assert (e.value.field, e.value.problem) == ("options.poses", "must be 'recording' or 'odometry'")
+
+
+def test_fusemap_job_sends_gravity_and_poses_as_options(monkeypatch):
+    from fusemap.cli import job as cli_job, main
+
+    sent = []
+
+    def submit(api, source, mode, options, token_file=None):
+        sent.append((source, options))
+        raise cli_job.JobError("stop here")
+
+    monkeypatch.setattr(cli_job, "_submit", submit)
+    assert main(["job", "--source", "seqs/desk", "--poses", "odometry", "--gravity", "planes"]) == 2
+    assert sent == [("seqs/desk", {"poses": "odometry", "gravity": "planes"})]
+    with pytest.raises(SystemExit):
+        main(["job", "--source", "seqs/desk", "--gravity", "down"])
