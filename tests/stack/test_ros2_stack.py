@@ -7,10 +7,7 @@ credentials, as docs/ros2.md "Which router the bridge subscribes on" connects a 
 keys as rosbags-serialised CDR: rgb8 Image, 16UC1 Image, CameraInfo and nav_msgs Odometry, with
 rmw_zenoh's attachment. The bridge, logged in to the stack's router as ``bridge``, makes a live
 job through the API, feeds it every frame and ends it when the robot goes quiet; the REST API
-shows that job completed with every frame integrated and a map that holds them and objects.
-
-(The robot's message builders are this file's own: tests/ros_messages.py, where the ROS 2
-bridge's tests are to share them, did not exist yet.)"""
+shows that job completed with every frame integrated and a map that holds them and objects."""
 
 from __future__ import annotations
 
@@ -21,10 +18,9 @@ import httpx
 import numpy as np
 import pytest
 import yaml
+import zenoh
 
 pytest.importorskip("rosbags")
-
-from scipy.spatial.transform import Rotation  # noqa: E402
 
 from fusemap.runtime.bus import BusConfig, open_router, open_session, wait_for  # noqa: E402
 from fusemap.runtime.ros2 import attachment, topic_key, typestore  # noqa: E402
@@ -32,6 +28,7 @@ from fusemap.runtime.settings import Ros2BridgeSettings, env_name  # noqa: E402
 from fusemap.sequence.tum import TumSequence  # noqa: E402
 from fusemap.types.units import depth_to_units  # noqa: E402
 from tests.conftest import JOB_ENDED, free_port  # noqa: E402
+from tests.ros_messages import CAMERA_INFO, IMAGE, ODOMETRY, Messages  # noqa: E402
 from tests.stack.test_stack import COMPOSE_FILE, fusemap  # noqa: E402
 from tests.waiting import wait_until  # noqa: E402
 
@@ -40,18 +37,23 @@ RGB, DEPTH, INFO, ODOM = ("/camera/color/image_raw", "/camera/aligned_depth_to_c
                           "/camera/color/camera_info", "/odom")
 OPTICAL = "camera_color_optical_frame"
 TS = typestore()
+M = Messages(TS)
 
 
 class Robot:
     """A ROS 2 node on rmw_zenoh: CDR payloads on ``<domain>/<topic>/<DDS type>/<RIHS01 hash>``,
-    each put with rmw_zenoh's attachment (the realsense topics, odometry of the camera)."""
+    each put with rmw_zenoh's attachment (the realsense topics, odometry of the camera). Its
+    publishers are RELIABLE + KEEP_ALL ones, which rmw_zenoh declares reliable with congestion
+    control BLOCK (``PublisherData::make``, rmw_publisher_data.cpp); any other QoS is DROP, and a
+    burst of images may then be dropped on the way, never reaching the bridge."""
 
     def __init__(self, session):
         self.session, self.sequence, self.gid, self.publishers = session, 0, os.urandom(16), {}
-        for topic, msgtype in ((INFO, "sensor_msgs/msg/CameraInfo"), (RGB, "sensor_msgs/msg/Image"),
-                               (DEPTH, "sensor_msgs/msg/Image"), (ODOM, "nav_msgs/msg/Odometry")):
+        self.sent = {}                              # topic -> messages put
+        for topic, msgtype in ((INFO, CAMERA_INFO), (RGB, IMAGE), (DEPTH, IMAGE), (ODOM, ODOMETRY)):
             key = topic_key(0, topic, msgtype, TS.hash_rihs01(msgtype))
-            self.publishers[topic] = (session.declare_publisher(key), msgtype)
+            self.publishers[topic] = (session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE), msgtype)
 
     def matched(self) -> bool:
         """Whether a subscriber of every topic (the bridge's) is known to the robot's router."""
@@ -60,39 +62,17 @@ class Robot:
     def put(self, topic: str, msg) -> None:
         publisher, msgtype = self.publishers[topic]
         self.sequence += 1
+        self.sent[topic] = self.sent.get(topic, 0) + 1
         publisher.put(bytes(TS.serialize_cdr(msg, msgtype)), attachment=attachment(self.sequence, 0, self.gid))
 
-    def header(self, stamp: float, frame_id: str):
-        sec = int(np.floor(stamp))
-        return TS.types["std_msgs/msg/Header"](stamp=TS.types["builtin_interfaces/msg/Time"](
-            sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id=frame_id)
-
     def image(self, topic: str, stamp: float, pixels: np.ndarray, encoding: str) -> None:
-        pixels = np.ascontiguousarray(pixels)
-        h, w = pixels.shape[:2]
-        self.put(topic, TS.types["sensor_msgs/msg/Image"](
-            header=self.header(stamp, OPTICAL), height=h, width=w, encoding=encoding, is_bigendian=0,
-            step=pixels.nbytes // h, data=pixels.view(np.uint8).reshape(-1)))
+        self.put(topic, M.image(stamp, OPTICAL, pixels, encoding))
 
     def camera_info(self, stamp: float, K, width: int, height: int) -> None:
-        t, K = TS.types, np.asarray(K, np.float64)
-        self.put(INFO, t["sensor_msgs/msg/CameraInfo"](
-            header=self.header(stamp, OPTICAL), height=height, width=width, distortion_model="plumb_bob",
-            d=np.zeros(5), k=K.reshape(-1), r=np.eye(3).reshape(-1), p=np.hstack([K, np.zeros((3, 1))]).reshape(-1),
-            binning_x=0, binning_y=0,
-            roi=t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)))
+        self.put(INFO, M.camera_info(stamp, OPTICAL, K, width, height))
 
     def odometry(self, stamp: float, T) -> None:
-        t = TS.types
-        x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-        pose = t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                                           orientation=t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
-        zero = t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
-        self.put(ODOM, t["nav_msgs/msg/Odometry"](
-            header=self.header(stamp, "map"), child_frame_id=OPTICAL,
-            pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-            twist=t["geometry_msgs/msg/TwistWithCovariance"](
-                twist=t["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36))))
+        self.put(ODOM, M.odometry(stamp, "map", OPTICAL, T))
 
     def frame(self, f) -> None:
         """One camera frame as a RealSense driver publishes it: CameraInfo, odometry around the
@@ -103,6 +83,23 @@ class Robot:
         self.odometry(f.stamp + 0.001, f.T_map_cam)
         self.image(RGB, f.stamp, f.rgb, "rgb8")
         self.image(DEPTH, f.stamp - 0.003, depth_to_units(f.depth, 1000.0), "16UC1")
+
+
+def bridge_counts(api, sent: dict | None = None, frames: int = 0):
+    """The bridge's counters in the API's ``/metrics`` (``fusemap_ros2_*``, without labels other
+    than the topic); with ``sent`` and ``frames``: them only once they show every message received
+    and every frame sent, else None."""
+    counts = {}
+    for line in api.get("/metrics").text.splitlines():
+        if line.startswith("fusemap_ros2_"):
+            name, value = line.rsplit(" ", 1)
+            topic = name.partition('topic="')[2].partition('"')[0]
+            counts[name.partition("{")[0] + (f"[{topic}]" if topic else "")] = float(value)
+    if sent is None:
+        return counts
+    want = {f"fusemap_ros2_messages_total[{t}]": n for t, n in sent.items()}
+    want["fusemap_ros2_frames_sent_total"] = frames
+    return counts if all(counts.get(k) == v for k, v in want.items()) else None
 
 
 def test_the_compose_bridge_takes_every_setting_of_the_robot_from_the_shell():
@@ -154,9 +151,14 @@ def test_a_live_job_fed_by_the_ros2_bridge_through_fusemap_up_completes_with_eve
 
                     state = wait_until(ended, 300, interval=0.3, what=lambda: f"the live job ended ({last})")
                     n = len(frames)
-                    assert state["state"] == "completed" and state["error"] is None, state
+                    # every message the robot put reached the bridge, and each frame went to the job
+                    ros2 = wait_until(lambda: bridge_counts(api, robot.sent, n), 60,
+                                      what=lambda: f"the bridge's metrics ({bridge_counts(api)})")
+                    assert ros2["fusemap_ros2_unpaired_total"] == 0 and ros2["fusemap_ros2_jobs_total"] == 1 and \
+                        not [k for k in ros2 if "refused" in k or "dropped" in k], ros2
+                    assert state["state"] == "completed" and state["error"] is None, (state, ros2)
                     assert {k: state["frames"][k] for k in ("sent", "fused", "integrated", "failed", "resent")} == \
-                        {"sent": n, "fused": n, "integrated": n, "failed": 0, "resent": 0}, state
+                        {"sent": n, "fused": n, "integrated": n, "failed": 0, "resent": 0}, (state, ros2)
                     m = api.get(f"/jobs/{job['id']}/map").json()
                     assert m["complete"] and m["frames"] == n, m
                     objects = api.get(f"/jobs/{job['id']}/map/objects").json()["objects"]
