@@ -32,7 +32,8 @@ EXIT_BAD_INPUT = 2
 #: the ROS bag reader's options, each a command-line option of its own (``--rgb-topic``)
 BAG_OPTIONS = {"rgb_topic": "the colour image topic", "depth_topic": "the depth image topic",
                "info_topic": "the CameraInfo topic", "pose_topic": "the pose topic (PoseStamped, Odometry or /tf)",
-               "camera_frame": "the camera's tf frame", "world_frame": "the tf frame of the map"}
+               "camera_frame": "the camera's tf frame", "world_frame": "the tf frame of the map",
+               "pose_frame": "the tf frame the pose topic gives the pose of (composed with tf to the camera)"}
 
 
 def register(subparsers) -> argparse.ArgumentParser:

@@ -186,6 +186,9 @@ class ReaderOptions(_Request):
         None, description="ROS bags: the camera's optical frame in /tf (default: the images' frame_id)")
     world_frame: TfFrame = Field(
         None, description="ROS bags: the map frame in /tf (default: the root above the camera)")
+    pose_frame: TfFrame = Field(
+        None, description="ROS bags: the frame the pose topic gives the pose of, composed with tf to the "
+                          "camera (default: an Odometry's child_frame_id)")
 
     @model_validator(mode="before")
     @classmethod

@@ -70,7 +70,7 @@ def open_sequence(path: str | Path, layout: str | None = None, within: str | Pat
     sequence's ``sequence.json`` or a ROS 2 bag's ``metadata.yaml``. Reader options:
     native ``check_files``; TUM ``intrinsics``, ``camera``, ``max_difference``,
     ``depth_scale``; ScanNet ``fps``, ``invalid_poses``; ROS bags ``rgb_topic``,
-    ``depth_topic``, ``info_topic``, ``pose_topic``, ``camera_frame``, ``world_frame``,
+    ``depth_topic``, ``info_topic``, ``pose_topic``, ``camera_frame``, ``world_frame``, ``pose_frame``,
     ``max_difference``; TUM, ScanNet and ROS bags ``name``, ``class_list``.
     """
     root = Path(path)

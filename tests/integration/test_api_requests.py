@@ -78,7 +78,7 @@ def test_a_sequence_with_a_scenes_options_is_refused_naming_them(api):
     client, _ = api
     r = client.post("/jobs", json={"source": "seqs/any", "options": {"frames": 3, "window": 2}})
     assert r.status_code == 400 and r.json() == {
-        "field": "options", "error": "unknown option(s) ['frames']; sequence sources take ['fusion', 'poses', 'reader', 'window']"}
+        "field": "options", "error": "unknown option(s) ['frames']; sequence sources take ['fusion', 'gravity', 'poses', 'reader', 'window']"}
 
 
 def test_malformed_json_and_unknown_jobs(api):

@@ -23,7 +23,8 @@ SIZE_HELP = "image size must be WIDTHxHEIGHT with both at least 16 and at most 1
     ("recordings/desk_fr1", {"reader": {"camera": "freiburg2", "intrinsics": [525, 525.5, 319.5, 239.5],
                                         "depth_scale": 5000, "max_difference": 0.05}}, SourceKind.SEQUENCE),
     ("runs/robot.bag", {"reader": {"rgb_topic": "/camera/color/image_raw", "pose_topic": "/odom",
-                                   "camera_frame": "camera_color_optical_frame", "world_frame": "map"}},
+                                   "camera_frame": "camera_color_optical_frame", "world_frame": "map",
+                                   "pose_frame": "base_link"}},
      SourceKind.SEQUENCE),
     ("desk", {}, SourceKind.SEQUENCE),
     ("live", {"fusion": {"nms_iou": 0.5}}, SourceKind.LIVE),
@@ -61,7 +62,7 @@ def test_an_allowed_request_gives_its_source_kind(source, options, kind):
     ("desk", "fused", {"reader": {"world_frame": ""}}, "options.reader.world_frame", "must be a tf frame id"),
     ("desk", "fused", {"reader": {"gain": 2}}, "options.reader", (
         "unknown reader option 'gain'; known: ['camera', 'camera_frame', 'depth_scale', 'depth_topic', 'info_topic', "
-        "'intrinsics', 'max_difference', 'pose_topic', 'rgb_topic', 'world_frame']")),
+        "'intrinsics', 'max_difference', 'pose_frame', 'pose_topic', 'rgb_topic', 'world_frame']")),
     ("office:2", "fused", {"window": 0}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
     ("office:2", "fused", {"window": 65}, "options.window", "must be an integer from 1 to 64 (frames in flight)"),
     ("live", "fused", {"window": True}, "options.window", "Input should be a valid integer"),   # a wrong JSON type
