@@ -254,13 +254,14 @@ class Delivery:
         """A live job's end-of-stream from its own bridge (the coordinator checked its token):
         ``frames`` sent, seqs ``0 .. frames-1``, passed on to the mapper. Refused
         (:class:`EndOfStreamRefused`) when it announces fewer frames than have already been fused
-        or failed: the map it would complete is truncated."""
+        or failed: the map it would complete is truncated. Its count is the job's frame total
+        (a live job has none before)."""
         if self.phase is not Phase.LIVE:
             raise EndOfStreamRefused(f"the job is {self.phase.value}, not live")
         seen = self.fused_seqs | self.failed_seqs
         if seen and max(seen) >= frames:
             raise EndOfStreamRefused(f"it announces {frames} frames, but seq {max(seen)} has already been fused")
-        self.frames_sent = frames
+        self.frames_sent = self.frames_total = frames
         return [self._eos(now)]
 
     def cancel(self, now: float) -> list:

@@ -628,8 +628,9 @@ def test_a_live_jobs_end_of_stream_from_its_bridge_goes_to_the_mapper_with_the_f
     for seq in (0, 1, 3):
         d.fused(seq, 1.1)
     d.failed(2, ERR, 1.1)
+    assert d.frames_total is None                     # a live job's total: unknown until its end-of-stream
     assert d.bridge_end(5, 1.2) == [eos(5, 2)]
-    assert d.frames_sent == 5 and d.phase is Phase.LIVE
+    assert d.frames_sent == d.frames_total == 5 and d.phase is Phase.LIVE
     # the mapper knows it (it names what is missing): no end-of-stream again, whatever the time
     assert d.snapshot(3, False, [4], 9.0) == []
     # a mapper that restarted knows no end-of-stream (missing None): it gets it again, but not more
@@ -648,8 +649,8 @@ def test_a_bridges_end_of_stream_short_of_the_frames_fused_is_refused():
         d.fused(seq, 1.1)
     with pytest.raises(EndOfStreamRefused, match="it announces 3 frames, but seq 5 has already been fused"):
         d.bridge_end(3, 1.2)
-    assert d.frames_sent == 0 and d.last_eos is None and d.phase is Phase.LIVE
-    assert d.bridge_end(6, 1.3) == [eos(6)]
+    assert d.frames_sent == 0 and d.frames_total is None and d.last_eos is None and d.phase is Phase.LIVE
+    assert d.bridge_end(6, 1.3) == [eos(6)] and d.frames_total == 6
     with pytest.raises(EndOfStreamRefused, match="the job is mapping, not live"):
         in_mapping(total=5).bridge_end(5, 1.0)
 
