@@ -1,7 +1,8 @@
 """ROS messages built with rosbags' typestores, for the tests that write bags
-(tests/unit/sequence/test_rosbag.py) and that play a robot (tests/integration/test_ros2_bridge.py,
-tests/unit/runtime/test_ros2.py): one builder per message type, ROS 1 or ROS 2, and
-compressed_depth_image_transport's compressedDepth payloads encoded as its publisher encodes them."""
+(tests/unit/sequence/test_rosbag.py) and that play a robot (tests/ros_robot.py,
+tests/unit/runtime/test_ros2.py): one builder per message type, ROS 1 or ROS 2, image_transport's
+compressed colour and compressed_depth_image_transport's compressedDepth payloads encoded as
+their publishers encode them."""
 
 from __future__ import annotations
 
@@ -89,6 +90,18 @@ class Messages:
                 transform=self.t("geometry_msgs/msg/Transform")(
                     translation=self.t("geometry_msgs/msg/Vector3")(x=p.x, y=p.y, z=p.z), rotation=q)))
         return self.t(msgtype)(transforms=out)
+
+
+def compressed_colour(rgb: np.ndarray, codec: str = "png") -> tuple[bytes, str]:
+    """(data, format) of a colour CompressedImage as image_transport's compressed publisher puts
+    it (format ``"rgb8; png compressed bgr8"``): (H, W, 3) uint8 RGB as a PNG or JPEG file
+    (written by open3d, as FuseMap writes colour)."""
+    from fusemap.sequence.images import write_rgb
+
+    with tempfile.TemporaryDirectory(prefix="fusemap-test-") as folder:
+        path = Path(folder) / f"colour.{'png' if codec == 'png' else 'jpg'}"
+        write_rgb(path, np.ascontiguousarray(rgb, dtype=np.uint8))
+        return path.read_bytes(), f"rgb8; {codec} compressed bgr8"
 
 
 def png16(image: np.ndarray) -> bytes:

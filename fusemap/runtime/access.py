@@ -70,10 +70,11 @@ ALL_METRICS = keys.ALL_METRICS                   # the API's one get that gather
 SUPERVISORS = f"{P}/supervisor/*"
 #: the ROS 2 topics the ROS 2 bridge (services/ros2bridge) reads, on rmw_zenoh's keys
 #: ``<domain_id>/<topic>/<DDS type name>/<type hash>`` (fusemap.runtime.ros2.topic_key): any domain,
-#: any topic, any hash, but only of the message types it decodes (Image, CameraInfo, tf,
-#: PoseStamped, Odometry); rmw_zenoh's liveliness tokens (``@ros2_lv/...``, a verbatim chunk) and
-#: every other type stay out of reach
-ROS2_TYPES = ("sensor_msgs::msg::dds_::Image_", "sensor_msgs::msg::dds_::CameraInfo_",
+#: any topic, any hash, but only of the message types it decodes (Image, CompressedImage,
+#: CameraInfo, tf, PoseStamped, Odometry: fusemap.runtime.ros2.TYPES, in its order); rmw_zenoh's
+#: liveliness tokens (``@ros2_lv/...``, a verbatim chunk) and every other type stay out of reach
+ROS2_TYPES = ("sensor_msgs::msg::dds_::Image_", "sensor_msgs::msg::dds_::CompressedImage_",
+              "sensor_msgs::msg::dds_::CameraInfo_",
               "tf2_msgs::msg::dds_::TFMessage_", "geometry_msgs::msg::dds_::PoseStamped_",
               "nav_msgs::msg::dds_::Odometry_")
 ROS2_TOPICS = tuple(f"*/**/{t}/*" for t in ROS2_TYPES)

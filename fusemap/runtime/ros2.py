@@ -16,7 +16,10 @@ message in CDR (little-endian, with its 4-byte encapsulation header), decoded he
 source timestamp, publisher GID), which a subscriber may ignore.
 
 :class:`FrameAssembler` is the bridge's logic without I/O: feed it decoded messages (colour,
-depth, CameraInfo, poses) and read back the frames they make: colour and depth paired by stamp
+depth, CameraInfo, poses) and read back the frames they make. Colour is a sensor_msgs/Image or a
+jpeg / png sensor_msgs/CompressedImage (:func:`colour_rgb`), depth an Image or a compressedDepth
+CompressedImage (the bag reader's ``depth_metres``), which the bridge subscribes to by its
+``ros2_rgb_type`` / ``ros2_depth_type`` (:data:`IMAGE_TYPES`). Colour and depth paired by stamp
 within ``max_difference`` (as TUM's ``associate.py``, nearest first), K from the latest
 CameraInfo, the pose interpolated at the colour stamp (a pose topic, or the tf chain
 ``world_frame`` -> ``camera_frame``). A frame waits until a pose at or after its stamp arrives.
@@ -35,16 +38,23 @@ import numpy as np
 
 from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose
 from fusemap.sequence.errors import SequenceError
-from fusemap.sequence.rosbag import (CAMERA_INFO, IMAGE, ODOMETRY, POSE_STAMPED, PoseTrack, TfTree, _quat,
-                                     _xyz, colour_pixels, depth_metres, frame_name)
+from fusemap.sequence.images import JPEG_SIGNATURE, PNG_SIGNATURE, read_rgb
+from fusemap.sequence.rosbag import (CAMERA_INFO, COLOUR_ENCODINGS, COMPRESSED, DEPTH_ENCODINGS, IMAGE, ODOMETRY,
+                                     POSE_STAMPED, PoseTrack, TfTree, _codec, _decode_file, _quat, _xyz,
+                                     colour_pixels, depth_codec, depth_metres, frame_name)
 from fusemap.types.frame import Frame
 
 TF = "tf2_msgs/msg/TFMessage"
 #: what the pose topic carries, by the bridge's ``ros2_pose_type``
 POSE_TYPES = {"tf": TF, "pose_stamped": POSE_STAMPED, "odometry": ODOMETRY}
+#: what the colour and the depth topics carry, by the bridge's ``ros2_rgb_type`` and
+#: ``ros2_depth_type``: a raw Image, or a CompressedImage (jpeg / png colour, compressedDepth
+#: depth: image_transport's ``.../compressed`` and ``.../compressedDepth`` topics)
+IMAGE_TYPES = {"image": IMAGE, "compressed": COMPRESSED}
 #: the message types the bridge reads (the router's access control lets the bridge role
 #: subscribe to topics of these types only: fusemap.runtime.access)
-TYPES = (IMAGE, CAMERA_INFO, TF, POSE_STAMPED, ODOMETRY)
+TYPES = (IMAGE, COMPRESSED, CAMERA_INFO, TF, POSE_STAMPED, ODOMETRY)
+DEPTH_CODECS = ("png", "rvl")           # the compressedDepth codecs read (depth_metres)
 GID_SIZE = 16
 KEEP = 64                       # colour and depth images, pending pairs and pose samples kept
 
@@ -109,6 +119,40 @@ def typestore():
     return get_typestore(Stores.ROS2_JAZZY)
 
 
+def colour_rgb(msg) -> np.ndarray:
+    """A colour sensor_msgs/Image (``colour_pixels``), or a sensor_msgs/CompressedImage whose
+    format names jpeg or png (image_transport's ``"rgb8; jpeg compressed bgr8"``), decoded as
+    the bag reader decodes one (open3d, as a folder's image files), as (H, W, 3) uint8 RGB;
+    ValueError saying what is wrong."""
+    if not hasattr(msg, "format"):          # an Image (a CompressedImage has no encoding)
+        return colour_pixels(msg)
+    if _codec(msg) is None:
+        raise ValueError(f"has format {str(msg.format)!r}; jpeg or png is read")
+    data = np.asarray(msg.data, dtype=np.uint8).tobytes()
+    suffix = ".png" if data.startswith(PNG_SIGNATURE) else ".jpg" if data.startswith(JPEG_SIGNATURE) else None
+    if suffix is None:
+        raise ValueError(f"has format {str(msg.format)!r} but holds no PNG or JPEG image")
+    try:
+        return _decode_file(data, suffix, read_rgb)
+    except SequenceError as e:
+        raise ValueError(f"holds a bad {suffix[1:].upper()} image: {e.problem}") from None
+
+
+def _colour_format_read(msg) -> bool:
+    """Whether a colour message's encoding (an Image) or format (a CompressedImage) is one
+    :func:`colour_rgb` reads."""
+    return _codec(msg) is not None if hasattr(msg, "format") else str(msg.encoding) in COLOUR_ENCODINGS
+
+
+def _depth_format_read(msg) -> bool:
+    """Whether a depth message's encoding (an Image) or format (a compressedDepth
+    CompressedImage: its encoding and codec) is one :func:`depth_metres` reads."""
+    if not hasattr(msg, "format"):
+        return str(msg.encoding) in DEPTH_ENCODINGS
+    encoding, codec = depth_codec(msg) or ("", "")
+    return encoding in DEPTH_ENCODINGS and codec in DEPTH_CODECS
+
+
 def stamp_of(msg) -> float:
     s = msg.header.stamp
     return int(s.sec) + int(s.nanosec) * 1e-9
@@ -148,10 +192,12 @@ class FrameAssembler:
     # -- feeding --------------------------------------------------------------------------------
 
     def colour(self, msg) -> list[Frame]:
+        """A colour sensor_msgs/Image, or a jpeg / png sensor_msgs/CompressedImage (:func:`colour_rgb`)."""
         try:
-            rgb = colour_pixels(msg)
+            rgb = colour_rgb(msg)
         except ValueError as e:
-            raise Refused(self.rgb_topic, _reason(e), f"image {e}") from None
+            raise Refused(self.rgb_topic, "bad_image" if _colour_format_read(msg) else "encoding",
+                          f"image {e}") from None
         self.colours.append(_Colour(stamp_of(msg), rgb, frame_name(str(msg.header.frame_id))))
         return self._pair()
 
@@ -161,7 +207,8 @@ class FrameAssembler:
         try:
             depth = depth_metres(msg)
         except ValueError as e:
-            raise Refused(self.depth_topic, _reason(e), f"image {e}") from None
+            raise Refused(self.depth_topic, "bad_image" if _depth_format_read(msg) else "encoding",
+                          f"image {e}") from None
         self.depths.append((stamp_of(msg), depth))
         return self._pair()
 
@@ -286,6 +333,3 @@ class FrameAssembler:
         T, valid = tree.chain(world, camera, [c.stamp])
         return check_pose(T[0]) if valid[0] else False
 
-
-def _reason(error: ValueError) -> str:
-    return "encoding" if "encoding" in str(error) else "bad_image"

@@ -219,11 +219,16 @@ class Ros2BridgeSettings(ServiceSettings, _ApiToken):
                                               "(`rmw_zenohd`, `tcp/robot:7447`) the bridge subscribes to the "
                                               "camera topics on, in a second session; empty: through "
                                               "FuseMap's router (`FUSEMAP_ZENOH_CONNECT`)")
-    ros2_rgb_topic: str = Field("/camera/color/image_raw", description="sensor_msgs/Image colour topic "
-                                                                       "(rgb8, bgr8, rgba8, bgra8, mono8)")
+    ros2_rgb_topic: str = Field("/camera/color/image_raw", description="colour topic, of `ros2_rgb_type`")
+    ros2_rgb_type: Literal["image", "compressed"] = Field(
+        "image", description="what `ros2_rgb_topic` carries: sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8) "
+                             "or sensor_msgs/CompressedImage, jpeg or png (image_transport's `.../compressed`)")
     ros2_depth_topic: str = Field("/camera/aligned_depth_to_color/image_raw",
-                                  description="sensor_msgs/Image depth topic registered to the colour one "
-                                              "(16UC1 millimetres, 32FC1 metres)")
+                                  description="depth topic registered to the colour one, of `ros2_depth_type`")
+    ros2_depth_type: Literal["image", "compressed"] = Field(
+        "image", description="what `ros2_depth_topic` carries: sensor_msgs/Image (16UC1 millimetres, 32FC1 metres) "
+                             "or sensor_msgs/CompressedImage, compressedDepth of those in PNG or RVL "
+                             "(image_transport's `.../compressedDepth`)")
     ros2_info_topic: str = Field("/camera/color/camera_info", description="sensor_msgs/CameraInfo topic: K")
     ros2_pose_topic: str = Field("/tf", description="the camera pose: `/tf` (with /tf_static; the chain "
                                                     "`ros2_world_frame` -> `ros2_camera_frame`), or a "

@@ -4,7 +4,8 @@
 
 It subscribes, on the zenoh router (FuseMap's, or the robot's own with
 ``FUSEMAP_ROS2_CONNECT``), to the colour, depth, CameraInfo and pose topics of its settings
-(:class:`fusemap.runtime.settings.Ros2BridgeSettings`) on rmw_zenoh's keys
+(:class:`fusemap.runtime.settings.Ros2BridgeSettings`; colour and depth as raw Images or as
+CompressedImages, by ``FUSEMAP_ROS2_RGB_TYPE`` and ``FUSEMAP_ROS2_DEPTH_TYPE``) on rmw_zenoh's keys
 (:func:`fusemap.runtime.ros2.topic_key`), decodes each CDR payload with ``rosbags``, and turns
 them into frames (:class:`fusemap.runtime.ros2.FrameAssembler`: colour and depth paired by
 stamp, K from the CameraInfo, the pose interpolated at the colour stamp). Each frame goes to
@@ -17,11 +18,12 @@ its end-of-stream after ``FUSEMAP_ROS2_IDLE_TIMEOUT`` seconds without a frame an
 service is told to stop (SIGTERM, SIGINT); a bridge that makes its jobs makes a new one when
 frames come again, a bridge given a job feeds that one only (later frames are dropped, counted).
 
-Bad input is logged and counted (``ros2_refused_total{topic,reason}``), and the bridge goes on:
+Bad input is logged and counted (``fusemap_ros2_refused_total{topic,reason}`` in ``/metrics``;
+every metric here is named ``fusemap_ros2_...`` there), and the bridge goes on:
 a payload that is not the topic's type in CDR, an unknown image encoding, a depth image whose
 size differs from the colour's, a frame before any CameraInfo, a pose that never covers a frame.
 Messages are decoded on a thread of their own; when it falls behind, the newest messages beyond
-its queue are dropped (``ros2_dropped_total{reason="queue_full"}``), as a camera driver drops.
+its queue are dropped (``fusemap_ros2_dropped_total{reason="queue_full"}``), as a camera driver drops.
 """
 
 from __future__ import annotations
@@ -36,11 +38,11 @@ from collections import Counter
 from fusemap.runtime.bridge import LiveBridge
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes
 from fusemap.runtime.logs import log_event
-from fusemap.runtime.ros2 import POSE_TYPES, TF, FrameAssembler, Refused, topic_key, typestore
+from fusemap.runtime.ros2 import IMAGE_TYPES, POSE_TYPES, TF, FrameAssembler, Refused, topic_key, typestore
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import Ros2BridgeSettings, _split
 from fusemap.runtime.wire import frame_message
-from fusemap.sequence.rosbag import CAMERA_INFO, IMAGE
+from fusemap.sequence.rosbag import CAMERA_INFO
 
 QUEUE = 64                       # messages waiting to be decoded
 
@@ -83,7 +85,8 @@ class Ros2BridgeService(Service):
         pose = [(s.ros2_pose_topic, POSE_TYPES[s.ros2_pose_type])]
         if s.ros2_pose_type == "tf" and s.ros2_pose_topic != "/tf_static":
             pose.append(("/tf_static", TF))
-        return [(s.ros2_rgb_topic, IMAGE), (s.ros2_depth_topic, IMAGE), (s.ros2_info_topic, CAMERA_INFO), *pose]
+        return [(s.ros2_rgb_topic, IMAGE_TYPES[s.ros2_rgb_type]), (s.ros2_depth_topic, IMAGE_TYPES[s.ros2_depth_type]),
+                (s.ros2_info_topic, CAMERA_INFO), *pose]
 
     # -- receiving ------------------------------------------------------------------------------
 

@@ -1,14 +1,15 @@
-"""The ROS 2 bridge (services/ros2bridge), for real on one router: a "robot" publishes CDR
-messages serialised by rosbags (rgb8 colour, 16UC1 depth, CameraInfo, PoseStamped or tf) on
-rmw_zenoh's keys, with rmw_zenoh's attachment; the real bridge makes a live job through the
-real API, the real coordinator, source, fusion, mapper and 3D worker map it, and the job
-completes with every frame in its map after the bridge's idle end-of-stream. Bad messages (an
+"""The ROS 2 bridge (services/ros2bridge), for real on one router: a "robot" (tests/ros_robot.py,
+RELIABLE + KEEP_ALL publishers: congestion control BLOCK) publishes CDR messages serialised by
+rosbags (rgb8 colour, 16UC1 depth, CameraInfo, PoseStamped or tf; or jpeg / png CompressedImage
+colour and compressedDepth depth) on rmw_zenoh's keys, with rmw_zenoh's attachment; the real
+bridge makes a live job through the real API, the real coordinator, source, fusion, mapper and 3D
+worker map it, and the job completes with every frame in its map (and its frame total) after the
+bridge's idle end-of-stream. Compressed topics give the frames plain Images give. Bad messages (an
 unknown encoding, a depth size unlike the colour's, no CameraInfo yet, a payload that is no
 CDR of its type) are refused one by one and counted, and the bridge goes on."""
 
 from __future__ import annotations
 
-import os
 from contextlib import ExitStack
 
 import numpy as np
@@ -18,90 +19,16 @@ pytest.importorskip("rosbags")
 
 from fusemap.client import Client  # noqa: E402
 from fusemap.runtime.bus import open_session, wait_for  # noqa: E402
-from fusemap.runtime.ros2 import TF, attachment, topic_key, typestore  # noqa: E402
 from fusemap.sim.world import World  # noqa: E402
 from fusemap.types.units import depth_to_units  # noqa: E402
 from proto import FrameMessage, keys  # noqa: E402
 from services.api.app import create_app  # noqa: E402
 from services.ros2bridge.main import Ros2BridgeService  # noqa: E402
 from tests.conftest import serving  # noqa: E402
-from tests.ros_messages import CAMERA_INFO, IMAGE, ODOMETRY, POSE_STAMPED, Messages  # noqa: E402
+from tests.ros_robot import DEPTH, INFO, POSE, RGB, Robot  # noqa: E402
 from tests.services import start_services  # noqa: E402
 
-RGB, DEPTH, INFO, POSE = ("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw",
-                          "/camera/color/camera_info", "/camera/pose")
 EPOCH = 1718000000.0
-TS = typestore()
-M = Messages(TS)
-
-
-class Robot:
-    """A ROS 2 robot as rmw_zenoh puts its topics on zenoh: CDR payloads on
-    ``<domain>/<topic>/<DDS type>/<RIHS01 hash>`` with the attachment of each put."""
-
-    def __init__(self, session, domain: int = 0, key_format: str = "rmw_zenoh"):
-        self.session, self.domain, self.sequence, self.key_format = session, domain, 0, key_format
-        self.publishers = {}
-        self.gid = os.urandom(16)
-
-    def publisher(self, topic: str, msgtype: str):
-        if topic not in self.publishers:
-            key = topic_key(self.domain, topic, msgtype, TS.hash_rihs01(msgtype), self.key_format)
-            self.publishers[topic] = self.session.declare_publisher(key)
-        return self.publishers[topic]
-
-    def wait_matched(self, timeout: float = 20.0) -> None:
-        """Until the bridge's subscriber of every topic published on is known to the router."""
-        assert wait_for(lambda: all(p.matching_status.matching for p in self.publishers.values()), timeout)
-
-    def put(self, topic: str, msgtype: str, msg=None, raw: bytes | None = None) -> None:
-        self.sequence += 1
-        payload = raw if raw is not None else bytes(TS.serialize_cdr(msg, msgtype))
-        self.publisher(topic, msgtype).put(payload, attachment=attachment(self.sequence, 0, self.gid))
-
-    def image(self, topic: str, stamp: float, pixels: np.ndarray, encoding: str) -> None:
-        self.put(topic, IMAGE, M.image(stamp, "camera_color_optical_frame", pixels, encoding))
-
-    def camera_info(self, stamp: float, K, width: int, height: int) -> None:
-        self.put(INFO, CAMERA_INFO, M.camera_info(stamp, "camera_color_optical_frame", K, width, height))
-
-    def pose(self, stamp: float, T) -> None:
-        self.put(POSE, POSE_STAMPED, M.pose_stamped(stamp, "map", T))
-
-    def odometry(self, stamp: float, T) -> None:
-        self.put("/odom", ODOMETRY, M.odometry(stamp, "map", "camera", T))
-
-    def tf(self, stamp: float, parent: str, child: str, T, static: bool = False) -> None:
-        self.put("/tf_static" if static else "/tf", TF, M.tf(stamp, [(parent, child, T)]))
-
-    def frame(self, f, stamp: float, pose: str = "pose_stamped") -> None:
-        """One camera frame as a RealSense-like driver publishes it: the pose around it, colour
-        rgb8, depth 16UC1 (mm) 3 ms earlier."""
-        h, w = f.depth.shape
-        self.camera_info(stamp, f.K, w, h)
-        if pose == "tf":
-            self.tf(stamp - 0.001, "map", "camera_color_optical_frame", f.T_map_cam)
-            self.tf(stamp + 0.001, "map", "camera_color_optical_frame", f.T_map_cam)
-        elif pose == "odometry":
-            self.odometry(stamp - 0.001, f.T_map_cam)
-            self.odometry(stamp + 0.001, f.T_map_cam)
-        else:
-            self.pose(stamp - 0.001, f.T_map_cam)
-            self.pose(stamp + 0.001, f.T_map_cam)
-        self.image(RGB, stamp, f.rgb, "rgb8")
-        self.image(DEPTH, stamp - 0.003, depth_to_units(f.depth, 1000.0), "16UC1")
-
-
-def declare_all(robot: Robot, pose: str = "pose_stamped") -> None:
-    robot.publisher(INFO, "sensor_msgs/msg/CameraInfo")
-    robot.publisher(RGB, "sensor_msgs/msg/Image")
-    robot.publisher(DEPTH, "sensor_msgs/msg/Image")
-    if pose == "tf":
-        robot.publisher("/tf", TF)
-    elif pose == "odometry":
-        robot.publisher("/odom", "nav_msgs/msg/Odometry")
-    else:
-        robot.publisher(POSE, "geometry_msgs/msg/PoseStamped")
 
 
 @pytest.mark.parametrize("pose", ["pose_stamped", "tf"])
@@ -116,26 +43,23 @@ def test_a_live_job_fed_by_the_ros2_bridge_completes_with_every_frame(bus_config
                                   job_stall_timeout=10.0)
         mapper, data = services.mappers["m1"], services.data
         url = stack.enter_context(serving(create_app(bus=bus_config, data_root=data)))
-        bridge = keep(Ros2BridgeService(bus=bus_config, instance="b1", ros2_api=url, ros2_mode="3d",
-                                        ros2_idle_timeout=5.0, ros2_pose_type=pose,
-                                        ros2_pose_topic="/tf" if pose == "tf" else POSE))
         robot_session = open_session(bus_config)
         stack.callback(robot_session.close)
-        robot = Robot(robot_session)
-        declare_all(robot, pose)
+        robot = Robot(robot_session, pose)
+        bridge = keep(Ros2BridgeService(bus=bus_config, instance="b1", ros2_api=url, ros2_mode="3d",
+                                        ros2_idle_timeout=5.0, **robot.bridge_settings()))
         robot.wait_matched()
         for i, f in enumerate(frames):
-            robot.frame(f, EPOCH + 0.1 * i, pose)
-        # the last frame waits for a pose after its stamp: one more pose closes it
-        if pose == "tf":
-            robot.tf(EPOCH + 1.0, "map", "camera_color_optical_frame", frames[-1].T_map_cam)
-        else:
-            robot.pose(EPOCH + 1.0, frames[-1].T_map_cam)
+            robot.frame(f, EPOCH + 0.1 * i)
+        robot.pose(EPOCH + 1.0, frames[-1].T_map_cam)   # the last frame waits for a pose after its stamp
         assert wait_for(lambda: len(bridge.jobs) == 1, 60), bridge.refused
         job = bridge.jobs[0]
         with Client(url) as api:
             done = api.wait_for_job(job, timeout=120)
         assert done.state.value == "completed", done
+        # every frame made it (BLOCK: none dropped on the way), and the end-of-stream's count is the total
+        assert bridge.metrics.get("ros2_frames_sent_total") == len(frames)
+        assert (done.frames.total, done.frames.sent, done.frames.integrated) == (len(frames),) * 3, done.frames
         assert not bridge.refused and bridge.jobs == [job]     # one job: no idle end split the stream
         assert np.array_equal(sorted(mapper.maps[job].seqs), np.arange(len(frames)))
 
@@ -154,7 +78,6 @@ def test_bad_messages_are_refused_and_counted_and_the_bridge_goes_on(bus_config)
         stack.callback(session.declare_subscriber(
             keys.frames("job1"), lambda s: sent.append(FrameMessage.decode(s.payload.to_bytes()))).undeclare)
         robot = Robot(session)
-        declare_all(robot)
         robot.wait_matched()
 
         def refused(topic, reason, n=1):
@@ -176,7 +99,7 @@ def test_bad_messages_are_refused_and_counted_and_the_bridge_goes_on(bus_config)
         robot.image(DEPTH, EPOCH + 0.2, mm[: h // 2].copy(), "16UC1")
         refused(DEPTH, "depth_size")
         # bytes that are no CameraInfo in CDR
-        robot.put(INFO, "sensor_msgs/msg/CameraInfo", raw=b"\x00\x01\x00\x00" + b"\xff" * 7)
+        robot.put(INFO, raw=b"\x00\x01\x00\x00" + b"\xff" * 7)
         refused(INFO, "cdr")
         # and a good frame still makes it through
         robot.frame(f, EPOCH + 0.3)
@@ -185,6 +108,51 @@ def test_bad_messages_are_refused_and_counted_and_the_bridge_goes_on(bus_config)
         assert sent[0].seq == 0 and sent[0].token == "t" * 32 and sent[0].rgb.shape == (h, w, 3)
         assert np.array_equal(sent[0].depth, mm) and np.allclose(sent[0].T_map_cam, f.T_map_cam, atol=1e-6)
         assert sum(bridge.refused.values()) == 5, bridge.refused
+
+
+@pytest.mark.parametrize("colour,depth", [("rgb8", "16UC1"), ("png", "16UC1 png"), ("jpeg", "16UC1 rvl"),
+                                           ("png", "32FC1 png")])
+def test_compressed_colour_and_depth_topics_give_the_frames_plain_images_give(bus_config, colour, depth):
+    """A robot on a wireless link sends image_transport's compressed topics: jpeg / png colour on
+    ``.../compressed``, compressedDepth (PNG or RVL; 16UC1 millimetres or 32FC1's quantised
+    inverse depth) on ``.../compressedDepth``, as sensor_msgs/CompressedImage; with
+    FUSEMAP_ROS2_RGB_TYPE / FUSEMAP_ROS2_DEPTH_TYPE=compressed the bridge subscribes to those keys
+    (the CompressedImage type chunk) and sends the frames the plain Images make (rgb8, 16UC1: the
+    first case): png and 16UC1 exactly, jpeg within its loss, 32FC1 within its quantisation."""
+    frames = list(World.build("miniroom:1", 0, "day").frames(2, 64, 48))
+    with ExitStack() as stack:
+        session = open_session(bus_config)
+        stack.callback(session.close)
+        robot = Robot(session, "pose_stamped", colour=colour, depth=depth)
+        settings = robot.bridge_settings()
+        bridge = Ros2BridgeService(bus=bus_config, instance="b1", ros2_job="job1", ros2_bridge_token="t" * 32,
+                                   ros2_idle_timeout=0, **settings)
+        stack.callback(bridge.close)
+        for topic, kind in ((robot.rgb_topic, settings["ros2_rgb_type"]), (robot.depth_topic, settings["ros2_depth_type"])):
+            assert bridge.keys[topic] == f"0/{topic[1:]}/sensor_msgs::msg::dds_::" + \
+                ("CompressedImage_/*" if kind == "compressed" else "Image_/*")
+        sent = []
+        stack.callback(session.declare_subscriber(
+            keys.frames("job1"), lambda s: sent.append(FrameMessage.decode(s.payload.to_bytes()))).undeclare)
+        robot.wait_matched()
+        for i, f in enumerate(frames):
+            robot.frame(f, EPOCH + 0.1 * i)
+        robot.pose(EPOCH + 1.0, frames[-1].T_map_cam)
+        assert wait_for(lambda: len(sent) == len(frames), 30), (bridge.refused, sent)
+        assert not bridge.refused and bridge.assembler.dropped == 0
+        for i, (got, f) in enumerate(zip(sent, frames)):
+            mm = depth_to_units(f.depth, 1000.0)
+            assert got.seq == i and got.stamp == pytest.approx(EPOCH + 0.1 * i, abs=1e-6)
+            assert np.allclose(got.K, f.K) and np.allclose(got.T_map_cam, f.T_map_cam, atol=1e-6)
+            if colour == "jpeg":
+                assert got.rgb.shape == f.rgb.shape and np.abs(got.rgb.astype(int) - f.rgb).mean() < 4
+            else:
+                assert np.array_equal(got.rgb, f.rgb)
+            if depth.startswith("32FC1"):            # A / (v - B), v truncated: within 2 mm below 4 m
+                assert np.array_equal(got.depth > 0, mm > 0)
+                assert np.abs(got.depth.astype(int) - mm).max() <= 2 and mm.max() < 4000
+            else:
+                assert np.array_equal(got.depth, mm)
 
 
 def test_a_dds_robot_behind_zenoh_bridge_ros2dds_is_read_on_its_keys(bus_config):
@@ -202,10 +170,9 @@ def test_a_dds_robot_behind_zenoh_bridge_ros2dds_is_read_on_its_keys(bus_config)
         sent = []
         stack.callback(session.declare_subscriber(
             keys.frames("job1"), lambda s: sent.append(FrameMessage.decode(s.payload.to_bytes()))).undeclare)
-        robot = Robot(session, key_format="ros2dds")
-        declare_all(robot, "odometry")
+        robot = Robot(session, "odometry", key_format="ros2dds")
         robot.wait_matched()
-        robot.frame(f, EPOCH, "odometry")
-        robot.odometry(EPOCH + 1.0, f.T_map_cam)
+        robot.frame(f, EPOCH)
+        robot.pose(EPOCH + 1.0, f.T_map_cam)
         assert wait_for(lambda: len(sent) == 1, 20), bridge.refused
         assert np.allclose(sent[0].T_map_cam, f.T_map_cam, atol=1e-6) and not bridge.refused

@@ -11,78 +11,23 @@ shows that job completed with every frame integrated and a map that holds them a
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 import yaml
-import zenoh
 
 pytest.importorskip("rosbags")
 
 from fusemap.runtime.bus import BusConfig, open_router, open_session, wait_for  # noqa: E402
-from fusemap.runtime.ros2 import attachment, topic_key, typestore  # noqa: E402
 from fusemap.runtime.settings import Ros2BridgeSettings, env_name  # noqa: E402
 from fusemap.sequence.tum import TumSequence  # noqa: E402
-from fusemap.types.units import depth_to_units  # noqa: E402
 from tests.conftest import JOB_ENDED, free_port  # noqa: E402
-from tests.ros_messages import CAMERA_INFO, IMAGE, ODOMETRY, Messages  # noqa: E402
+from tests.ros_robot import ODOM, Robot  # noqa: E402
 from tests.stack.test_stack import COMPOSE_FILE, fusemap  # noqa: E402
 from tests.waiting import wait_until  # noqa: E402
 
 TUM_SAMPLE = Path(__file__).resolve().parents[1] / "data" / "tum_freiburg1_rpy"
-RGB, DEPTH, INFO, ODOM = ("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw",
-                          "/camera/color/camera_info", "/odom")
-OPTICAL = "camera_color_optical_frame"
-TS = typestore()
-M = Messages(TS)
-
-
-class Robot:
-    """A ROS 2 node on rmw_zenoh: CDR payloads on ``<domain>/<topic>/<DDS type>/<RIHS01 hash>``,
-    each put with rmw_zenoh's attachment (the realsense topics, odometry of the camera). Its
-    publishers are RELIABLE + KEEP_ALL ones, which rmw_zenoh declares reliable with congestion
-    control BLOCK (``PublisherData::make``, rmw_publisher_data.cpp); any other QoS is DROP, and a
-    burst of images may then be dropped on the way, never reaching the bridge."""
-
-    def __init__(self, session):
-        self.session, self.sequence, self.gid, self.publishers = session, 0, os.urandom(16), {}
-        self.sent = {}                              # topic -> messages put
-        for topic, msgtype in ((INFO, CAMERA_INFO), (RGB, IMAGE), (DEPTH, IMAGE), (ODOM, ODOMETRY)):
-            key = topic_key(0, topic, msgtype, TS.hash_rihs01(msgtype))
-            self.publishers[topic] = (session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE), msgtype)
-
-    def matched(self) -> bool:
-        """Whether a subscriber of every topic (the bridge's) is known to the robot's router."""
-        return all(p.matching_status.matching for p, _ in self.publishers.values())
-
-    def put(self, topic: str, msg) -> None:
-        publisher, msgtype = self.publishers[topic]
-        self.sequence += 1
-        self.sent[topic] = self.sent.get(topic, 0) + 1
-        publisher.put(bytes(TS.serialize_cdr(msg, msgtype)), attachment=attachment(self.sequence, 0, self.gid))
-
-    def image(self, topic: str, stamp: float, pixels: np.ndarray, encoding: str) -> None:
-        self.put(topic, M.image(stamp, OPTICAL, pixels, encoding))
-
-    def camera_info(self, stamp: float, K, width: int, height: int) -> None:
-        self.put(INFO, M.camera_info(stamp, OPTICAL, K, width, height))
-
-    def odometry(self, stamp: float, T) -> None:
-        self.put(ODOM, M.odometry(stamp, "map", OPTICAL, T))
-
-    def frame(self, f) -> None:
-        """One camera frame as a RealSense driver publishes it: CameraInfo, odometry around the
-        frame, colour rgb8 and its aligned depth 16UC1 (mm) 3 ms earlier."""
-        h, w = f.depth.shape
-        self.camera_info(f.stamp, f.K, w, h)
-        self.odometry(f.stamp - 0.001, f.T_map_cam)
-        self.odometry(f.stamp + 0.001, f.T_map_cam)
-        self.image(RGB, f.stamp, f.rgb, "rgb8")
-        self.image(DEPTH, f.stamp - 0.003, depth_to_units(f.depth, 1000.0), "16UC1")
 
 
 def bridge_counts(api, sent: dict | None = None, frames: int = 0):
@@ -125,7 +70,7 @@ def test_a_live_job_fed_by_the_ros2_bridge_through_fusemap_up_completes_with_eve
     try:
         node = open_session(BusConfig("client", [robot_router]))      # a node of the robot, on its router
         try:
-            robot = Robot(node)
+            robot = Robot(node, "odometry")      # RELIABLE + KEEP_ALL publishers (tests/ros_robot.py)
             # what docs/ros2.md "With fusemap up" runs, on this test's folders and free ports
             up = fusemap("up", "--file", str(COMPOSE_FILE), "--dir", str(root), "--router", router,
                          "--api-port", str(api_port), "--scale", "ros2bridge=1", timeout=240, cwd=here,
@@ -136,7 +81,7 @@ def test_a_live_job_fed_by_the_ros2_bridge_through_fusemap_up_completes_with_eve
                 assert wait_for(robot.matched, 60), "the bridge did not subscribe on the robot's router"
                 for f in frames:
                     robot.frame(f)
-                robot.odometry(frames[-1].stamp + 0.5, frames[-1].T_map_cam)   # a pose after the last frame
+                robot.pose(frames[-1].stamp + 0.5, frames[-1].T_map_cam)   # a pose after the last frame
                 with httpx.Client(base_url=url, timeout=60) as api:
                     def live_jobs():
                         jobs = [j for j in api.get("/jobs").json()["jobs"] if j["source"] == "live"]
@@ -157,8 +102,9 @@ def test_a_live_job_fed_by_the_ros2_bridge_through_fusemap_up_completes_with_eve
                     assert ros2["fusemap_ros2_unpaired_total"] == 0 and ros2["fusemap_ros2_jobs_total"] == 1 and \
                         not [k for k in ros2 if "refused" in k or "dropped" in k], ros2
                     assert state["state"] == "completed" and state["error"] is None, (state, ros2)
-                    assert {k: state["frames"][k] for k in ("sent", "fused", "integrated", "failed", "resent")} == \
-                        {"sent": n, "fused": n, "integrated": n, "failed": 0, "resent": 0}, (state, ros2)
+                    assert {k: state["frames"][k] for k in ("total", "sent", "fused", "integrated", "failed",
+                                                             "resent")} == \
+                        {"total": n, "sent": n, "fused": n, "integrated": n, "failed": 0, "resent": 0}, (state, ros2)
                     m = api.get(f"/jobs/{job['id']}/map").json()
                     assert m["complete"] and m["frames"] == n, m
                     objects = api.get(f"/jobs/{job['id']}/map/objects").json()["objects"]

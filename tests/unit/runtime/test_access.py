@@ -92,7 +92,8 @@ def test_the_bridge_role_reads_the_ros2_topics_of_the_types_the_ros2_bridge_deco
             assert allowed(topic_key(domain, topic, t))                                   # the bridge's wildcard hash
             assert allowed(topic_key(domain, topic, t, "RIHS01_" + "ab" * 32))            # a publisher's key
     assert not allowed(topic_key(0, "/chatter", "std_msgs/msg/String"))
-    assert not allowed(topic_key(0, "/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage"))
+    assert allowed(topic_key(0, "/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage"))
+    assert not allowed(topic_key(0, "/points", "sensor_msgs/msg/PointCloud2"))
     assert not allowed("@ros2_lv/0/aac3178e/0/10/MP/%/%/talker/%camera%color%image_raw/"
                        "sensor_msgs::msg::dds_::Image_/RIHS01_00/::,7:,:,:,,")
     assert not allowed("fusemap/jobs/j1/frames")

@@ -5,6 +5,8 @@ the topic and the reason."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,7 @@ pytest.importorskip("rosbags")
 
 from fusemap.runtime.ros2 import (FrameAssembler, Refused, attachment, dds_type_name,  # noqa: E402
                                   parse_attachment, topic_key, typestore)
-from tests.ros_messages import Messages, compressed_depth  # noqa: E402
+from tests.ros_messages import Messages, compressed_colour, compressed_depth  # noqa: E402
 
 TS = typestore()
 M = Messages(TS)
@@ -117,6 +119,50 @@ def test_compressed_depth_is_read_as_the_bags_read_it():
     with pytest.raises(Refused) as e:              # the bag reader's errors, as a refusal of the topic
         a.depth(M.compressed(2.5, "cam", data[:8], fmt))
     assert (e.value.topic, e.value.reason) == ("/depth", "bad_image") and "too few" in e.value.problem
+
+
+@pytest.mark.parametrize("codec", ["png", "jpeg"])
+def test_compressed_colour_is_decoded_as_the_bags_decode_it(codec):
+    a = assembler(pose_type="pose_stamped")
+    a.camera_info(info())
+    a.pose(pose(1.0, 0.0))
+    data, fmt = compressed_colour(RGB, codec)
+    assert fmt == f"rgb8; {codec} compressed bgr8"
+    a.colour(roundtrip(M.compressed(1.5, "cam", data, fmt), "sensor_msgs/msg/CompressedImage"))
+    assert a.depth(image(1.5, MM, "16UC1")) == []
+    (frame,) = a.pose(pose(2.0, 1.0))
+    assert frame.rgb.shape == RGB.shape and frame.rgb.dtype == np.uint8
+    if codec == "png":
+        assert np.array_equal(frame.rgb, RGB)
+    else:
+        assert np.abs(frame.rgb.astype(int) - RGB).mean() < 16      # jpeg's loss on an 8x6 gradient
+    with pytest.raises(Refused) as e:
+        a.colour(M.compressed(2.5, "cam", data[:20], fmt))
+    assert (e.value.topic, e.value.reason) == ("/rgb", "bad_image")
+
+
+COMPRESSED_16UC1 = compressed_depth(MM, "16UC1")[0]
+
+
+@pytest.mark.parametrize("feed,topic,reason", [
+    (lambda a: a.colour(M.compressed(1.0, "cam", b"x" * 40, "rgb8; tiff compressed bgr8")), "/rgb", "encoding"),
+    (lambda a: a.colour(M.compressed(1.0, "cam", b"x" * 40, "rgb8; png compressed bgr8")), "/rgb", "bad_image"),
+    (lambda a: a.depth(M.compressed(1.0, "cam", COMPRESSED_16UC1, "16UC1; compressedDepth zstd")), "/depth", "encoding"),
+    (lambda a: a.depth(M.compressed(1.0, "cam", COMPRESSED_16UC1, "8UC1; compressedDepth")), "/depth", "encoding"),
+    (lambda a: a.depth(M.compressed(1.0, "cam", COMPRESSED_16UC1, "rgb8; jpeg compressed bgr8")), "/depth", "encoding"),
+    (lambda a: a.depth(M.compressed(1.0, "cam", COMPRESSED_16UC1[:20], "16UC1; compressedDepth")), "/depth",
+     "bad_image"),
+    (lambda a: a.depth(dataclasses.replace(image(1.0, MM, "16UC1"), data=MM.view(np.uint8).reshape(-1)[:10])),
+     "/depth", "bad_image"),
+])
+def test_an_image_of_a_format_not_read_is_refused_as_encoding_and_a_bad_one_as_bad_image(feed, topic, reason):
+    """A CompressedImage's format names what it holds, as an Image's encoding does: one the bridge
+    does not read (a codec, a compressedDepth encoding or codec, colour on the depth topic) is
+    ``encoding``; one it reads whose bytes are wrong is ``bad_image``."""
+    a = assembler(pose_type="pose_stamped")
+    with pytest.raises(Refused) as e:
+        feed(a)
+    assert (e.value.topic, e.value.reason) == (topic, reason), e.value.problem
 
 
 @pytest.mark.parametrize("feed,topic,reason", [
