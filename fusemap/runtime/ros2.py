@@ -38,10 +38,9 @@ import numpy as np
 
 from fusemap.ops.geometry import GeometryError, check_intrinsics, check_pose
 from fusemap.sequence.errors import SequenceError
-from fusemap.sequence.images import JPEG_SIGNATURE, PNG_SIGNATURE, read_rgb
 from fusemap.sequence.rosbag import (CAMERA_INFO, COLOUR_ENCODINGS, COMPRESSED, DEPTH_ENCODINGS, IMAGE, ODOMETRY,
-                                     POSE_STAMPED, PoseTrack, TfTree, _codec, _decode_file, _quat, _xyz,
-                                     colour_pixels, depth_codec, depth_metres, frame_name)
+                                     POSE_STAMPED, PoseTrack, TfTree, _codec, _quat, _xyz, colour_rgb,
+                                     depth_codec, depth_metres, frame_name)
 from fusemap.types.frame import Frame
 
 TF = "tf2_msgs/msg/TFMessage"
@@ -117,25 +116,6 @@ def typestore():
     from rosbags.typesys import Stores, get_typestore  # lazy: rosbags, only the bridge and bags need it
 
     return get_typestore(Stores.ROS2_JAZZY)
-
-
-def colour_rgb(msg) -> np.ndarray:
-    """A colour sensor_msgs/Image (``colour_pixels``), or a sensor_msgs/CompressedImage whose
-    format names jpeg or png (image_transport's ``"rgb8; jpeg compressed bgr8"``), decoded as
-    the bag reader decodes one (open3d, as a folder's image files), as (H, W, 3) uint8 RGB;
-    ValueError saying what is wrong."""
-    if not hasattr(msg, "format"):          # an Image (a CompressedImage has no encoding)
-        return colour_pixels(msg)
-    if _codec(msg) is None:
-        raise ValueError(f"has format {str(msg.format)!r}; jpeg or png is read")
-    data = np.asarray(msg.data, dtype=np.uint8).tobytes()
-    suffix = ".png" if data.startswith(PNG_SIGNATURE) else ".jpg" if data.startswith(JPEG_SIGNATURE) else None
-    if suffix is None:
-        raise ValueError(f"has format {str(msg.format)!r} but holds no PNG or JPEG image")
-    try:
-        return _decode_file(data, suffix, read_rgb)
-    except SequenceError as e:
-        raise ValueError(f"holds a bad {suffix[1:].upper()} image: {e.problem}") from None
 
 
 def _colour_format_read(msg) -> bool:

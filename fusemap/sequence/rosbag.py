@@ -749,15 +749,11 @@ class RosbagSequence(Sequence):
         raise SequenceError(self.bag, f"topic {topic}: the message of frame {index} is gone from the bag")
 
     def _decode(self, msg, topic: str, which: str) -> np.ndarray:
-        """A CompressedImage's (H, W, 3) uint8 RGB (decoded by open3d, as the images of a folder)."""
-        data = np.asarray(msg.data, dtype=np.uint8).tobytes()
-        suffix = ".png" if data.startswith(PNG_SIGNATURE) else ".jpg" if data.startswith(JPEG_SIGNATURE) else None
-        if suffix is None:
-            raise SequenceError(self.bag, f"topic {topic}: {which} holds no PNG or JPEG image")
+        """A CompressedImage's (H, W, 3) uint8 RGB (:func:`colour_rgb`)."""
         try:
-            return _decode_file(data, suffix, read_rgb)
-        except SequenceError as e:
-            raise SequenceError(self.bag, f"topic {topic}: {which}: {e.problem}") from None
+            return colour_rgb(msg)
+        except ValueError as e:
+            raise SequenceError(self.bag, f"topic {topic}: {which} {e}") from None
 
     def _pixels(self, msg, topic: str, index: int, dtype: np.dtype, channels: int) -> np.ndarray:
         try:
@@ -813,6 +809,25 @@ def colour_pixels(msg) -> np.ndarray:
         raise ValueError(f"has image encoding {encoding!r}; one of {', '.join(COLOUR_ENCODINGS)} is read")
     channels, order = COLOUR_ENCODINGS[encoding]
     return np.ascontiguousarray(image_pixels(msg, np.dtype(np.uint8), channels)[:, :, order])
+
+
+def colour_rgb(msg) -> np.ndarray:
+    """A colour sensor_msgs/Image (``colour_pixels``), or a sensor_msgs/CompressedImage whose
+    format names jpeg or png (image_transport's ``"rgb8; jpeg compressed bgr8"``), decoded as
+    open3d as a folder's image files are), as (H, W, 3) uint8 RGB;
+    ValueError saying what is wrong."""
+    if not hasattr(msg, "format"):          # an Image (a CompressedImage has no encoding)
+        return colour_pixels(msg)
+    if _codec(msg) is None:
+        raise ValueError(f"has format {str(msg.format)!r}; jpeg or png is read")
+    data = np.asarray(msg.data, dtype=np.uint8).tobytes()
+    suffix = ".png" if data.startswith(PNG_SIGNATURE) else ".jpg" if data.startswith(JPEG_SIGNATURE) else None
+    if suffix is None:
+        raise ValueError(f"has format {str(msg.format)!r} but holds no PNG or JPEG image")
+    try:
+        return _decode_file(data, suffix, read_rgb)
+    except SequenceError as e:
+        raise ValueError(f"holds a bad {suffix[1:].upper()} image: {e.problem}") from None
 
 
 def depth_metres(msg) -> np.ndarray:
