@@ -103,7 +103,12 @@ def run_tum(args) -> None:
     print(f"\nTUM {seq.name} ({part}, every {args.step}. frame: {len(est)} of {len(seq)} frames; "
           f"{1000 * secs / len(est):.0f} ms a frame)")
     print(f"  ATE RMSE {ate_rmse(est, gt):.4f} m   RPE (1 s) {rt:.4f} m, {rr:.2f} deg   "
-          f"keyframes {track.keyframes}, fallbacks {track.fallbacks}, lost {track.lost}")
+          f"keyframes {track.keyframes} (returned to {track.revisits} times), fallbacks {track.fallbacks}, "
+          f"rejected {track.rejected}, lost {track.lost}")
+    if not args.first_half:
+        h = len(est) // 2      # the halves aligned on their own: the first chose the settings, the second is held out
+        print(f"  ATE RMSE first half {ate_rmse(est[:h], gt[:h]):.4f} m, second half (held out) "
+              f"{ate_rmse(est[h:], gt[h:]):.4f} m")
     print("  evo: " + ("not installed" if ev is None else f"ATE RMSE {ev[0]:.4f} m, RPE (1 s) {ev[1]:.4f} m"))
 
 
@@ -166,16 +171,23 @@ def main(argv=None) -> int:
         ns = argparse.Namespace(model_2d=None, model_2d_kind=None, model_3d=None)
         pipe = Pipeline(modes=["fused+propsel"], **chosen_models(ns))
     scenes = args.scenes or split_scenes(args.split)
-    print(f"\nsynthetic {args.split} scenes, day, {args.frames * args.dense} frames of odometry, every {args.dense}. "
+    print(f"\nsynthetic scenes ({args.split if args.scenes is None else 'chosen'}), day, {args.frames * args.dense} frames of odometry, every {args.dense}. "
           f"mapped, {args.width}x{args.height}")
     print(f"{'scene':12s} {'ATE noisy':>10s} {'ATE odo':>10s} {'RPE odo':>10s} {'lost':>5s}"
           + ("" if pipe is None else f" {'OMQ true':>9s} {'OMQ noisy':>9s} {'OMQ odo':>9s}"))
+    rows = []
     for scene in scenes:
-        r = run_scene(args, scene, pipe)
-        print(f"{scene:12s} {r['ate_noisy']:10.4f} {r['ate_odometry']:10.4f} {r['rpe_odometry']:10.4f} {r['lost']:5d}"
-              + ("" if pipe is None else f" {r['omq_true']:9.3f} {r['omq_noisy']:9.3f} {r['omq_odometry']:9.3f}"),
-              flush=True)
+        rows.append(run_scene(args, scene, pipe))
+        print(_row(rows[-1], pipe is not None), flush=True)
+    if len(rows) > 1:
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "scene"}
+        print(_row({**mean, "scene": "mean", "lost": int(round(mean["lost"]))}, pipe is not None))
     return 0
+
+
+def _row(r: dict, omq: bool) -> str:
+    return (f"{r['scene']:12s} {r['ate_noisy']:10.4f} {r['ate_odometry']:10.4f} {r['rpe_odometry']:10.4f} {r['lost']:5d}"
+            + (f" {r['omq_true']:9.3f} {r['omq_noisy']:9.3f} {r['omq_odometry']:9.3f}" if omq else ""))
 
 
 if __name__ == "__main__":

@@ -9,18 +9,20 @@
 The method (chosen by measurement, ``docs/architecture.md`` "Poses"): Open3D's
 ``compute_rgbd_odometry`` with the hybrid Jacobian term (photometric plus depth residuals,
 Steinbruecker et al. 2011 / Kerl et al. 2013), on a three-level image pyramid, tracked against
-the last **keyframe** rather than the previous frame: each frame is registered to the keyframe,
-started from the previous frame's estimate (so the small inter-frame motion is the initial
-guess), and becomes the new keyframe once it has moved more than ``keyframe_translation``
-metres or ``keyframe_rotation`` degrees from it, or when its registration fails or overlaps too
-little. Between keyframes errors do not accumulate (each frame is one registration from the
-keyframe), so the drift grows with the number of keyframes, not of frames. When a registration
-against the keyframe fails, the frame is registered against the previous frame instead, and
-when that fails too it keeps the constant-velocity prediction (``lost`` counts them).
+**keyframes** rather than the previous frame: each frame is registered to the kept keyframe
+nearest its constant-velocity prediction (:func:`pose_distance`), started from that prediction,
+and becomes a new keyframe once it has moved more than ``keyframe_translation`` metres or
+``keyframe_rotation`` degrees from it, or overlaps it too little. Between keyframes errors do not
+accumulate (each frame is one registration from a keyframe), and a camera that comes back to
+where it was registers against the keyframe it made there, so the drift grows with the ground
+covered rather than with the frames. The last ``keyframes_kept`` keyframes are kept (the least
+recently used goes). A registration landing further than ``max_jump`` / ``max_turn`` from the
+prediction is not believed; then the last keyframe used, then the previous frame are tried, and
+when all fail the frame keeps the prediction (``lost`` counts them).
 
 The first frame's pose is the recording's when it has one (the map stays in the recording's
 frame), else identity (``first_pose="identity"``). The class is a streaming wrapper: it holds
-only the keyframe and the previous frame, so a live job can use it frame by frame.
+only its kept keyframes and the previous frame, so a live job can use it frame by frame.
 """
 
 from __future__ import annotations
@@ -37,9 +39,13 @@ from fusemap.types.frame import Frame
 
 KEYFRAME_TRANSLATION = 0.10     # metres from the keyframe that make a new one
 KEYFRAME_ROTATION = 10.0        # degrees from the keyframe that make a new one
+KEYFRAMES_KEPT = 32             # keyframes kept to return to (about 2.4 MB each at 640x480); the least recently used goes
+METRES_PER_DEGREE = 0.01        # how a keyframe's distance from the prediction weighs turning against moving
 MIN_INLIER_SHARE = 0.30         # pixels of the frame with a correspondence in the keyframe, below which it becomes one
 DEPTH_DIFF_MAX = 0.07           # metres: a correspondence's depths may differ by this much
-DEPTH_MAX = 4.0                 # metres: depth beyond is not used
+DEPTH_MAX = 8.0                 # metres: depth beyond is not used
+MAX_JUMP = 0.10                 # metres a registration may land from the constant-velocity prediction
+MAX_TURN = 20.0                 # degrees likewise: a registration further off is taken as failed
 ITERATIONS = (20, 10, 5)        # Gauss-Newton iterations per pyramid level, coarse last (Open3D's order: fine first)
 
 
@@ -52,34 +58,51 @@ def rotation_angle(R) -> float:
 class _Keyframe:
     rgbd: "o3d.geometry.RGBDImage"
     T_map_cam: np.ndarray
+    used: int = 0                   # the frame count when it was last registered against
+
+
+def pose_distance(A, B, metres_per_degree: float = METRES_PER_DEGREE) -> float:
+    """How far apart two poses (4, 4) are, in metres: the distance of their origins plus their
+    rotation angle at ``metres_per_degree``."""
+    rel = invert_pose(A) @ B
+    return float(np.linalg.norm(rel[:3, 3]) + metres_per_degree * np.degrees(rotation_angle(rel)))
 
 
 class RgbdOdometry:
     """Frame in, posed frame out: keyframe-based RGB-D odometry (the module docstring).
 
     ``first_pose``: ``"recording"`` (the first frame keeps its ``T_map_cam``) or ``"identity"``.
-    Counters after a run: ``keyframes``, ``fallbacks`` (frames registered to the previous frame
-    because the keyframe failed), ``lost`` (frames given the constant-velocity prediction).
+    ``keyframes_kept``: how many keyframes are kept to return to (1: only the last one).
+    Counters after a run: ``keyframes`` (made), ``revisits`` (frames registered against an
+    earlier keyframe than the last one used), ``fallbacks`` (frames registered to the previous
+    frame because the keyframe failed), ``lost`` (frames given the constant-velocity prediction), ``rejected`` (registrations
+    that landed too far from the prediction to be believed).
     """
 
     def __init__(self, first_pose: str = "recording", keyframe_translation: float = KEYFRAME_TRANSLATION,
                  keyframe_rotation: float = KEYFRAME_ROTATION, min_inlier_share: float = MIN_INLIER_SHARE,
                  depth_diff_max: float = DEPTH_DIFF_MAX, depth_max: float = DEPTH_MAX,
-                 iterations: tuple[int, ...] = ITERATIONS):
+                 iterations: tuple[int, ...] = ITERATIONS, keyframes_kept: int = KEYFRAMES_KEPT,
+                 max_jump: float = MAX_JUMP, max_turn: float = MAX_TURN):
         if first_pose not in ("recording", "identity"):
             raise ValueError(f"first_pose must be 'recording' or 'identity', got {first_pose!r}")
+        if int(keyframes_kept) < 1:
+            raise ValueError(f"keyframes_kept must be at least 1, got {keyframes_kept!r}")
         self.first_pose = first_pose
         self.keyframe_translation = float(keyframe_translation)
         self.keyframe_rotation = np.radians(float(keyframe_rotation))
         self.min_inlier_share = float(min_inlier_share)
+        self.keyframes_kept = int(keyframes_kept)
+        self.max_jump, self.max_turn = float(max_jump), np.radians(float(max_turn))
         self.option = o3d.pipelines.odometry.OdometryOption(
             o3d.utility.IntVector(list(iterations)), float(depth_diff_max), 0.0, float(depth_max))
         self.jacobian = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
-        self.keyframe: _Keyframe | None = None
+        self.kept: list[_Keyframe] = []      # the keyframes to return to, oldest first
+        self.keyframe: _Keyframe | None = None   # the one the last frame was registered against
         self.previous: _Keyframe | None = None
         self.velocity = np.eye(4)            # T_prev_cur of the last step: the next step's prediction
         self._intrinsic: tuple | None = None
-        self.frames = self.keyframes = self.fallbacks = self.lost = 0
+        self.frames = self.keyframes = self.revisits = self.fallbacks = self.lost = self.rejected = 0
 
     # -- one frame -----------------------------------------------------------------------------
     def __call__(self, frame: Frame) -> Frame:
@@ -90,17 +113,24 @@ class RgbdOdometry:
         rgbd = self._rgbd(frame)
         intrinsic = self._camera(frame)
         self.frames += 1
-        if self.keyframe is None:
+        if self.previous is None:
             T = np.array(frame.T_map_cam, np.float64) if self.first_pose == "recording" else np.eye(4)
-            self.keyframe = self.previous = _Keyframe(rgbd, T)
+            self.keyframe = self.previous = _Keyframe(rgbd, T, self.frames)
+            self.kept = [self.keyframe]
             self.keyframes = 1
             return T.copy()
-        kf, prev = self.keyframe, self.previous
+        prev = self.previous
         predicted = prev.T_map_cam @ self.velocity
-        T_kf_cur_init = invert_pose(kf.T_map_cam) @ predicted
-        ok, T_kf_cur, share = self._register(rgbd, kf.rgbd, intrinsic, T_kf_cur_init)
+        kf = min(self.kept, key=lambda k: pose_distance(k.T_map_cam, predicted))
+        ok, T_kf_cur, share = self._register(rgbd, kf.rgbd, intrinsic, invert_pose(kf.T_map_cam) @ predicted)
+        if not ok and kf is not self.keyframe:           # the nearest failed: the last one used
+            kf = self.keyframe
+            ok, T_kf_cur, share = self._register(rgbd, kf.rgbd, intrinsic, invert_pose(kf.T_map_cam) @ predicted)
         if ok:
             T = kf.T_map_cam @ T_kf_cur
+            if kf is not self.keyframe and kf.used < self.keyframe.used:
+                self.revisits += 1
+            kf.used = self.frames
         else:
             ok, T_prev_cur, share = (False, None, 0.0) if prev is kf else self._register(
                 rgbd, prev.rgbd, intrinsic, self.velocity)
@@ -112,20 +142,34 @@ class RgbdOdometry:
                 T = predicted
         T = _orthonormal(T)
         self.velocity = invert_pose(prev.T_map_cam) @ T
-        current = _Keyframe(rgbd, T)
+        current = _Keyframe(rgbd, T, self.frames)
         rel = invert_pose(kf.T_map_cam) @ T
         if (not ok or share < self.min_inlier_share or np.linalg.norm(rel[:3, 3]) > self.keyframe_translation
                 or rotation_angle(rel) > self.keyframe_rotation):
-            self.keyframe = current
-            self.keyframes += 1
+            self._keep(current)
+        else:
+            self.keyframe = kf
         self.previous = current
         return T.copy()
 
+    def _keep(self, keyframe: _Keyframe) -> None:
+        """Make ``keyframe`` the last one used and keep it, dropping the least recently used."""
+        self.keyframe = keyframe
+        self.kept.append(keyframe)
+        self.keyframes += 1
+        if len(self.kept) > self.keyframes_kept:
+            self.kept.remove(min(self.kept[:-1], key=lambda k: k.used))
+
     def _register(self, source, target, intrinsic, init) -> tuple[bool, np.ndarray, float]:
-        """(success, T_target_source, share of the source's pixels with a correspondence)."""
+        """(success, T_target_source, share of the source's pixels with a correspondence); a
+        result further than ``max_jump`` / ``max_turn`` from ``init`` (the prediction) failed."""
         ok, T, info = o3d.pipelines.odometry.compute_rgbd_odometry(
             source, target, intrinsic, np.asarray(init, np.float64), self.jacobian, self.option)
         if not ok or not np.all(np.isfinite(T)):
+            return False, np.eye(4), 0.0
+        off = invert_pose(init) @ T
+        if np.linalg.norm(off[:3, 3]) > self.max_jump or rotation_angle(off) > self.max_turn:
+            self.rejected += 1
             return False, np.eye(4), 0.0
         # the information matrix's translation block scales with the correspondences used
         n = float(info[5, 5]) if info is not None else 0.0

@@ -91,3 +91,41 @@ def test_with_no_recorded_pose_the_first_frame_is_the_origin():
     assert np.array_equal(RgbdOdometry(first_pose="identity").track(frame), np.eye(4))
     with pytest.raises(ValueError, match="first_pose"):
         RgbdOdometry(first_pose="gps")
+
+
+def test_coming_back_registers_against_the_old_keyframe_and_holds_the_pose():
+    # out along miniroom:4's loop and back over the same frames: on the way back each frame is
+    # registered against the keyframe it passes (the nearest to the prediction), not the last
+    # one made, so the way back makes no keyframes of its own and ends where it started. (The
+    # drift this saves over a long recording is bench/bench_odometry.py's: on fr1_rpy, where the
+    # camera keeps turning back, ATE 0.067 m with only the last keyframe against 0.036 m.)
+    out = synthetic_frames(n=6, dense=480)
+    frames = out + out[-2::-1]
+    track = RgbdOdometry()
+    estimated = [track.track(dataclasses.replace(f, seq=i)) for i, f in enumerate(frames)]
+    assert track.revisits >= 1 and track.lost == 0
+    made_out = track.keyframes
+    pos, ang = errors(estimated, [f.T_map_cam for f in frames])
+    assert pos[-1] < 0.01 and ang[-1] < 0.3, (pos.round(4), ang.round(2))
+    # only the last keyframe kept: the way back makes keyframes of its own
+    alone = RgbdOdometry(keyframes_kept=1)
+    for i, f in enumerate(frames):
+        alone.track(dataclasses.replace(f, seq=i))
+    assert alone.revisits == 0 and alone.keyframes > made_out
+    with pytest.raises(ValueError, match="keyframes_kept"):
+        RgbdOdometry(keyframes_kept=0)
+
+
+def test_a_registration_far_from_the_prediction_is_not_believed():
+    # a frame of another place entirely (a different room's first view, same camera): whatever
+    # Open3D converges to lands far from the constant-velocity prediction, so it is rejected,
+    # counted, and the frame keeps the prediction (lost) rather than a jump
+    frames = synthetic_frames(n=3, dense=2400)          # under a degree a frame
+    other = synthetic_frames("office:4", n=1)[0]
+    track = RgbdOdometry(max_jump=0.02, max_turn=2.0)
+    for f in frames:
+        track.track(f)
+    predicted = track.previous.T_map_cam @ track.velocity
+    T = track.track(dataclasses.replace(other, seq=3))
+    assert track.rejected >= 1 and track.lost == 1
+    assert np.allclose(T, predicted, atol=1e-9)
