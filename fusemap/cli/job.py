@@ -62,6 +62,10 @@ def register(sub) -> None:
                      help="the pipeline mode (default: %(default)s)")
     job.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                      help="source option (seed=1, frames=60, size=320x240, time=night, pose_noise=odometry); repeat for more")
+    job.add_argument("--reader", action="append", default=[], metavar="KEY=VALUE",
+                     help="a recording's reader option (options.reader: rgb_topic=/camera/color/image_raw, "
+                          "camera=freiburg1, intrinsics=[525,525,319.5,239.5], depth_scale=5000); the value is "
+                          "read as JSON where it is JSON, else as text; repeat for more")
     job.add_argument("--poses", default=None, choices=POSES,
                      help="the frames' poses: the recording's, or estimated by RGB-D odometry from the first "
                           "frame's (options.poses; default: recording)")
@@ -104,6 +108,16 @@ def _option(text: str):
     if not sep:
         raise ValueError(f"--option takes KEY=VALUE, got {text!r}")
     return key, int(value) if value.lstrip("-").isdigit() else value
+
+
+def _reader_option(text: str):
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"--reader takes KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except ValueError:
+        return key, value
 
 
 def _unreachable(e: ApiUnreachable) -> JobError:
@@ -287,6 +301,8 @@ def _report(job: JobDetail, api: Client, scores: Evaluation | None, files: list[
 def run_job(args) -> int:
     try:
         options = dict(_option(o) for o in args.option)
+        if args.reader:
+            options["reader"] = dict(_reader_option(o) for o in args.reader)
         if args.poses is not None:
             options["poses"] = args.poses
         if args.gravity is not None:

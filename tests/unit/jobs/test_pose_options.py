@@ -92,3 +92,24 @@ def test_fusemap_job_sends_gravity_and_poses_as_options(monkeypatch):
     assert sent == [("seqs/desk", {"poses": "odometry", "gravity": "planes"})]
     with pytest.raises(SystemExit):
         main(["job", "--source", "seqs/desk", "--gravity", "down"])
+
+
+def test_fusemap_job_sends_reader_options(monkeypatch, capsys):
+    from fusemap.cli import job as cli_job, main
+
+    sent = []
+
+    def submit(api, source, mode, options, token_file=None):
+        sent.append(options)
+        raise cli_job.JobError("stop here")
+
+    monkeypatch.setattr(cli_job, "_submit", submit)
+    assert main(["job", "--source", "runs/robot.bag", "--reader", "rgb_topic=/camera/color/image_raw",
+                 "--reader", "intrinsics=[525, 525, 319.5, 239.5]", "--reader", "max_difference=0.03",
+                 "--poses", "odometry"]) == 2
+    assert sent == [{"reader": {"rgb_topic": "/camera/color/image_raw", "intrinsics": [525, 525, 319.5, 239.5],
+                                "max_difference": 0.03}, "poses": "odometry"}]
+    # the options the CLI builds are the ones the API's schema takes
+    JobOptions.model_validate(sent[0])
+    assert main(["job", "--source", "runs/robot.bag", "--reader", "rgb_topic"]) == 2
+    assert "--reader takes KEY=VALUE, got 'rgb_topic'" in capsys.readouterr().err
