@@ -9,6 +9,7 @@ import httpx
 import pytest
 
 from tests.conftest import coordinating, serving, wait_state
+from tests.waiting import wait_until
 from fusemap.runtime.bus import BusConfig
 from services.api.app import create_app
 
@@ -22,7 +23,12 @@ def api(router, tmp_path):
     # the source service checks sequence paths and renders scenes (the API has no open3d)
     source = SourceService(bus=BusConfig(mode="client", connect=[router]), data_root=tmp_path / "data", instance="src1")
     app = create_app(bus=BusConfig(mode="client", connect=[router]), data_root=tmp_path / "data", token="s3cret")
-    with coordinating(BusConfig(mode="client", connect=[router]), job_stall_timeout=2.0), serving(app) as url:
+    # no fusion or mapper instance to wait for: a job waits 0.5 s for them (source_wait), not 5;
+    # the source service is seen before any job is asked for
+    with coordinating(BusConfig(mode="client", connect=[router]), job_stall_timeout=2.0, source_wait=0.5) as c, \
+            serving(app) as url:
+        wait_until(lambda: c.coordinator._sources.ids("source") == ["src1"], 10,
+                   what="the coordinator sees the source service")
         with httpx.Client(base_url=url, timeout=20,
                           headers={"Authorization": "Bearer s3cret"}) as client:
             yield client, tmp_path
