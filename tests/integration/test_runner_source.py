@@ -28,6 +28,7 @@ from services.mapper.main import MapperService
 from services.source.main import SourceService, fused_seq
 from tests.conftest import coordinating, free_port, real_tum_samples, wait_state
 from tests.owners import OwnerKey
+from tests.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 TUM = real_tum_samples()
@@ -96,9 +97,9 @@ def pipeline(bus_config, tmp_path):
             self.source, self.mapper, self.fusion, self.data, self.tmp = source, mapper, fusion, data, tmp_path
 
         @contextmanager
-        def api(self, stall_timeout: float = 5.0, **kw):
-            """The API (a TestClient) and a real coordinator for the block."""
-            with coordinating(bus_config, job_stall_timeout=stall_timeout) as coordinator, \
+        def api(self, stall_timeout: float = 5.0, delivery: dict | None = None, **kw):
+            """The API (a TestClient) and a real coordinator (``delivery``: its waits) for the block."""
+            with coordinating(bus_config, job_stall_timeout=stall_timeout, delivery=delivery) as coordinator, \
                     TestClient(create_app(bus=bus_config, data_root=data, **kw)) as client:
                 client.coordinator = coordinator.coordinator
                 yield client
@@ -176,7 +177,8 @@ def test_back_pressure_reads_only_the_seq_of_a_fused_message():
 def test_a_source_service_that_goes_away_fails_the_job(pipeline, monkeypatch, tmp_path, how):
     monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(tmp_path / "jobs"))
     pipeline.fusion.paused.set()
-    with pipeline.api() as client:
+    # a source gone without a word fails the job after source_lost: 2 s here, not the default 15
+    with pipeline.api(delivery={"source_lost": 2.0}) as client:
         job = client.post("/jobs", json={**TINY, "options": {**TINY["options"], "frames": 12}}).json()["id"]
         assert wait_for(lambda: client.get(f"/jobs/{job}").json()["frames"]["sent"] == 4, 30)
         if how == "stopped":
@@ -291,7 +293,11 @@ def test_the_api_process_never_imports_open3d(router, bus_config, tmp_path):
     if TUM:
         shutil.copytree(TUM[0], data / "seqs" / TUM[0].name)      # its name tells the reader the freiburg camera
     source = SourceService(bus=bus_config, data_root=data, instance="src1")
-    coordinator = CoordinatorService(bus=bus_config, job_stall_timeout=2.0)
+    # no fusion or mapper instance to wait for: a job waits 0.5 s for them (source_wait), not 5;
+    # the source it needs is seen before any job is asked for
+    coordinator = CoordinatorService(bus=bus_config, job_stall_timeout=2.0, source_wait=0.5)
+    wait_until(lambda: coordinator.coordinator._sources.ids("source") == ["src1"], 10,
+               what="the coordinator sees the source service")
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("FUSEMAP_")}
     env.update({"FUSEMAP_ZENOH_CONNECT": router, "FUSEMAP_API_PORT": str(port), "FUSEMAP_API_HOST": "127.0.0.1",
