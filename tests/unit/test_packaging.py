@@ -6,6 +6,7 @@ as the top-level file pins it; Python 3.11 or newer."""
 from __future__ import annotations
 
 import ast
+import functools
 import importlib.metadata as md
 import re
 import sys
@@ -64,8 +65,14 @@ def imported(paths) -> dict[str, set[str]]:
     return out
 
 
+@functools.cache
+def _packages_distributions() -> dict[str, list[str]]:
+    """Every installed distribution's top-level modules, read once (each read scans them all)."""
+    return md.packages_distributions()
+
+
 def distributions(module: str) -> set[str]:
-    found = md.packages_distributions().get(module)
+    found = _packages_distributions().get(module)
     if found:
         return {norm(d) for d in found}
     return {KNOWN[module]} if module in KNOWN else set()
