@@ -32,9 +32,11 @@ class Partitioned:
     """Two fusion and two mapper instances (``mappers``: their ids; none, for mappers run as
     processes of their own), a 3D worker, a source, the coordinator and the API (a TestClient)."""
 
-    def __init__(self, bus_config, tmp_path, shared_state: bool = True, mappers=("mapper-a", "mapper-b")):
+    def __init__(self, bus_config, tmp_path, shared_state: bool = True, mappers=("mapper-a", "mapper-b"),
+                 mapper_grace: float = 5.0):
         self.bus_config, self.stack = bus_config, ExitStack()
-        s = start_services(self.stack, bus_config, tmp_path, mappers=mappers, shared_state=shared_state)
+        s = start_services(self.stack, bus_config, tmp_path, mappers=mappers, shared_state=shared_state,
+                           mapper_grace=mapper_grace)
         self.data, self.fusions, self.mappers, self.coordinator = s.data, s.fusions, s.mappers, s.coordinator
         self.client = self.stack.enter_context(TestClient(create_app(bus=bus_config, data_root=self.data)))
 
@@ -117,7 +119,9 @@ def test_a_mapper_lost_mid_job_hands_its_jobs_to_the_other(bus_config, tmp_path,
 
 
 def test_a_live_job_whose_mapper_is_lost_ends_degraded_naming_the_frames_it_lacks(bus_config, tmp_path):
-    p = Partitioned(bus_config, tmp_path, shared_state=False)
+    # the lost frames never come (a live job's are not re-sent): the map completes without them
+    # after the mapper's grace, 1 s here
+    p = Partitioned(bus_config, tmp_path, shared_state=False, mapper_grace=1.0)
     try:
         created = p.create({"source": "live", "mode": "3d"})
         job, token = created["id"], created["bridge_token"]
