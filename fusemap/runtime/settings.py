@@ -199,6 +199,9 @@ class CoordinatorSettings(ServiceSettings):
                                                               "deleted with its map (0: forever)")
     jobs_owner_lost: float = Field(10.0, gt=0, description="seconds a fusion or mapper instance may be gone before "
                                                            "its running jobs are handed to the other instances")
+    job_source_lost: float = Field(15.0, gt=0, description="seconds a job's source service may be gone while it "
+                                                           "streams the job before the job fails (or up but no "
+                                                           "longer knowing the job before its delivery is taken over)")
 
 
 class _ApiToken(_Settings):

@@ -38,7 +38,8 @@ class CoordinatorService(Service):
         coordinator_options = {k: overrides.pop(k) for k in own if k in overrides}
         super().__init__(settings, bus=bus, **overrides)
         s: CoordinatorSettings = self.settings
-        timing = dataclasses.replace(Timing(stall_timeout=s.job_stall_timeout, live_idle=s.job_live_idle_timeout),
+        timing = dataclasses.replace(Timing(stall_timeout=s.job_stall_timeout, live_idle=s.job_live_idle_timeout,
+                                            source_lost=s.job_source_lost),
                                      **(delivery or {}))
         self.coordinator = JobCoordinator(self.session, state_dir=s.jobs_state_dir, window=s.job_window,
                                           timing=timing, max_active_jobs=s.jobs_max_active,

@@ -31,7 +31,9 @@ def stack(tmp_path_factory):
     root = tmp_path_factory.mktemp("stack")
     for sample in TUM:                       # the data volume of `fusemap up`, as the source service sees it
         shutil.copytree(sample, root / "volumes" / "data" / "samples" / sample.name)
-    with started_stack(root, scale={"detector2d": 1}, FUSEMAP_JOB_STALL_TIMEOUT="120") as s:
+    # a killed source fails its job after 5 s (FUSEMAP_JOB_SOURCE_LOST), not the default 15
+    with started_stack(root, scale={"detector2d": 1}, FUSEMAP_JOB_STALL_TIMEOUT="120",
+                       FUSEMAP_JOB_SOURCE_LOST="5") as s:
         yield s
 
 
