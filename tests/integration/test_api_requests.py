@@ -8,16 +8,30 @@ import re
 import httpx
 import pytest
 
-from tests.conftest import coordinating, serving, wait_state
+from tests.conftest import coordinating, free_port, serving, wait_state
 from tests.waiting import wait_until
 from fusemap.runtime.bus import BusConfig
 from services.api.app import create_app
 
 
-@pytest.fixture
-def api(router, tmp_path):
+@pytest.fixture(scope="module")
+def router():
+    """The module's own zenoh router (the API below serves every test of the module)."""
+    from fusemap.runtime.bus import open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_router([endpoint])
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def api(router, tmp_path_factory):
+    """One API, source service and coordinator for the module: its tests only ask, refused, and
+    the one job they start fails on its own (no test counts the jobs)."""
     from services.source.main import SourceService
 
+    tmp_path = tmp_path_factory.mktemp("api")
     (tmp_path / "data" / "seqs").mkdir(parents=True)
     (tmp_path / "outside").mkdir()
     # the source service checks sequence paths and renders scenes (the API has no open3d)
@@ -25,7 +39,8 @@ def api(router, tmp_path):
     app = create_app(bus=BusConfig(mode="client", connect=[router]), data_root=tmp_path / "data", token="s3cret")
     # no fusion or mapper instance to wait for: a job waits 0.5 s for them (source_wait), not 5;
     # the source service is seen before any job is asked for
-    with coordinating(BusConfig(mode="client", connect=[router]), job_stall_timeout=2.0, source_wait=0.5) as c, \
+    with coordinating(BusConfig(mode="client", connect=[router]), job_stall_timeout=2.0, source_wait=0.5,
+                      jobs_state_dir=tmp_path / "jobs") as c, \
             serving(app) as url:
         wait_until(lambda: c.coordinator._sources.ids("source") == ["src1"], 10,
                    what="the coordinator sees the source service")
