@@ -27,6 +27,11 @@ torch.set_num_threads(1)
 W, H = 320, 240
 TORCH_KW = dict(weights=None, weights_backbone=None, min_size=H, max_size=W, box_score_thresh=0.0)
 EXPORT_ARGS = ["--size", f"{W}x{H}", "--min-size", str(H), "--max-size", str(W), "--box-score-thresh", "0.0"]
+# the v2 export's size (its point is the architecture, not the size): a quarter of the pixels,
+# half the time; its detections still have masks
+SW, SH = 160, 120
+SMALL_KW = dict(TORCH_KW, min_size=SH, max_size=SW)
+SMALL_ARGS = ["--size", f"{SW}x{SH}", "--min-size", str(SH), "--max-size", str(SW), "--box-score-thresh", "0.0"]
 BG = CLASS_LIST.index("background")
 
 
@@ -343,7 +348,7 @@ def test_export_v2_round_trip(tmp_path, capsys):
     """maskrcnn_resnet50_fpn_v2, from a checkpoint dict ({'model': state_dict}): torch and
     onnxruntime agree; the adapter names the architecture."""
     torch.manual_seed(0)
-    m = torchvision.models.detection.maskrcnn_resnet50_fpn_v2(**TORCH_KW)
+    m = torchvision.models.detection.maskrcnn_resnet50_fpn_v2(**SMALL_KW)
     with torch.no_grad():
         for layer in (m.rpn.head.bbox_pred, m.roi_heads.box_predictor.bbox_pred):
             layer.weight.zero_()
@@ -351,13 +356,13 @@ def test_export_v2_round_trip(tmp_path, capsys):
     m.eval()
     torch.save({"model": m.state_dict(), "epoch": 26}, tmp_path / "v2.pth")
     out = tmp_path / "v2.onnx"
-    rc, stdout, err = _export(capsys, tmp_path / "v2.pth", out, "--v2", *EXPORT_ARGS)
+    rc, stdout, err = _export(capsys, tmp_path / "v2.pth", out, "--v2", *SMALL_ARGS)
     assert rc == 0 and stdout.strip() == str(out), err
-    rgb = _image(seed=3)
+    rgb = _image(SH, SW, seed=3)
     ref = _torch_predict(m, rgb)
     model = MaskRCNNModel(out, score_threshold=0.0)
     got = model.session.run(["boxes", "labels", "scores", "masks"], {"images": preprocess(rgb)})
-    _assert_match(ref, got, H, W)
+    _assert_match(ref, got, SH, SW)
     assert model.architecture == "maskrcnn_resnet50_fpn_v2"
 
 
