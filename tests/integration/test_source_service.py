@@ -163,7 +163,11 @@ def test_links_that_stay_inside_the_root_are_accepted(setup):
 def test_the_api_answers_403_for_a_linked_file_and_names_no_server_path(setup, monkeypatch):
     link_out(setup, copy_run(setup, "api_link") / "rgb" / "000000.png")
     monkeypatch.setenv("FUSEMAP_JOBS_STATE_DIR", str(setup.tmp / "jobs"))
-    with coordinating(setup.bus_config), TestClient(create_app(bus=setup.bus_config, data_root=setup.data)) as client:
+    # no fusion or mapper instance to wait for: the job waits 0.5 s for them (source_wait), not 5,
+    # once the coordinator sees the source service
+    with coordinating(setup.bus_config, source_wait=0.5) as c, \
+            TestClient(create_app(bus=setup.bus_config, data_root=setup.data)) as client:
+        wait_until(lambda: c.coordinator._sources.ids("source"), 10, what="the coordinator sees the source service")
         r = client.post("/jobs", json={"source": "seqs/api_link", "mode": "3d"})
     assert r.status_code == 403 and r.json()["field"] == "source", r.text
     assert "outside the data root" in r.json()["error"] and no_server_paths(setup, r.text)
@@ -313,10 +317,12 @@ def test_a_frame_fusion_could_not_fuse_leaves_the_window(setup):
         errors.close()
 
 
-def test_a_window_stalled_by_a_fusion_that_lost_its_frames_publishes_them_again(setup):
+def test_a_window_stalled_by_a_fusion_that_lost_its_frames_publishes_them_again(setup, monkeypatch):
     """Fusion killed with frames 0 and 1 in hand: nothing is fused, the window (2) stays full;
-    after REPUBLISH_AFTER seconds the source publishes the frames in flight again, the fusion
-    that came back fuses them, and the stream goes on to its end instead of stalling."""
+    after REPUBLISH_AFTER seconds (1.5 here, 5 in the service) the source publishes the frames in
+    flight again, the fusion that came back fuses them, and the stream goes on to its end instead
+    of stalling."""
+    monkeypatch.setattr("services.source.main.REPUBLISH_AFTER", 1.5)
     from services.source.main import REPUBLISH_AFTER
 
     setup.bus.answer = False                                          # the first fusion took them and died
