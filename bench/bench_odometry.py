@@ -7,7 +7,7 @@ the odometry-corrected poses.
 
     python bench/bench_odometry.py [--sequence /work/data/rgbd_dataset_freiburg1_rpy] [--first-half]
                                    [--step 1] [--split test] [--scenes miniroom:5 ...] [--frames 60]
-                                   [--dense 4] [--size 320x240] [--no-omq] [--no-tum]
+                                   [--dense 16] [--size 320x240] [--no-omq] [--no-tum]
 
 TUM: every ``--step``-th frame of the whole sequence (``--first-half``: the first half, where
 parameters are chosen). Synthetic: each scene's loop rendered at ``--dense`` times ``--frames``
@@ -67,7 +67,7 @@ def rpe(est, gt, stamps, delta: float = 1.0) -> tuple[float, float]:
 
 
 def evo_numbers(est, gt, stamps):
-    """(ATE RMSE, RPE translation RMSE over 1 s) by evo, or None when evo is not installed."""
+    """(ATE RMSE, RPE translation RMSE over about 1 s) by evo, or None when evo is not installed."""
     try:
         from evo.core import metrics, sync  # noqa: F401
         from evo.core.trajectory import PoseTrajectory3D
@@ -78,7 +78,9 @@ def evo_numbers(est, gt, stamps):
     b.align(a, correct_scale=False)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((a, b))
-    rel = metrics.RPE(metrics.PoseRelation.translation_part, delta=1.0, delta_unit=metrics.Unit.seconds,
+    # evo's RPE takes its delta in frames (not seconds): the frames of one second
+    per_second = max(1, int(round(1.0 / float(np.median(np.diff(stamps))))))
+    rel = metrics.RPE(metrics.PoseRelation.translation_part, delta=per_second, delta_unit=metrics.Unit.frames,
                       all_pairs=False)
     rel.process_data((a, b))
     return ape.get_statistic(metrics.StatisticsType.rmse), rel.get_statistic(metrics.StatisticsType.rmse)
@@ -149,7 +151,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="test", choices=("val", "test"))
     ap.add_argument("--scenes", nargs="+", default=None)
     ap.add_argument("--frames", type=int, default=60, help="frames mapped per scene")
-    ap.add_argument("--dense", type=int, default=4, help="odometry frames per mapped frame")
+    ap.add_argument("--dense", type=int, default=16, help="odometry frames per mapped frame")
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--no-omq", action="store_true")
     ap.add_argument("--no-tum", action="store_true")

@@ -43,8 +43,11 @@ KEYFRAMES_KEPT = 32             # keyframes kept to return to (about 2.4 MB each
 METRES_PER_DEGREE = 0.01        # how a keyframe's distance from the prediction weighs turning against moving
 MIN_INLIER_SHARE = 0.30         # pixels of the frame with a correspondence in the keyframe, below which it becomes one
 DEPTH_DIFF_MAX = 0.07           # metres: a correspondence's depths may differ by this much
-DEPTH_MAX = 8.0                 # metres: depth beyond is not used
-MAX_JUMP = 0.10                 # metres a registration may land from the constant-velocity prediction
+DEPTH_RANGES = (4.0, 8.0)       # metres: each registration is run with the depth up to each, the one the images agree with more kept
+AGREEMENT_DEPTH = (0.02, 0.02)  # a point agrees with the other image's depth within 2 cm + 2 % of it
+AGREEMENT_INTENSITY = 0.10      # ... and with its intensity (0..1) within this
+AGREEMENT_STEP = 4              # pixels between the points checked
+MAX_JUMP = 0.03                 # metres a registration may land from the constant-velocity prediction
 MAX_TURN = 20.0                 # degrees likewise: a registration further off is taken as failed
 ITERATIONS = (20, 10, 5)        # Gauss-Newton iterations per pyramid level, coarse last (Open3D's order: fine first)
 
@@ -81,7 +84,7 @@ class RgbdOdometry:
 
     def __init__(self, first_pose: str = "recording", keyframe_translation: float = KEYFRAME_TRANSLATION,
                  keyframe_rotation: float = KEYFRAME_ROTATION, min_inlier_share: float = MIN_INLIER_SHARE,
-                 depth_diff_max: float = DEPTH_DIFF_MAX, depth_max: float = DEPTH_MAX,
+                 depth_diff_max: float = DEPTH_DIFF_MAX, depth_ranges: tuple[float, ...] = DEPTH_RANGES,
                  iterations: tuple[int, ...] = ITERATIONS, keyframes_kept: int = KEYFRAMES_KEPT,
                  max_jump: float = MAX_JUMP, max_turn: float = MAX_TURN):
         if first_pose not in ("recording", "identity"):
@@ -94,8 +97,11 @@ class RgbdOdometry:
         self.min_inlier_share = float(min_inlier_share)
         self.keyframes_kept = int(keyframes_kept)
         self.max_jump, self.max_turn = float(max_jump), np.radians(float(max_turn))
-        self.option = o3d.pipelines.odometry.OdometryOption(
-            o3d.utility.IntVector(list(iterations)), float(depth_diff_max), 0.0, float(depth_max))
+        if not depth_ranges or min(depth_ranges) <= 0:
+            raise ValueError(f"depth_ranges must be positive metres, got {depth_ranges!r}")
+        self.depth_max = float(max(depth_ranges))
+        self.options = [o3d.pipelines.odometry.OdometryOption(
+            o3d.utility.IntVector(list(iterations)), float(depth_diff_max), 0.0, float(d)) for d in depth_ranges]
         self.jacobian = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
         self.kept: list[_Keyframe] = []      # the keyframes to return to, oldest first
         self.keyframe: _Keyframe | None = None   # the one the last frame was registered against
@@ -141,7 +147,8 @@ class RgbdOdometry:
                 self.lost += 1
                 T = predicted
         T = _orthonormal(T)
-        self.velocity = invert_pose(prev.T_map_cam) @ T
+        # a lost frame's motion is a guess: the next is predicted from standing still
+        self.velocity = invert_pose(prev.T_map_cam) @ T if ok else np.eye(4)
         current = _Keyframe(rgbd, T, self.frames)
         rel = invert_pose(kf.T_map_cam) @ T
         if (not ok or share < self.min_inlier_share or np.linalg.norm(rel[:3, 3]) > self.keyframe_translation
@@ -161,12 +168,22 @@ class RgbdOdometry:
             self.kept.remove(min(self.kept[:-1], key=lambda k: k.used))
 
     def _register(self, source, target, intrinsic, init) -> tuple[bool, np.ndarray, float]:
-        """(success, T_target_source, share of the source's pixels with a correspondence); a
-        result further than ``max_jump`` / ``max_turn`` from ``init`` (the prediction) failed."""
-        ok, T, info = o3d.pipelines.odometry.compute_rgbd_odometry(
-            source, target, intrinsic, np.asarray(init, np.float64), self.jacobian, self.option)
-        if not ok or not np.all(np.isfinite(T)):
+        """(success, T_target_source, share of the source's pixels with a correspondence): run
+        once per depth range, the result the two images agree with most kept
+        (:func:`agreement`); a result further than ``max_jump`` / ``max_turn`` from ``init``
+        (the prediction) failed."""
+        best = None
+        for option in self.options:
+            ok, T, info = o3d.pipelines.odometry.compute_rgbd_odometry(
+                source, target, intrinsic, np.asarray(init, np.float64), self.jacobian, option)
+            if not ok or not np.all(np.isfinite(T)):
+                continue
+            score = agreement(source, target, T, self._K) if len(self.options) > 1 else 1.0
+            if best is None or score > best[0]:
+                best = (score, np.asarray(T, np.float64), info)
+        if best is None:
             return False, np.eye(4), 0.0
+        _, T, info = best
         off = invert_pose(init) @ T
         if np.linalg.norm(off[:3, 3]) > self.max_jump or rotation_angle(off) > self.max_turn:
             self.rejected += 1
@@ -174,14 +191,14 @@ class RgbdOdometry:
         # the information matrix's translation block scales with the correspondences used
         n = float(info[5, 5]) if info is not None else 0.0
         share = n / max(self._pixels, 1)
-        return True, np.asarray(T, np.float64), share
+        return True, T, share
 
     # -- images --------------------------------------------------------------------------------
     def _rgbd(self, frame: Frame):
         depth = np.ascontiguousarray(frame.depth, np.float32)
         color = o3d.geometry.Image(np.ascontiguousarray(frame.rgb, np.uint8))
         return o3d.geometry.RGBDImage.create_from_color_and_depth(
-            color, o3d.geometry.Image(depth), depth_scale=1.0, depth_trunc=float(self.option.depth_max),
+            color, o3d.geometry.Image(depth), depth_scale=1.0, depth_trunc=self.depth_max,
             convert_rgb_to_intensity=True)
 
     def _camera(self, frame: Frame):
@@ -190,7 +207,36 @@ class RgbdOdometry:
         if self._intrinsic is None or self._intrinsic[0] != key:
             self._intrinsic = (key, o3d.camera.PinholeCameraIntrinsic(frame.width, frame.height, *key[2:]))
             self._pixels = frame.width * frame.height
+            self._K = K
         return self._intrinsic[1]
+
+
+def agreement(source, target, T_target_source, K, step: int = AGREEMENT_STEP) -> float:
+    """The share of ``source``'s points (every ``step``-th pixel with depth; RGBDImages of one
+    camera ``K``) that, moved by ``T_target_source``, land in ``target`` on a pixel of the same
+    depth (:data:`AGREEMENT_DEPTH`) and intensity (:data:`AGREEMENT_INTENSITY`): how well a
+    registration explains both images, comparable between registrations of the same pair."""
+    ds = np.asarray(source.depth)[::step, ::step]
+    Is = np.asarray(source.color)[::step, ::step]
+    dt, It = np.asarray(target.depth), np.asarray(target.color)
+    h, w = dt.shape
+    v, u = np.mgrid[0:h:step, 0:w:step]
+    m = ds > 0
+    if not m.any():
+        return 0.0
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    z = ds[m]
+    P = np.stack([(u[m] - cx) / fx * z, (v[m] - cy) / fy * z, z])
+    P = T_target_source[:3, :3] @ P + T_target_source[:3, 3:4]
+    front = P[2] > 1e-6
+    ut = np.round(fx * P[0, front] / P[2, front] + cx).astype(np.int64)
+    vt = np.round(fy * P[1, front] / P[2, front] + cy).astype(np.int64)
+    inside = (ut >= 0) & (ut < w) & (vt >= 0) & (vt < h)
+    ut, vt, zt = ut[inside], vt[inside], P[2, front][inside]
+    d = dt[vt, ut]
+    near, rel = AGREEMENT_DEPTH
+    agree = (d > 0) & (np.abs(zt - d) < near + rel * d) & (np.abs(Is[m][front][inside] - It[vt, ut]) < AGREEMENT_INTENSITY)
+    return float(agree.sum()) / float(m.sum())
 
 
 def _orthonormal(T) -> np.ndarray:

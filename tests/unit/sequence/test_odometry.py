@@ -99,7 +99,7 @@ def test_coming_back_registers_against_the_old_keyframe_and_holds_the_pose():
     # one made, so the way back makes no keyframes of its own and ends where it started. (The
     # drift this saves over a long recording is bench/bench_odometry.py's: on fr1_rpy, where the
     # camera keeps turning back, ATE 0.067 m with only the last keyframe against 0.036 m.)
-    out = synthetic_frames(n=6, dense=480)
+    out = synthetic_frames(n=12, dense=960)
     frames = out + out[-2::-1]
     track = RgbdOdometry()
     estimated = [track.track(dataclasses.replace(f, seq=i)) for i, f in enumerate(frames)]
@@ -129,3 +129,23 @@ def test_a_registration_far_from_the_prediction_is_not_believed():
     T = track.track(dataclasses.replace(other, seq=3))
     assert track.rejected >= 1 and track.lost == 1
     assert np.allclose(T, predicted, atol=1e-9)
+
+
+def test_agreement_prefers_the_true_registration():
+    # the score a registration is chosen by (one per depth range): the share of one image's
+    # points that land on the same depth and intensity in the other
+    from fusemap.ops.geometry import invert_pose
+    from fusemap.sequence.odometry import agreement
+    a, b = synthetic_frames(n=2, dense=960)
+    track = RgbdOdometry()
+    ra, rb = track._rgbd(a), track._rgbd(b)
+    true = invert_pose(a.T_map_cam) @ b.T_map_cam              # T_a_b: b's points into a
+    scores = []
+    for dx in (0.0, 0.05, 0.2):
+        shifted = true.copy()
+        shifted[:3, 3] += (dx, 0.0, 0.0)
+        scores.append(agreement(rb, ra, shifted, a.K))
+    assert scores[0] > 0.9 and scores[0] > scores[1] + 0.03 and scores[1] > scores[2] + 0.1, scores
+    assert agreement(rb, ra, true, a.K) == agreement(rb, ra, true, a.K)
+    with pytest.raises(ValueError, match="depth_ranges"):
+        RgbdOdometry(depth_ranges=())
