@@ -22,10 +22,17 @@ CompressedImage (the bag reader's ``depth_metres``), which the bridge subscribes
 ``ros2_rgb_type`` / ``ros2_depth_type`` (:data:`IMAGE_TYPES`). Colour and depth paired by stamp
 within ``max_difference`` (as TUM's ``associate.py``, nearest first), K from the latest
 CameraInfo, the pose interpolated at the colour stamp (a pose topic, or the tf chain
-``world_frame`` -> ``camera_frame``). A frame waits until a pose at or after its stamp arrives.
+``world_frame`` -> ``camera_frame``). A pose topic's pose is of the camera's frame, or, when
+``pose_frame`` (else an Odometry's ``child_frame_id``) names another, of that frame (``base_link``),
+composed with tf's chain from it to ``camera_frame`` (the colour images' ``header.frame_id`` when
+empty), from /tf_static and /tf fed as the tf pose type's are: T_map_cam = T_map_base @
+T_base_cam, as the bag reader composes it. A frame waits until a pose at or after its stamp
+arrives, and until that chain connects (past :data:`CHAIN_WAIT` frames waiting, the oldest is
+refused: ``no_tf_chain``).
 Bad input raises :class:`Refused` naming the topic and the reason (the caller counts it): an
 unknown encoding, a depth image whose size differs from the colour's, no CameraInfo yet, a
-CameraInfo whose K is no camera matrix, a pose that cannot be interpolated.
+CameraInfo whose K is no camera matrix, a pose that cannot be interpolated, a tf chain from the
+pose's frame to the camera's that never connects.
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ from fusemap.sequence.rosbag import (CAMERA_INFO, COLOUR_ENCODINGS, COMPRESSED, 
 from fusemap.types.frame import Frame
 
 TF = "tf2_msgs/msg/TFMessage"
+TF_TOPICS = ("/tf", "/tf_static")
 #: what the pose topic carries, by the bridge's ``ros2_pose_type``
 POSE_TYPES = {"tf": TF, "pose_stamped": POSE_STAMPED, "odometry": ODOMETRY}
 #: what the colour and the depth topics carry, by the bridge's ``ros2_rgb_type`` and
@@ -56,6 +64,7 @@ TYPES = (IMAGE, COMPRESSED, CAMERA_INFO, TF, POSE_STAMPED, ODOMETRY)
 DEPTH_CODECS = ("png", "rvl")           # the compressedDepth codecs read (depth_metres)
 GID_SIZE = 16
 KEEP = 64                       # colour and depth images, pending pairs and pose samples kept
+CHAIN_WAIT = 16                 # frames waiting for tf to connect the pose's frame to the camera's
 
 
 class Refused(ValueError):
@@ -148,8 +157,10 @@ class _Colour:
 @dataclass
 class FrameAssembler:
     """Camera messages in, frames out (see the module docstring). ``pose_type``: ``tf``,
-    ``pose_stamped`` or ``odometry``; ``camera_frame`` / ``world_frame`` for tf (empty: the
-    colour images' frame id, the tf tree's root above it)."""
+    ``pose_stamped`` or ``odometry``; ``camera_frame`` (empty: the colour images' frame id) and
+    ``world_frame`` for tf (empty: the tf tree's root above the camera); ``pose_frame``: the
+    frame a PoseStamped or Odometry gives the pose of (empty: an Odometry's ``child_frame_id``,
+    a PoseStamped's the camera's)."""
 
     rgb_topic: str
     depth_topic: str
@@ -159,6 +170,7 @@ class FrameAssembler:
     camera_frame: str = ""
     world_frame: str = ""
     max_difference: float = 0.02
+    pose_frame: str = ""
     K: np.ndarray | None = None
     size: tuple[int, int] | None = None                      # the CameraInfo's (width, height), if given
     colours: deque = field(default_factory=lambda: deque(maxlen=KEEP))
@@ -168,6 +180,7 @@ class FrameAssembler:
     tf: dict = field(default_factory=dict)                   # (parent, child) -> deque of (stamp, t, q)
     tf_static: dict = field(default_factory=dict)            # (parent, child) -> (t, q)
     dropped: int = 0                                         # colour images with no depth image in time
+    child_frame: str = ""                                    # the first Odometry's child_frame_id
 
     # -- feeding --------------------------------------------------------------------------------
 
@@ -203,8 +216,9 @@ class FrameAssembler:
 
     def pose(self, msg, topic: str | None = None) -> list[Frame]:
         """A pose message: PoseStamped, Odometry, or a TFMessage (``topic`` ``/tf_static`` for
-        the static ones)."""
-        if self.pose_type == "tf":
+        the static ones; on /tf or /tf_static with another pose type: the chain from the pose's
+        frame to the camera's)."""
+        if self.pose_type == "tf" or topic in TF_TOPICS:
             static = topic == "/tf_static"
             for tr in msg.transforms:
                 edge = (frame_name(str(tr.header.frame_id)), frame_name(str(tr.child_frame_id)))
@@ -214,6 +228,13 @@ class FrameAssembler:
                 else:
                     self.tf.setdefault(edge, deque(maxlen=4 * KEEP)).append((stamp_of(tr), *sample))
         else:
+            if self.pose_type == "odometry" and not self.pose_frame:
+                child = frame_name(str(msg.child_frame_id))
+                self.child_frame = self.child_frame or child
+                if child != self.child_frame:
+                    raise Refused(self.pose_topic, "bad_pose",
+                                  f"Odometry at {stamp_of(msg):.6f} is of child frame {child!r}, the first of "
+                                  f"{self.child_frame!r}: name the frame with FUSEMAP_ROS2_POSE_FRAME")
             pose = msg.pose.pose if self.pose_type == "odometry" else msg.pose
             self.poses.append((stamp_of(msg), _xyz(pose.position), _quat(pose.orientation)))
         return self._resolve()
@@ -258,7 +279,11 @@ class FrameAssembler:
                 raise Refused(self.rgb_topic, "image_size",
                               f"image at {c.stamp:.6f} is {c.rgb.shape[1]}x{c.rgb.shape[0]}, its CameraInfo "
                               f"({self.info_topic}) says {self.size[0]}x{self.size[1]}")
-            T = self._pose_at(c)
+            try:
+                T = self._pose_at(c)
+            except Refused:
+                self.pending.popleft()
+                raise
             if T is None:
                 break                                    # the pose after it has not come yet
             self.pending.popleft()
@@ -270,9 +295,14 @@ class FrameAssembler:
     def _pose_at(self, c: _Colour):
         """T_world_camera at the colour stamp; None: not yet known; False: never will be."""
         try:
-            if self.pose_type != "tf":
-                return self._interpolated(self.poses, c.stamp, self.pose_topic)
-            return self._tf_at(c)
+            if self.pose_type == "tf":
+                return self._tf_at(c)
+            T = self._interpolated(self.poses, c.stamp, self.pose_topic)
+            mount = self._mount(c)
+            if mount is None or T is None or T is False:
+                return T
+            T_mount = self._chain_at(*mount, c.stamp)
+            return T_mount if T_mount is None or T_mount is False else check_pose(T @ T_mount)
         except SequenceError as e:
             raise Refused(self.pose_topic, "bad_pose", e.problem) from None
         except GeometryError as e:
@@ -291,20 +321,31 @@ class FrameAssembler:
         T, valid = self._track(samples, where).at([stamp])
         return check_pose(T[0]) if valid[0] else False
 
-    def _tf_at(self, c: _Colour):
+    def _tf_tree(self, only=None) -> TfTree | None:
+        """The tf edges fed (/tf_static ones constant), or those of ``only``, as a tree; None before any."""
         edges = {}
         for edge, (t, q) in self.tf_static.items():
-            edges[edge] = PoseTrack([0.0], [t], [q], f"/tf_static {edge[0]} -> {edge[1]}", static=True)
+            if only is None or edge in only:
+                edges[edge] = PoseTrack([0.0], [t], [q], f"/tf_static {edge[0]} -> {edge[1]}", static=True)
         for edge, samples in self.tf.items():
-            if samples[-1][0] < c.stamp:
-                return None                              # an edge not yet known at this stamp
-            edges[edge] = self._track(samples, f"/tf {edge[0]} -> {edge[1]}")
-        if not edges:
-            return None
-        tree = TfTree(edges, "tf")
+            if only is None or edge in only:
+                edges[edge] = self._track(samples, f"/tf {edge[0]} -> {edge[1]}")
+        return TfTree(edges, "tf") if edges else None
+
+    def _camera(self, c: _Colour) -> str:
         camera = frame_name(self.camera_frame) or c.frame_id
         if not camera:
             raise SequenceError(None, f"the images on {self.rgb_topic} carry no frame_id: set the camera frame")
+        return camera
+
+    def _tf_at(self, c: _Colour):
+        for samples in self.tf.values():
+            if samples[-1][0] < c.stamp:
+                return None                              # an edge not yet known at this stamp
+        tree = self._tf_tree()
+        if tree is None:
+            return None
+        camera = self._camera(c)
         if camera not in tree.frames():
             return None
         world = frame_name(self.world_frame) or tree.root(camera)
@@ -313,3 +354,32 @@ class FrameAssembler:
         T, valid = tree.chain(world, camera, [c.stamp])
         return check_pose(T[0]) if valid[0] else False
 
+    def _mount(self, c: _Colour) -> tuple[str, str] | None:
+        """(the pose's frame, the camera's) where they differ, else None (the pose is the camera's)."""
+        frame = frame_name(self.pose_frame) or (self.child_frame if self.pose_type == "odometry" else "")
+        if not frame:
+            return None
+        camera = self._camera(c)
+        return None if frame == camera else (frame, camera)
+
+    def _chain_at(self, frame: str, camera: str, stamp: float):
+        """T_frame_camera at ``stamp`` along tf; None: not yet known (the chain not yet connected, an
+        edge on it not yet at ``stamp``); False: never will be. Past :data:`CHAIN_WAIT` frames
+        waiting for it to connect, the oldest is refused."""
+        tree = TfTree(dict.fromkeys([*self.tf_static, *self.tf]), "tf")   # the frames alone, no pose read
+        known = tree.frames()
+        missing = [f for f in (frame, camera) if f not in known]
+        if missing or tree.root(frame) != tree.root(camera):
+            if len(self.pending) <= CHAIN_WAIT:
+                return None
+            why = (f"it has no frame {' or '.join(map(repr, missing))}" if missing else
+                   f"{frame!r} reaches {' -> '.join(tree.up(frame))}, {camera!r} {' -> '.join(tree.up(camera))}")
+            raise Refused("/tf_static", "no_tf_chain",
+                          f"tf (/tf_static, /tf) never connects the pose's frame {frame!r} ({self.pose_topic}) to "
+                          f"the camera's {camera!r} in {len(self.pending)} frames: {why}; its frames: "
+                          f"{', '.join(sorted(known)) or 'none'}. The frame at {stamp:.6f} is dropped")
+        chain = {(tree.parent[f], f) for f in set(tree.up(frame)) ^ set(tree.up(camera))}   # under their common frame
+        if any(self.tf[edge][-1][0] < stamp for edge in chain if edge in self.tf):
+            return None                                  # an edge of the chain not yet known at this stamp
+        T, valid = self._tf_tree(chain).chain(frame, camera, [stamp])
+        return T[0] if valid[0] else False

@@ -238,9 +238,14 @@ class Ros2BridgeSettings(ServiceSettings, _ApiToken):
                                                     "topic of `ros2_pose_type`")
     ros2_pose_type: Literal["tf", "pose_stamped", "odometry"] = Field(
         "tf", description="what `ros2_pose_topic` carries: tf2_msgs/TFMessage, geometry_msgs/PoseStamped or "
-                          "nav_msgs/Odometry (the camera's optical frame in the map)")
-    ros2_camera_frame: str = Field("", description="tf: the camera's optical frame (default: the colour "
-                                                   "images' `header.frame_id`)")
+                          "nav_msgs/Odometry (a frame in the map: the camera's optical frame, or `ros2_pose_frame` / "
+                          "the Odometry's `child_frame_id`, composed with /tf_static and /tf to the camera's)")
+    ros2_pose_frame: str = Field("", description="pose_stamped, odometry: the frame the pose is of (`base_link`), "
+                                                 "composed with the tf chain from it to `ros2_camera_frame` "
+                                                 "(default: an Odometry's `child_frame_id`; a PoseStamped's is "
+                                                 "the camera's)")
+    ros2_camera_frame: str = Field("", description="the camera's optical frame, the end of the tf chain "
+                                                   "(default: the colour images' `header.frame_id`)")
     ros2_world_frame: str = Field("", description="tf: the map frame (default: the root of the tf tree "
                                                   "above the camera)")
     ros2_max_difference: float = Field(0.02, gt=0, description="seconds between a colour and a depth stamp "

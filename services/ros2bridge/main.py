@@ -8,8 +8,9 @@ It subscribes, on the zenoh router (FuseMap's, or the robot's own with
 CompressedImages, by ``FUSEMAP_ROS2_RGB_TYPE`` and ``FUSEMAP_ROS2_DEPTH_TYPE``) on rmw_zenoh's keys
 (:func:`fusemap.runtime.ros2.topic_key`), decodes each CDR payload with ``rosbags``, and turns
 them into frames (:class:`fusemap.runtime.ros2.FrameAssembler`: colour and depth paired by
-stamp, K from the CameraInfo, the pose interpolated at the colour stamp). Each frame goes to
-a live job through :class:`fusemap.runtime.bridge.LiveBridge`, numbered 0, 1, ...
+stamp, K from the CameraInfo, the pose interpolated at the colour stamp, an Odometry's
+child frame or ``FUSEMAP_ROS2_POSE_FRAME`` composed with tf's chain to the camera's frame).
+Each frame goes to a live job through :class:`fusemap.runtime.bridge.LiveBridge`, numbered 0, 1, ...
 
 Its job: the one of ``FUSEMAP_ROS2_JOB`` with ``FUSEMAP_ROS2_BRIDGE_TOKEN`` (made beforehand with
 ``POST /jobs {"source": "live"}``), or, when they are not set, one it makes itself through the
@@ -21,7 +22,8 @@ frames come again, a bridge given a job feeds that one only (later frames are dr
 Bad input is logged and counted (``fusemap_ros2_refused_total{topic,reason}`` in ``/metrics``;
 every metric here is named ``fusemap_ros2_...`` there), and the bridge goes on:
 a payload that is not the topic's type in CDR, an unknown image encoding, a depth image whose
-size differs from the colour's, a frame before any CameraInfo, a pose that never covers a frame.
+size differs from the colour's, a frame before any CameraInfo, a pose that never covers a frame,
+a tf chain from the pose's frame to the camera's that never connects.
 Messages are decoded on a thread of their own; when it falls behind, the newest messages beyond
 its queue are dropped (``fusemap_ros2_dropped_total{reason="queue_full"}``), as a camera driver drops.
 """
@@ -38,7 +40,7 @@ from collections import Counter
 from fusemap.runtime.bridge import LiveBridge
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes
 from fusemap.runtime.logs import log_event
-from fusemap.runtime.ros2 import IMAGE_TYPES, POSE_TYPES, TF, FrameAssembler, Refused, topic_key, typestore
+from fusemap.runtime.ros2 import IMAGE_TYPES, POSE_TYPES, TF, TF_TOPICS, FrameAssembler, Refused, topic_key, typestore
 from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import Ros2BridgeSettings, _split
 from fusemap.runtime.wire import frame_message
@@ -59,7 +61,7 @@ class Ros2BridgeService(Service):
         self.typestore = typestore()
         self.assembler = FrameAssembler(s.ros2_rgb_topic, s.ros2_depth_topic, s.ros2_info_topic, s.ros2_pose_topic,
                                         s.ros2_pose_type, s.ros2_camera_frame, s.ros2_world_frame,
-                                        s.ros2_max_difference)
+                                        s.ros2_max_difference, s.ros2_pose_frame)
         self.refused: Counter = Counter()            # (topic, reason) -> messages refused
         self.jobs: list[str] = []                    # every job fed, in order
         self.bridge: LiveBridge | None = None
@@ -80,11 +82,16 @@ class Ros2BridgeService(Service):
         self.announce()
 
     def topics(self) -> list[tuple[str, str]]:
-        """(topic, ROS type) of every topic read."""
+        """(topic, ROS type) of every topic read: with tf poses /tf_static too; with an Odometry or
+        a PoseStamped of ``ros2_pose_frame`` (a frame not the camera's, as an Odometry's child
+        frame may be) /tf_static and /tf, tf's chain from that frame to the camera's."""
         s = self.settings
         pose = [(s.ros2_pose_topic, POSE_TYPES[s.ros2_pose_type])]
-        if s.ros2_pose_type == "tf" and s.ros2_pose_topic != "/tf_static":
-            pose.append(("/tf_static", TF))
+        if s.ros2_pose_type == "tf":
+            tf = ["/tf_static"]
+        else:
+            tf = list(TF_TOPICS) if s.ros2_pose_type == "odometry" or s.ros2_pose_frame else []
+        pose += [(topic, TF) for topic in tf if topic != s.ros2_pose_topic]
         return [(s.ros2_rgb_topic, IMAGE_TYPES[s.ros2_rgb_type]), (s.ros2_depth_topic, IMAGE_TYPES[s.ros2_depth_type]),
                 (s.ros2_info_topic, CAMERA_INFO), *pose]
 

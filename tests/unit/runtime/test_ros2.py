@@ -1,7 +1,8 @@
 """rmw_zenoh's key format and attachment (fusemap/runtime/ros2.py) against rmw_zenoh's own
 documented examples, and the frame assembler without a bus: colour and depth paired by stamp,
-the pose interpolated (PoseStamped, tf chains with static edges), bad input refused naming
-the topic and the reason."""
+the pose interpolated (PoseStamped, tf chains with static edges; an Odometry or PoseStamped
+of the robot's base composed with tf to the camera), bad input refused naming the topic and the
+reason."""
 
 from __future__ import annotations
 
@@ -195,3 +196,96 @@ def test_a_frame_before_any_camera_info_or_any_pose_is_refused():
     with pytest.raises(Refused) as e:
         a.depth(image(1.9, MM, "16UC1"))
     assert e.value.reason == "image_size"
+
+
+def posed(rotvec, t):
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+# a camera on a robot: base_link -> camera_link -> the optical frame (z forward, x right, y down)
+T_BASE_LINK = posed([0.0, 0.1, 0.2], [0.2, 0.0, 0.5])
+T_LINK_CAM = posed([-np.pi / 2, 0.0, -np.pi / 2], [0.01, -0.03, 0.0])
+MOUNT = [("base_link", "camera_link", T_BASE_LINK), ("camera_link", "cam", T_LINK_CAM)]
+T_MAP_CAM = [posed([0.1, -0.2, 0.3], [1.0, 2.0, 0.3]), posed([0.2, -0.1, 0.5], [1.5, 2.2, 0.3]),
+             posed([0.3, 0.1, 0.6], [1.7, 2.3, 0.4])]
+
+
+def camera_frames(a, pose_msg, static_first: bool = True):
+    """Two frames at 1 and 2 through ``a``, the camera in the map at 1, 2 and 3 as T_MAP_CAM
+    says, each pose given by ``pose_msg(stamp, T_map_cam)``; /tf_static's MOUNT before the
+    images (``static_first``) or after them. (At the poses' stamps: between them, the base's
+    pose interpolated and composed is not the camera's interpolated, as rotations turn.)"""
+    a.camera_info(info())
+    if static_first:
+        a.pose(M.tf(0.0, MOUNT), "/tf_static")
+    out = []
+    for stamp, T in zip((1.0, 2.0, 3.0), T_MAP_CAM):
+        out += a.pose(pose_msg(stamp, T))
+        if stamp < 3.0:
+            out += a.colour(image(stamp, RGB, "rgb8")) + a.depth(image(stamp, MM, "16UC1"))
+    if not static_first:
+        assert out == [] and len(a.pending) == 2                    # waiting for the chain
+        out += a.pose(M.tf(0.0, MOUNT), "/tf_static")
+    return out
+
+
+def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera():
+    """/odom gives base_link in odom; /tf_static takes base_link to the optical frame: the frames'
+    T_map_cam are those an Odometry of the camera itself gives (the bag reader's composition)."""
+    T_BASE_CAM = T_BASE_LINK @ T_LINK_CAM
+    own = camera_frames(assembler(pose_type="odometry"), lambda s, T: M.odometry(s, "map", "cam", T))
+    for static_first in (True, False):
+        a = assembler(pose_type="odometry")
+        frames = camera_frames(a, lambda s, T: roundtrip(M.odometry(s, "map", "base_link", T @ np.linalg.inv(T_BASE_CAM)),
+                                                         "nav_msgs/msg/Odometry"), static_first)
+        assert [f.stamp for f in frames] == pytest.approx([1.0, 2.0]) and len(own) == 2
+        for f, g in zip(frames, own):
+            assert np.abs(f.T_map_cam - g.T_map_cam).max() < 1e-9
+        assert np.abs(frames[1].T_map_cam - T_MAP_CAM[1]).max() < 1e-9
+    # an Odometry of another child frame than the first is refused: name the frame
+    with pytest.raises(Refused) as e:
+        a.pose(M.odometry(4.0, "map", "base_footprint", np.eye(4)))
+    assert e.value.reason == "bad_pose" and "'base_footprint'" in e.value.problem
+
+
+def test_a_pose_stamped_of_the_pose_frame_is_composed_with_tf_to_the_camera():
+    T_BASE_CAM = T_BASE_LINK @ T_LINK_CAM
+    own = camera_frames(assembler(pose_type="pose_stamped"), lambda s, T: M.pose_stamped(s, "map", T))
+    a = assembler(pose_type="pose_stamped", pose_frame="base_link")
+    frames = camera_frames(a, lambda s, T: M.pose_stamped(s, "map", T @ np.linalg.inv(T_BASE_CAM)))
+    assert len(frames) == len(own) == 2
+    for f, g in zip(frames, own):
+        assert np.abs(f.T_map_cam - g.T_map_cam).max() < 1e-9
+    # a dynamic edge on /tf: frames wait until it covers their stamp
+    a = assembler(pose_type="pose_stamped", pose_frame="base_link")
+    a.camera_info(info())
+    a.pose(M.tf(0.0, MOUNT[:1]), "/tf_static")
+    a.pose(M.tf(1.0, MOUNT[1:]), "/tf")
+    a.pose(pose(1.0, 0.0))
+    a.pose(pose(3.0, 2.0))
+    assert a.colour(image(1.5, RGB, "rgb8")) + a.depth(image(1.5, MM, "16UC1")) == []
+    (frame,) = a.pose(M.tf(2.0, MOUNT[1:]), "/tf")
+    assert np.abs(frame.T_map_cam - moved(0.5) @ T_BASE_LINK @ T_LINK_CAM).max() < 1e-9
+
+
+def test_a_pose_frame_tf_never_connects_to_the_camera_is_refused_naming_both():
+    from fusemap.runtime.ros2 import CHAIN_WAIT
+
+    a = assembler(pose_type="odometry")
+    a.camera_info(info())
+    a.pose(M.tf(0.0, [("base_link", "camera_link", T_BASE_LINK), ("other_link", "cam", T_LINK_CAM)]), "/tf_static")
+    a.pose(M.odometry(0.0, "map", "base_link", np.eye(4)))
+    a.pose(M.odometry(100.0, "map", "base_link", np.eye(4)))
+    for k in range(CHAIN_WAIT):                                      # these wait for the chain
+        assert a.colour(image(1.0 + k, RGB, "rgb8")) + a.depth(image(1.0 + k, MM, "16UC1")) == []
+    a.colour(image(1.0 + CHAIN_WAIT, RGB, "rgb8"))
+    with pytest.raises(Refused) as e:
+        a.depth(image(1.0 + CHAIN_WAIT, MM, "16UC1"))
+    assert (e.value.topic, e.value.reason) == ("/tf_static", "no_tf_chain")
+    assert "'base_link'" in e.value.problem and "'cam'" in e.value.problem and "at 1.000000" in e.value.problem
+    assert len(a.pending) == CHAIN_WAIT                              # the oldest went, the rest wait
