@@ -23,6 +23,22 @@ from tests.ros_messages import (CAMERA_INFO, COMPRESSED, IMAGE, ODOMETRY, POSE_S
 RGB, DEPTH, INFO = "/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw", "/camera/color/camera_info"
 POSE, ODOM = "/camera/pose", "/odom"
 OPTICAL = "camera_color_optical_frame"
+BASE = "base_link"
+
+
+def _posed(rotvec, t) -> np.ndarray:
+    from scipy.spatial.transform import Rotation  # lazy: scipy, the mount's rotations
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+#: a RealSense on a robot as its URDF puts it on /tf_static: base_link -> camera_link (0.2 m ahead,
+#: 0.5 m up, pitched down 0.1 rad) -> camera_color_optical_frame (z forward, x right, y down)
+MOUNT = [(BASE, "camera_link", _posed([0.0, 0.1, 0.0], [0.2, 0.0, 0.5])),
+         ("camera_link", OPTICAL, _posed([-np.pi / 2, 0.0, -np.pi / 2], [0.0, -0.015, 0.0]))]
 #: the pose topic of each of the bridge's pose types, and its message type
 POSE_TOPICS = {"pose_stamped": (POSE, POSE_STAMPED), "odometry": (ODOM, ODOMETRY), "tf": ("/tf", TF)}
 TS = typestore()
@@ -33,13 +49,15 @@ class Robot:
     """The robot's camera: ``colour`` ``rgb8`` (an Image) or ``png`` / ``jpeg`` (a CompressedImage
     on ``<colour topic>/compressed``, as image_transport names it), ``depth`` ``16UC1`` (an Image,
     mm) or ``16UC1 png``, ``16UC1 rvl``, ``32FC1 png`` ... (compressedDepth on ``<depth
-    topic>/compressedDepth``); the pose of ``pose`` (a key of :data:`POSE_TOPICS`). The
-    publishers of those topics and CameraInfo are declared at once; :meth:`publisher` declares
-    others (``/tf_static``) when first used."""
+    topic>/compressedDepth``); the pose of ``pose`` (a key of :data:`POSE_TOPICS`), of the
+    camera's optical frame or, ``base`` true, of :data:`BASE` (an Odometry's child frame, a
+    PoseStamped's ``ros2_pose_frame``), the camera mounted on it by :data:`MOUNT` on /tf_static
+    (:meth:`mount`). The publishers of those topics and CameraInfo (and /tf_static with
+    ``base``) are declared at once; :meth:`publisher` declares others (``/tf``) when first used."""
 
     def __init__(self, session, pose: str = "pose_stamped", colour: str = "rgb8", depth: str = "16UC1",
-                 domain: int = 0, key_format: str = "rmw_zenoh"):
-        self.session, self.domain, self.key_format = session, domain, key_format
+                 domain: int = 0, key_format: str = "rmw_zenoh", base: bool = False):
+        self.session, self.domain, self.key_format, self.base = session, domain, key_format, base
         self.pose_kind, self.colour, self.depth = pose, colour, depth
         self.sequence, self.gid = 0, os.urandom(16)
         self.publishers = {}                        # topic -> (publisher, message type)
@@ -49,7 +67,7 @@ class Robot:
         self.pose_topic, pose_type = POSE_TOPICS[pose]
         for topic, msgtype in ((INFO, CAMERA_INFO), (self.rgb_topic, IMAGE if colour == "rgb8" else COMPRESSED),
                                (self.depth_topic, IMAGE if " " not in depth else COMPRESSED),
-                               (self.pose_topic, pose_type)):
+                               (self.pose_topic, pose_type), *([("/tf_static", TF)] if base else [])):
             self.publisher(topic, msgtype)
 
     def bridge_settings(self) -> dict:
@@ -57,7 +75,8 @@ class Robot:
         return {"ros2_rgb_topic": self.rgb_topic, "ros2_rgb_type": "image" if self.colour == "rgb8" else "compressed",
                 "ros2_depth_topic": self.depth_topic, "ros2_depth_type": "image" if " " not in self.depth else "compressed",
                 "ros2_pose_type": self.pose_kind, "ros2_pose_topic": self.pose_topic,
-                "ros2_key_format": self.key_format, "ros2_domain_id": self.domain}
+                "ros2_key_format": self.key_format, "ros2_domain_id": self.domain,
+                **({"ros2_pose_frame": BASE} if self.base and self.pose_kind == "pose_stamped" else {})}
 
     def publisher(self, topic: str, msgtype: str):
         if topic not in self.publishers:
@@ -105,13 +124,22 @@ class Robot:
         self.put(INFO, M.camera_info(stamp, OPTICAL, K, width, height))
 
     def pose(self, stamp: float, T) -> None:
-        """The camera's pose in the map at ``stamp`` on the pose topic (tf: map -> the optical frame)."""
+        """The camera's pose in the map at ``stamp`` on the pose topic (tf: map -> the optical
+        frame; ``base``: the pose of the base it is mounted on, T @ inverse(T_base_cam))."""
+        frame = BASE if self.base else OPTICAL
+        if self.base:
+            T = np.asarray(T) @ np.linalg.inv(MOUNT[0][2] @ MOUNT[1][2])
         if self.pose_kind == "tf":
-            self.tf(stamp, "map", OPTICAL, T)
+            self.tf(stamp, "map", frame, T)
         elif self.pose_kind == "odometry":
-            self.put(self.pose_topic, M.odometry(stamp, "map", OPTICAL, T))
+            self.put(self.pose_topic, M.odometry(stamp, "map", frame, T))
         else:
             self.put(self.pose_topic, M.pose_stamped(stamp, "map", T))
+
+    def mount(self, stamp: float = 0.0) -> None:
+        """:data:`MOUNT`'s edges on /tf_static, in one TFMessage (as robot_state_publisher puts them)."""
+        self.publisher("/tf_static", TF)
+        self.put("/tf_static", M.tf(stamp, MOUNT))
 
     def tf(self, stamp: float, parent: str, child: str, T, static: bool = False) -> None:
         topic = "/tf_static" if static else "/tf"

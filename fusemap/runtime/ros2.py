@@ -220,13 +220,16 @@ class FrameAssembler:
         frame to the camera's)."""
         if self.pose_type == "tf" or topic in TF_TOPICS:
             static = topic == "/tf_static"
+            samples = []
             for tr in msg.transforms:
                 edge = (frame_name(str(tr.header.frame_id)), frame_name(str(tr.child_frame_id)))
-                sample = (_xyz(tr.transform.translation), _quat(tr.transform.rotation))
+                samples.append((edge, stamp_of(tr), _xyz(tr.transform.translation), _quat(tr.transform.rotation)))
+                self._check(topic or self.pose_topic, *samples[-1][1:], f"{edge[0]} -> {edge[1]}")
+            for edge, stamp, t, q in samples:
                 if static:
-                    self.tf_static[edge] = sample
+                    self.tf_static[edge] = (t, q)
                 else:
-                    self.tf.setdefault(edge, deque(maxlen=4 * KEEP)).append((stamp_of(tr), *sample))
+                    self.tf.setdefault(edge, deque(maxlen=4 * KEEP)).append((stamp, t, q))
         else:
             if self.pose_type == "odometry" and not self.pose_frame:
                 child = frame_name(str(msg.child_frame_id))
@@ -236,8 +239,19 @@ class FrameAssembler:
                                   f"Odometry at {stamp_of(msg):.6f} is of child frame {child!r}, the first of "
                                   f"{self.child_frame!r}: name the frame with FUSEMAP_ROS2_POSE_FRAME")
             pose = msg.pose.pose if self.pose_type == "odometry" else msg.pose
-            self.poses.append((stamp_of(msg), _xyz(pose.position), _quat(pose.orientation)))
+            sample = (stamp_of(msg), _xyz(pose.position), _quat(pose.orientation))
+            self._check(self.pose_topic, *sample, "pose")
+            self.poses.append(sample)
         return self._resolve()
+
+    @staticmethod
+    def _check(topic: str, stamp: float, t, q, what: str) -> None:
+        """Refuse a pose (a tf edge's) whose quaternion or translation no track takes, before it
+        is kept (kept, it would refuse every frame it is interpolated for)."""
+        try:
+            PoseTrack([stamp], [t], [q], f"{what} at {stamp:.6f}")
+        except SequenceError as e:
+            raise Refused(topic, "bad_pose", e.problem) from None
 
     # -- pairing --------------------------------------------------------------------------------
 

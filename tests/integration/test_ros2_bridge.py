@@ -6,7 +6,9 @@ bridge makes a live job through the real API, the real coordinator, source, fusi
 worker map it, and the job completes with every frame in its map (and its frame total) after the
 bridge's idle end-of-stream. Compressed topics give the frames plain Images give. Bad messages (an
 unknown encoding, a depth size unlike the colour's, no CameraInfo yet, a payload that is no
-CDR of its type) are refused one by one and counted, and the bridge goes on."""
+CDR of its type) are refused one by one and counted, and the bridge goes on. An Odometry of the
+robot's base_link, with /tf_static's chain from it to the camera's optical frame, gives the
+camera's poses."""
 
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from proto import FrameMessage, keys  # noqa: E402
 from services.api.app import create_app  # noqa: E402
 from services.ros2bridge.main import Ros2BridgeService  # noqa: E402
 from tests.conftest import serving  # noqa: E402
-from tests.ros_robot import DEPTH, INFO, POSE, RGB, Robot  # noqa: E402
+from tests.ros_robot import BASE, DEPTH, INFO, MOUNT, POSE, RGB, Robot  # noqa: E402
 from tests.services import start_services  # noqa: E402
 
 EPOCH = 1718000000.0
@@ -164,7 +166,8 @@ def test_a_dds_robot_behind_zenoh_bridge_ros2dds_is_read_on_its_keys(bus_config)
                                    ros2_key_format="ros2dds", ros2_pose_type="odometry", ros2_pose_topic="/odom",
                                    ros2_idle_timeout=0)
         stack.callback(bridge.close)
-        assert bridge.keys == {RGB: RGB[1:], DEPTH: DEPTH[1:], INFO: INFO[1:], "/odom": "odom"}
+        assert bridge.keys == {RGB: RGB[1:], DEPTH: DEPTH[1:], INFO: INFO[1:], "/odom": "odom", "/tf": "tf",
+                               "/tf_static": "tf_static"}   # an Odometry's child frame may need tf
         session = open_session(bus_config)
         stack.callback(session.close)
         sent = []
@@ -176,3 +179,34 @@ def test_a_dds_robot_behind_zenoh_bridge_ros2dds_is_read_on_its_keys(bus_config)
         robot.pose(EPOCH + 1.0, f.T_map_cam)
         assert wait_for(lambda: len(sent) == 1, 20), bridge.refused
         assert np.allclose(sent[0].T_map_cam, f.T_map_cam, atol=1e-6) and not bridge.refused
+
+
+def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera(bus_config):
+    """A real robot's /odom gives base_link in odom, and /tf_static the camera's optical frame on
+    base_link: the bridge subscribes to both, a frame waits until the chain has come, and each
+    frame goes out with the camera's pose (T_map_base @ T_base_cam)."""
+    frames = list(World.build("miniroom:1", 0, "day").frames(3, 64, 48))
+    with ExitStack() as stack:
+        session = open_session(bus_config)
+        stack.callback(session.close)
+        robot = Robot(session, "odometry", base=True)
+        bridge = Ros2BridgeService(bus=bus_config, instance="b1", ros2_job="job1", ros2_bridge_token="t" * 32,
+                                   ros2_idle_timeout=0, **robot.bridge_settings())
+        stack.callback(bridge.close)
+        assert bridge.keys["/tf_static"] == "0/tf_static/tf2_msgs::msg::dds_::TFMessage_/*"
+        sent = []
+        stack.callback(session.declare_subscriber(
+            keys.frames("job1"), lambda s: sent.append(FrameMessage.decode(s.payload.to_bytes()))).undeclare)
+        robot.wait_matched()
+        robot.frame(frames[0], EPOCH)                   # before the chain: it waits
+        assert wait_for(lambda: len(bridge.assembler.pending) == 1, 20), bridge.refused
+        assert sent == [] and bridge.assembler.child_frame == BASE
+        robot.mount()
+        assert wait_for(lambda: len(sent) == 1, 20), bridge.refused
+        for i, f in enumerate(frames[1:], 1):
+            robot.frame(f, EPOCH + 0.1 * i)
+        robot.pose(EPOCH + 1.0, frames[-1].T_map_cam)
+        assert wait_for(lambda: len(sent) == len(frames), 20), (bridge.refused, sent)
+        assert not bridge.refused and bridge.assembler.tf_static.keys() == {(p, c) for p, c, _ in MOUNT}
+        for i, (got, f) in enumerate(zip(sent, frames)):
+            assert got.seq == i and np.allclose(got.T_map_cam, f.T_map_cam, atol=1e-6), (got.T_map_cam, f.T_map_cam)

@@ -289,3 +289,23 @@ def test_a_pose_frame_tf_never_connects_to_the_camera_is_refused_naming_both():
     assert (e.value.topic, e.value.reason) == ("/tf_static", "no_tf_chain")
     assert "'base_link'" in e.value.problem and "'cam'" in e.value.problem and "at 1.000000" in e.value.problem
     assert len(a.pending) == CHAIN_WAIT                              # the oldest went, the rest wait
+
+
+def test_a_pose_no_track_takes_is_refused_when_it_comes_and_kept_out():
+    a = assembler(pose_type="pose_stamped")
+    a.camera_info(info())
+    a.pose(pose(1.0, 0.0))
+    bad = pose(2.0, 1.0)
+    bad.pose.orientation.w = 0.0
+    with pytest.raises(Refused) as e:
+        a.pose(bad)
+    assert (e.value.topic, e.value.reason) == ("/pose", "bad_pose") and "zero or non-finite" in e.value.problem
+    edges = M.tf(0.0, [("base_link", "camera_link", np.eye(4)), ("camera_link", "cam", np.eye(4))])
+    edges.transforms[1].transform.translation.x = np.nan
+    with pytest.raises(Refused) as e:                                # the whole message, not its first edge
+        a.pose(edges, "/tf_static")
+    assert (e.value.topic, e.value.reason) == ("/tf_static", "bad_pose") and not a.tf_static
+    a.colour(image(1.5, RGB, "rgb8"))
+    a.depth(image(1.5, MM, "16UC1"))
+    (frame,) = a.pose(pose(2.0, 1.0))
+    assert frame.T_map_cam[0, 3] == pytest.approx(0.5)
