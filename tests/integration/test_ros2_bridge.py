@@ -199,14 +199,15 @@ def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera(bus_co
             keys.frames("job1"), lambda s: sent.append(FrameMessage.decode(s.payload.to_bytes()))).undeclare)
         robot.wait_matched()
         robot.frame(frames[0], EPOCH)                   # before the chain: it waits
-        assert wait_for(lambda: len(bridge.assembler.pending) == 1, 20), bridge.refused
-        assert sent == [] and bridge.assembler.child_frame == BASE
+        a = bridge.assembler
+        assert wait_for(lambda: len(a.pending) == 1 and len(a.poses) == 2, 20), bridge.refused   # images and poses came
+        assert sent == [] and a.child_frame == BASE
         robot.mount()
         assert wait_for(lambda: len(sent) == 1, 20), bridge.refused
         for i, f in enumerate(frames[1:], 1):
             robot.frame(f, EPOCH + 0.1 * i)
         robot.pose(EPOCH + 1.0, frames[-1].T_map_cam)
         assert wait_for(lambda: len(sent) == len(frames), 20), (bridge.refused, sent)
-        assert not bridge.refused and bridge.assembler.tf_static.keys() == {(p, c) for p, c, _ in MOUNT}
+        assert not bridge.refused and a.tf_static.keys() == {(p, c) for p, c, _ in MOUNT}
         for i, (got, f) in enumerate(zip(sent, frames)):
             assert got.seq == i and np.allclose(got.T_map_cam, f.T_map_cam, atol=1e-6), (got.T_map_cam, f.T_map_cam)
