@@ -28,7 +28,7 @@ from services.api.app import create_app
 from services.source.main import SourceService
 from tests.conftest import coordinating
 from tests.integration.test_source_service import Bus
-from tests.unit.sequence.test_gravity import tilt_transform
+from tests.unit.sequence.test_gravity import office_stretch, tilt_transform
 from tests.waiting import wait_until
 
 TUM_SAMPLE = Path(__file__).resolve().parents[1] / "data" / "tum_freiburg1_rpy"
@@ -128,12 +128,8 @@ def write_tilted_world(path: Path, T: np.ndarray) -> tuple[list[Frame], list]:
     written as a native sequence with the world tilted by ``T`` (poses and ground truth); the
     untilted frames and the ground truth's centroids as written."""
     world = World.build("office:5", 0, None, "kinect")
-    poses, stamps = world.trajectory()
-    K = world.intrinsics(160, 120)
-    frames = []
-    for i in range(0, 16, 2):
-        r = world.render(poses[i], 160, 120, int(i))
-        frames.append(Frame(int(i), float(stamps[i]), r.rgb, r.depth, K, poses[i]))
+    frames = office_stretch(world)
+    K = frames[0].K
     gt = world.ground_truth()
     for o in gt["objects"]:
         o["centroid"] = (T[:3, :3] @ o["centroid"] + T[:3, 3]).tolist()
@@ -169,9 +165,11 @@ def test_odometry_then_gravity_aligns_odometrys_poses_and_a_resend_keeps_them(se
     for a, o in zip(aligned, odometry):                    # odometry first, then the one rotation
         np.testing.assert_allclose(a.T_map_cam, A @ o.T_map_cam, atol=1e-9)
     assert len(setup.source.streams["jodoup"].poses) == 5  # odometry's poses kept for re-sends, under the alignment
-    _, level = desk(aligned)
-    print(f"\nfr1_rpy sample, odometry then gravity: desk {level:.2f} deg from horizontal")
-    assert level < 2.5
+    # the rotation is the one that takes up, estimated in odometry's frame, to z. (The sample's
+    # five frames are seconds apart, too far for odometry to track, so its poses, and the desk
+    # in them, say nothing of odometry's accuracy: bench/bench_odometry.py measures that.)
+    est = setup.source.streams["jodoup"].gravity
+    assert g.angle_deg(A[:3, :3] @ est.up, Z) < 1e-6
     setup.bus.ask(request("jodoup", seqs=[2], poses="odometry", gravity="planes"))
     wait_until(lambda: len(frames_of(setup, "jodoup")) == 6, 30, what="the re-sent frame")
     assert np.array_equal(frames_of(setup, "jodoup")[5].T_map_cam, aligned[2].T_map_cam)

@@ -34,12 +34,11 @@ def tilt_transform() -> np.ndarray:
     return T
 
 
-@pytest.fixture(scope="module")
-def synthetic_frames():
-    """Eight frames of a test scene (variation 5) on one stretch of its trajectory (every
-    second of the first 16: the camera's downward pitch does not average out, so the cameras'
-    own up is a poor answer), 160x120, kinect look."""
-    world = World.build("office:5", 0, None, "kinect")
+def office_stretch(world: World | None = None) -> list[Frame]:
+    """Eight frames of a test scene (office:5, variation 5) on one stretch of its trajectory
+    (every second of the first 16: the camera's downward pitch does not average out, so the
+    cameras' own up is a poor answer), 160x120, kinect look."""
+    world = World.build("office:5", 0, None, "kinect") if world is None else world
     poses, stamps = world.trajectory()
     K = world.intrinsics(160, 120)
     out = []
@@ -47,6 +46,11 @@ def synthetic_frames():
         r = world.render(poses[i], 160, 120, int(i))
         out.append(Frame(int(i), float(stamps[i]), r.rgb, r.depth, K, poses[i]))
     return out
+
+
+@pytest.fixture(scope="module")
+def synthetic_frames():
+    return office_stretch()
 
 
 def test_tilted_synthetic_sequence_recovered_within_2_degrees(synthetic_frames):
