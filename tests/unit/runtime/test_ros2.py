@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("rosbags")
 
-from fusemap.runtime.ros2 import (FrameAssembler, Refused, attachment, dds_type_name,  # noqa: E402
+from fusemap.runtime.ros2 import (CHAIN_WAIT, FrameAssembler, Refused, attachment, dds_type_name,  # noqa: E402
                                   parse_attachment, topic_key, typestore)
 from tests.ros_messages import Messages, compressed_colour, compressed_depth  # noqa: E402
 
@@ -274,8 +274,6 @@ def test_a_pose_stamped_of_the_pose_frame_is_composed_with_tf_to_the_camera():
 
 
 def test_a_pose_frame_tf_never_connects_to_the_camera_is_refused_naming_both():
-    from fusemap.runtime.ros2 import CHAIN_WAIT
-
     a = assembler(pose_type="odometry")
     a.camera_info(info())
     a.pose(M.tf(0.0, [("base_link", "camera_link", T_BASE_LINK), ("other_link", "cam", T_LINK_CAM)]), "/tf_static")
