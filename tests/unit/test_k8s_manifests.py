@@ -333,7 +333,10 @@ def test_every_compose_service_has_a_deployment_with_its_command_and_environment
         else:                                                # our images, named as `docker compose build` names them
             assert c["image"] == f"{COMPOSE['name']}-{name}:latest"
             assert c["command"] == svc["command"]
-        assert env_of(dep) == {k: str(v) for k, v in svc.get("environment", {}).items()} | K8S_OWN.get(name, {}), name
+        # a compose variable without a value is passed from the shell that runs compose (the ROS 2
+        # bridge's robot settings): Kubernetes has no such shell, `kubectl set env` gives them there
+        given = {k: str(v) for k, v in svc.get("environment", {}).items() if v is not None}
+        assert env_of(dep) == given | K8S_OWN.get(name, {}), name
         # compose runs one of each partitioned service by default (`--scale` for more); Kubernetes two;
         # the autoscaled workers' compose replicas are within their autoscaler's range
         replicas = PARTITIONED_REPLICAS if name in PARTITIONED else svc.get("deploy", {}).get("replicas", 1)

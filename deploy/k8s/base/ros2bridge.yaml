@@ -2,7 +2,11 @@
 # and feeds a live job. No replica by default, as in compose: scale it up where a robot is
 #   kubectl -n fusemap scale deployment/ros2bridge --replicas=1
 # It logs in as the bridge role; FUSEMAP_ROS2_CONNECT (unset here) names the robot's own zenoh
-# router when the robot's data is not on FuseMap's.
+# router when the robot's data is not on FuseMap's. The robot's settings (docs/ros2.md; compose
+# takes them from its shell) are set on the Deployment:
+#   kubectl -n fusemap set env deployment/ros2bridge FUSEMAP_ROS2_CONNECT=tcp/robot.local:7447 \
+#     FUSEMAP_ROS2_POSE_TYPE=odometry FUSEMAP_ROS2_POSE_TOPIC=/odom
+# and, where the API has a token, FUSEMAP_API_TOKEN from its Secret (api.yaml).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
