@@ -43,11 +43,11 @@ KEYFRAMES_KEPT = 32             # keyframes kept to return to (about 2.4 MB each
 METRES_PER_DEGREE = 0.01        # how a keyframe's distance from the prediction weighs turning against moving
 MIN_INLIER_SHARE = 0.30         # pixels of the frame with a correspondence in the keyframe, below which it becomes one
 DEPTH_DIFF_MAX = 0.07           # metres: a correspondence's depths may differ by this much
-DEPTH_RANGES = (4.0, 8.0)       # metres: each registration is run with the depth up to each, the one the images agree with more kept
+DEPTH_RANGES = (4.0,)           # metres: a registration uses the depth up to each (with several, the one the images agree with more is kept)
 AGREEMENT_DEPTH = (0.02, 0.02)  # a point agrees with the other image's depth within 2 cm + 2 % of it
 AGREEMENT_INTENSITY = 0.10      # ... and with its intensity (0..1) within this
 AGREEMENT_STEP = 4              # pixels between the points checked
-MAX_JUMP = 0.03                 # metres a registration may land from the constant-velocity prediction
+MAX_JUMP = 0.10                 # metres a registration may land from the constant-velocity prediction
 MAX_TURN = 20.0                 # degrees likewise: a registration further off is taken as failed
 ITERATIONS = (20, 10, 5)        # Gauss-Newton iterations per pyramid level, coarse last (Open3D's order: fine first)
 
