@@ -5,7 +5,13 @@ zenoh-bridge-ros2dds's ``<topic>``), each put with rmw_zenoh's attachment.
 
 Its publishers are RELIABLE + KEEP_ALL ones, which rmw_zenoh declares reliable with congestion
 control BLOCK (``PublisherData::make``, rmw_publisher_data.cpp); any other QoS is DROP, and a
-burst of images may then be dropped on the way under load, never reaching the bridge."""
+burst of images may then be dropped on the way under load, never reaching the bridge.
+
+/tf_static is TRANSIENT_LOCAL (robot_state_publisher, static_transform_publisher: depth 1), which
+rmw_zenoh publishes with zenoh-ext's AdvancedPublisher: a cache of the last ``depth`` samples
+(which a late subscriber's history query reads) and ``publisher_detection`` (a liveliness token,
+for late-joiner detection); rmw_zenoh's sample-miss heartbeat, which only a subscriber with
+recovery uses, is left out. A cache needs the session's timestamping: :func:`robot_session`."""
 
 from __future__ import annotations
 
@@ -13,6 +19,7 @@ import os
 
 import numpy as np
 import zenoh
+from zenoh.ext import CacheConfig, declare_advanced_publisher
 
 from fusemap.runtime.bus import wait_for
 from fusemap.runtime.ros2 import TF, attachment, topic_key, typestore
@@ -43,6 +50,16 @@ MOUNT = [(BASE, "camera_link", _posed([0.0, 0.1, 0.0], [0.2, 0.0, 0.5])),
 POSE_TOPICS = {"pose_stamped": (POSE, POSE_STAMPED), "odometry": (ODOM, ODOMETRY), "tf": ("/tf", TF)}
 TS = typestore()
 M = Messages(TS)
+#: the topics the robot publishes TRANSIENT_LOCAL, and their depth (KEEP_LAST)
+TRANSIENT_LOCAL = {"/tf_static": 1}
+
+
+def robot_session(config):
+    """A session of the robot (a BusConfig's): timestamping on, as rmw_zenoh's configuration has
+    it (an AdvancedPublisher's cache needs it)."""
+    c = config.zenoh_config()
+    c.insert_json5("timestamping/enabled", "true")
+    return zenoh.open(c)
 
 
 class Robot:
@@ -79,15 +96,25 @@ class Robot:
                 **({"ros2_pose_frame": BASE} if self.base and self.pose_kind == "pose_stamped" else {})}
 
     def publisher(self, topic: str, msgtype: str):
+        """The topic's publisher, declared when first asked for: an AdvancedPublisher with a cache
+        of :data:`TRANSIENT_LOCAL`'s depth and publisher detection for those topics (a session of
+        :func:`robot_session`), a plain one otherwise."""
         if topic not in self.publishers:
             key = topic_key(self.domain, topic, msgtype, TS.hash_rihs01(msgtype), self.key_format)
-            self.publishers[topic] = (self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE), msgtype)
+            qos = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            if topic in TRANSIENT_LOCAL:
+                publisher = declare_advanced_publisher(self.session, key, cache=CacheConfig(TRANSIENT_LOCAL[topic]),
+                                                       publisher_detection=True, **qos)
+            else:
+                publisher = self.session.declare_publisher(key, **qos)
+            self.publishers[topic] = (publisher, msgtype)
         return self.publishers[topic][0]
 
     def matched(self) -> bool:
-        """Whether a subscriber of every topic published on (the bridge's) is known to the router."""
-        return all(p.matching_status.matching for p, _ in self.publishers.values())
+        """Whether a subscriber of every topic published on (the bridge's) is known to the router
+        (the TRANSIENT_LOCAL ones aside: an AdvancedPublisher tells nothing of its subscribers, and
+        a late subscriber reads its cache anyway)."""
+        return all(p.matching_status.matching for t, (p, _) in self.publishers.items() if t not in TRANSIENT_LOCAL)
 
     def wait_matched(self, timeout: float = 20.0) -> None:
         assert wait_for(self.matched, timeout), "the bridge's subscribers did not show"

@@ -26,6 +26,7 @@ right              ingress (from the role)                                egress
 ``answer``         ``declare_queryable``, ``reply``                       ``query``
 ``token``          ``liveliness_token``                                   --
 ``watch``          ``declare_liveliness_subscriber``, ``liveliness_query``  ``liveliness_token``
+``sample_replies`` --                                                     ``reply``
 =================  =====================================================  ======================
 
 A query is checked against its own key expression, wildcards included: the API's one get on
@@ -78,6 +79,15 @@ ROS2_TYPES = ("sensor_msgs::msg::dds_::Image_", "sensor_msgs::msg::dds_::Compres
               "tf2_msgs::msg::dds_::TFMessage_", "geometry_msgs::msg::dds_::PoseStamped_",
               "nav_msgs::msg::dds_::Odometry_")
 ROS2_TOPICS = tuple(f"*/**/{t}/*" for t in ROS2_TYPES)
+#: /tf_static, which rmw_zenoh publishes TRANSIENT_LOCAL with zenoh-ext's AdvancedPublisher (a cache
+#: and a liveliness token) and the bridge reads with an AdvancedSubscriber: its history query
+#: ``<key>/@adv/**`` and its late-joiner queries on each publisher's token key, which the caches
+#: answer with their samples on the topic's own keys (:data:`TF_STATIC_HISTORY`; the replies:
+#: :data:`TF_STATIC`), and its liveliness subscription (history on) to the publishers' tokens
+#: ``<key>/@adv/pub/<zid>/<eid>/<meta or _>`` (:data:`TF_STATIC_PUBLISHERS`);
+#: ``@adv`` is a verbatim chunk, so no wildcard of another rule reaches it (nor these any other topic's)
+TF_STATIC = "*/tf_static/tf2_msgs::msg::dds_::TFMessage_/*"
+TF_STATIC_HISTORY, TF_STATIC_PUBLISHERS = f"{TF_STATIC}/@adv/**", f"{TF_STATIC}/@adv/pub/**"
 ROS2_BRIDGE = "ros2bridge"                        # the service that logs in as the bridge role
 
 
@@ -95,6 +105,10 @@ class Role:
     token: tuple[str, ...] = ()                  # liveliness tokens it holds
     watch: tuple[str, ...] = ()                  # liveliness keys it subscribes to or gets
     answer_wildcards: tuple[str, ...] = ()       # wildcard queries of other roles its queryables may receive
+    #: keys of the replies to its queries that come on another key than the query's: a zenoh-ext
+    #: cache answers ``<key>/@adv/**`` with its samples, on their own keys (a reply is checked
+    #: against its own key expression; measured with zenoh 1.10)
+    sample_replies: tuple[str, ...] = ()
 
     def rules(self) -> list[dict]:
         """The zenoh ``access_control`` rules of this role (allow rules; the default is deny)."""
@@ -111,6 +125,8 @@ class Role:
         if self.query:
             out += [rule("query", ["query"], "ingress", self.query),
                     rule("replies", ["reply"], "egress", self.query)]
+        if self.sample_replies:
+            out.append(rule("sample-replies", ["reply"], "egress", self.sample_replies))
         if self.answer:
             out += [rule("answer", ["declare_queryable", "reply"], "ingress", self.answer),
                     rule("queries", ["query"], "egress", self.answer + self.answer_wildcards)]
@@ -168,10 +184,12 @@ ROLES: dict[str, Role] = {r.name: r for r in (
     Role("bridge", "a live robot bridge: publishes the frames of its jobs and their end-of-stream (for the "
                    "coordinator, which takes it only with the job's bridge token), reads what comes back; "
                    "the ROS 2 bridge service also reads the robot's camera, camera-info and pose topics on "
-                   "rmw_zenoh's keys and holds a service's liveliness token and metrics queryable",
-         put=(FRAMES, CONTROL), subscribe=(FUSED, MAP_UPDATES, ERRORS, *ROS2_TOPICS), query=(MAP,),
+                   "rmw_zenoh's keys (and /tf_static's publishers' caches and tokens) and holds a service's "
+                   "liveliness token and metrics queryable",
+         put=(FRAMES, CONTROL), subscribe=(FUSED, MAP_UPDATES, ERRORS, *ROS2_TOPICS), query=(MAP, TF_STATIC_HISTORY),
          answer=(f"{P}/metrics/{ROS2_BRIDGE}/*",), token=(keys.alive_of(ROS2_BRIDGE),),
-         watch=(keys.alive_of(ROS2_BRIDGE),), answer_wildcards=(ALL_METRICS,)),
+         watch=(keys.alive_of(ROS2_BRIDGE), TF_STATIC_PUBLISHERS), answer_wildcards=(ALL_METRICS,),
+         sample_replies=(TF_STATIC,)),
     Role("supervisor", "the local stack's supervisor (fusemap up): its token and the queryable of its "
                        "processes' state",
          answer=(SUPERVISORS,), token=(SUPERVISORS,)),

@@ -24,6 +24,9 @@ every metric here is named ``fusemap_ros2_...`` there), and the bridge goes on:
 a payload that is not the topic's type in CDR, an unknown image encoding, a depth image whose
 size differs from the colour's, a frame before any CameraInfo, a pose that never covers a frame,
 a tf chain from the pose's frame to the camera's that never connects.
+/tf_static, TRANSIENT_LOCAL, is read with zenoh-ext's AdvancedSubscriber (history from the
+publishers' caches, late publishers detected), so the mount published before the bridge started
+is heard (docs/ros2.md).
 Messages are decoded on a thread of their own; when it falls behind, the newest messages beyond
 its queue are dropped (``fusemap_ros2_dropped_total{reason="queue_full"}``), as a camera driver drops.
 """
@@ -37,6 +40,8 @@ import threading
 import time
 from collections import Counter
 
+from zenoh.ext import HistoryConfig, declare_advanced_subscriber
+
 from fusemap.runtime.bridge import LiveBridge
 from fusemap.runtime.bus import BusConfig, open_session, payload_bytes
 from fusemap.runtime.logs import log_event
@@ -47,6 +52,7 @@ from fusemap.runtime.wire import frame_message
 from fusemap.sequence.rosbag import CAMERA_INFO
 
 QUEUE = 64                       # messages waiting to be decoded
+TF_STATIC = "/tf_static"         # TRANSIENT_LOCAL: read with an AdvancedSubscriber (its publishers' caches)
 
 
 class Ros2BridgeService(Service):
@@ -75,8 +81,8 @@ class Ros2BridgeService(Service):
         for topic, ros_type in self.topics():
             key = topic_key(s.ros2_domain_id, topic, ros_type, key_format=s.ros2_key_format)
             self.keys[topic] = key
-            self.declare(self.ros_session.declare_subscriber(
-                key, lambda sample, topic=topic, ros_type=ros_type: self._on_sample(topic, ros_type, sample)))
+            self.declare(self._subscribe(
+                topic, key, lambda sample, topic=topic, ros_type=ros_type: self._on_sample(topic, ros_type, sample)))
         self._thread = threading.Thread(target=self._run, name="ros2bridge", daemon=True)
         self._thread.start()
         self.announce()
@@ -88,12 +94,24 @@ class Ros2BridgeService(Service):
         s = self.settings
         pose = [(s.ros2_pose_topic, POSE_TYPES[s.ros2_pose_type])]
         if s.ros2_pose_type == "tf":
-            tf = ["/tf_static"]
+            tf = [TF_STATIC]
         else:
             tf = list(TF_TOPICS) if s.ros2_pose_type == "odometry" or s.ros2_pose_frame else []
         pose += [(topic, TF) for topic in tf if topic != s.ros2_pose_topic]
         return [(s.ros2_rgb_topic, IMAGE_TYPES[s.ros2_rgb_type]), (s.ros2_depth_topic, IMAGE_TYPES[s.ros2_depth_type]),
                 (s.ros2_info_topic, CAMERA_INFO), *pose]
+
+    def _subscribe(self, topic: str, key: str, callback):
+        """A subscriber of ``key``; for /tf_static, which a robot publishes once and TRANSIENT_LOCAL
+        (robot_state_publisher, usually before the bridge starts), zenoh-ext's AdvancedSubscriber
+        as rmw_zenoh declares one for a TRANSIENT_LOCAL subscription: it asks the publishers'
+        caches (rmw_zenoh's AdvancedPublisher of a TRANSIENT_LOCAL topic) for what they hold, and
+        those of publishers that appear later (``detect_late_publishers``: their liveliness
+        tokens), so a /tf_static published before the bridge subscribed is heard too."""
+        if topic != TF_STATIC:
+            return self.ros_session.declare_subscriber(key, callback)
+        return declare_advanced_subscriber(self.ros_session, key, callback,
+                                           history=HistoryConfig(detect_late_publishers=True))
 
     # -- receiving ------------------------------------------------------------------------------
 

@@ -8,10 +8,12 @@ bridge's idle end-of-stream. Compressed topics give the frames plain Images give
 unknown encoding, a depth size unlike the colour's, no CameraInfo yet, a payload that is no
 CDR of its type) are refused one by one and counted, and the bridge goes on. An Odometry of the
 robot's base_link, with /tf_static's chain from it to the camera's optical frame, gives the
-camera's poses."""
+camera's poses, /tf_static published (TRANSIENT_LOCAL, an AdvancedPublisher's cache) before the
+bridge started or after."""
 
 from __future__ import annotations
 
+import json
 from contextlib import ExitStack
 
 import numpy as np
@@ -19,15 +21,17 @@ import pytest
 
 pytest.importorskip("rosbags")
 
+import zenoh  # noqa: E402
 from fusemap.client import Client  # noqa: E402
-from fusemap.runtime.bus import open_session, wait_for  # noqa: E402
+from fusemap.runtime import access  # noqa: E402
+from fusemap.runtime.bus import BusConfig, open_router, open_session, wait_for  # noqa: E402
 from fusemap.sim.world import World  # noqa: E402
 from fusemap.types.units import depth_to_units  # noqa: E402
 from proto import FrameMessage, keys  # noqa: E402
 from services.api.app import create_app  # noqa: E402
 from services.ros2bridge.main import Ros2BridgeService  # noqa: E402
-from tests.conftest import serving  # noqa: E402
-from tests.ros_robot import BASE, DEPTH, INFO, MOUNT, POSE, RGB, Robot  # noqa: E402
+from tests.conftest import free_port, serving  # noqa: E402
+from tests.ros_robot import BASE, DEPTH, INFO, MOUNT, POSE, RGB, Robot, robot_session  # noqa: E402
 from tests.services import start_services  # noqa: E402
 
 EPOCH = 1718000000.0
@@ -181,15 +185,22 @@ def test_a_dds_robot_behind_zenoh_bridge_ros2dds_is_read_on_its_keys(bus_config)
         assert np.allclose(sent[0].T_map_cam, f.T_map_cam, atol=1e-6) and not bridge.refused
 
 
-def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera(bus_config):
+@pytest.mark.parametrize("mounted_first", [False, True], ids=["mounted_later", "mounted_before_the_bridge"])
+def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera(bus_config, mounted_first):
     """A real robot's /odom gives base_link in odom, and /tf_static the camera's optical frame on
     base_link: the bridge subscribes to both, a frame waits until the chain has come, and each
-    frame goes out with the camera's pose (T_map_base @ T_base_cam)."""
+    frame goes out with the camera's pose (T_map_base @ T_base_cam). /tf_static is TRANSIENT_LOCAL,
+    published once, usually before the bridge starts (robot_state_publisher): the robot publishes
+    it as rmw_zenoh does (an AdvancedPublisher with a cache), and the bridge, which reads it with
+    an AdvancedSubscriber, gets the mount from the cache when it was put before the bridge existed
+    (``mounted_before_the_bridge``) as well as live (``mounted_later``)."""
     frames = list(World.build("miniroom:1", 0, "day").frames(3, 64, 48))
     with ExitStack() as stack:
-        session = open_session(bus_config)
+        session = robot_session(bus_config)
         stack.callback(session.close)
         robot = Robot(session, "odometry", base=True)
+        if mounted_first:
+            robot.mount()                               # once, before any subscriber of it exists
         bridge = Ros2BridgeService(bus=bus_config, instance="b1", ros2_job="job1", ros2_bridge_token="t" * 32,
                                    ros2_idle_timeout=0, **robot.bridge_settings())
         stack.callback(bridge.close)
@@ -198,16 +209,72 @@ def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera(bus_co
         stack.callback(session.declare_subscriber(
             keys.frames("job1"), lambda s: sent.append(FrameMessage.decode(s.payload.to_bytes()))).undeclare)
         robot.wait_matched()
-        robot.frame(frames[0], EPOCH)                   # before the chain: it waits
         a = bridge.assembler
-        assert wait_for(lambda: len(a.pending) == 1 and len(a.poses) == 2, 20), bridge.refused   # images and poses came
-        assert sent == [] and a.child_frame == BASE
-        robot.mount()
-        assert wait_for(lambda: len(sent) == 1, 20), bridge.refused
-        for i, f in enumerate(frames[1:], 1):
+        if mounted_first:
+            assert wait_for(lambda: len(a.tf_static) == len(MOUNT), 20), bridge.refused   # from the robot's cache
+        else:
+            robot.frame(frames[0], EPOCH)               # before the chain: it waits
+            assert wait_for(lambda: len(a.pending) == 1 and len(a.poses) == 2, 20), bridge.refused  # images and poses came
+            assert sent == [] and a.child_frame == BASE
+            robot.mount()
+            assert wait_for(lambda: len(sent) == 1, 20), bridge.refused
+        for i, f in enumerate(frames[1:] if not mounted_first else frames, 0 if mounted_first else 1):
             robot.frame(f, EPOCH + 0.1 * i)
         robot.pose(EPOCH + 1.0, frames[-1].T_map_cam)
         assert wait_for(lambda: len(sent) == len(frames), 20), (bridge.refused, sent)
         assert not bridge.refused and a.tf_static.keys() == {(p, c) for p, c, _ in MOUNT}
+        assert robot.sent["/tf_static"] == 1 and a.child_frame == BASE
         for i, (got, f) in enumerate(zip(sent, frames)):
             assert got.seq == i and np.allclose(got.T_map_cam, f.T_map_cam, atol=1e-6), (got.T_map_cam, f.T_map_cam)
+
+
+ROBOT_RULE = {"id": "robot", "permission": "allow", "flows": ["ingress", "egress"],
+              "messages": ["put", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                           "declare_liveliness_subscriber", "liveliness_query"],
+              "key_exprs": ["**", "*/tf_static/*/*/@adv/**"]}
+
+
+@pytest.mark.parametrize("robot_joins", ["before", "late"])
+def test_the_bridge_role_gets_tf_static_from_the_robots_cache_through_the_shipped_access_control(tmp_path, robot_joins):
+    """With the topics read through FuseMap's router (no FUSEMAP_ROS2_CONNECT), the `bridge` role's
+    rules (deploy/zenoh/router.json5's, generated from fusemap/runtime/access.py; plus, for the
+    test, a `robot` user with every right) let the bridge's AdvancedSubscriber read the mount a
+    robot put on /tf_static before the bridge started: from its cache when the robot is connected
+    first (``before``: the history query), and when the robot joins after the bridge subscribed
+    (``late``: a peer that reaches the router only later, its token seen, its key queried)."""
+    secrets = tmp_path / "secrets"
+    passwords = access.write_credentials(secrets)
+    with open(secrets / "users.txt", "a") as f:
+        f.write("robot:robot-password\n")
+    config = access.router_config(str(secrets / "users.txt"))
+    acl = config["access_control"]
+    acl["rules"].append(ROBOT_RULE)
+    acl["subjects"].append({"id": "robot", "usernames": ["robot"]})
+    acl["policies"].append({"id": "robot", "rules": ["robot"], "subjects": ["robot"]})
+    (tmp_path / "router.json5").write_text(json.dumps(config))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robot_config = BusConfig("client", [endpoint], user="robot", password="robot-password")
+    bridge_bus = BusConfig("client", [endpoint], user="bridge", password=passwords["bridge"])
+    with ExitStack() as stack:
+        if robot_joins == "late":                   # a peer retrying its router every 2 s: it joins later
+            c = zenoh.Config()
+            for path, value in (("mode", "peer"), ("connect/endpoints", [endpoint]), ("connect/exit_on_failure", False),
+                                ("connect/timeout_ms", -1), ("connect/retry", {"period_init_ms": 2000, "period_max_ms": 2000}),
+                                ("scouting/multicast/enabled", False), ("timestamping/enabled", True),
+                                ("transport/auth/usrpwd", {"user": "robot", "password": "robot-password"})):
+                c.insert_json5(path, json.dumps(value))
+            session = zenoh.open(c)
+        router = open_router([endpoint], config_file=str(tmp_path / "router.json5"), users_file=str(secrets / "users.txt"))
+        stack.callback(router.close)
+        if robot_joins == "before":
+            session = robot_session(robot_config)
+        stack.callback(session.close)
+        robot = Robot(session, "odometry", base=True)
+        robot.mount()
+        bridge = Ros2BridgeService(bus=bridge_bus, instance="b1", ros2_job="job1", ros2_bridge_token="t" * 32,
+                                   ros2_idle_timeout=0, **robot.bridge_settings())
+        stack.callback(bridge.close)
+        if robot_joins == "late":
+            assert not [str(z) for z in router.info.peers_zid()]           # the robot is not there yet
+        assert wait_for(lambda: len(bridge.assembler.tf_static) == len(MOUNT), 20), bridge.refused
+        assert bridge.assembler.tf_static.keys() == {(p, c) for p, c, _ in MOUNT} and not bridge.refused

@@ -98,8 +98,42 @@ def test_the_bridge_role_reads_the_ros2_topics_of_the_types_the_ros2_bridge_deco
                        "sensor_msgs::msg::dds_::Image_/RIHS01_00/::,7:,:,:,,")
     assert not allowed("fusemap/jobs/j1/frames")
     # the ROS 2 bridge service: its liveliness token, metrics queryable and health check
-    assert bridge.token == ("fusemap/alive/ros2bridge/*",) and bridge.watch == ("fusemap/alive/ros2bridge/*",)
+    assert bridge.token == ("fusemap/alive/ros2bridge/*",) and bridge.watch[0] == "fusemap/alive/ros2bridge/*"
     assert bridge.answer == ("fusemap/metrics/ros2bridge/*",) and bridge.answer_wildcards == (A.ALL_METRICS,)
+
+
+def test_the_bridge_role_reads_tf_static_s_publisher_caches_and_tokens_and_no_other_topic_s():
+    """/tf_static is TRANSIENT_LOCAL: rmw_zenoh publishes it with an AdvancedPublisher (a cache,
+    a liveliness token ``<key>/@adv/pub/<zid>/<eid>/_``), the bridge reads it with an
+    AdvancedSubscriber: a query of ``<key>/@adv/**`` and of each late publisher's token key, the
+    caches' replies on the topic's own keys, and a liveliness subscription of ``<key>/@adv/pub/**``.
+    The bridge role may do exactly that, on /tf_static alone (``@adv`` is a verbatim chunk: no
+    other rule's wildcard reaches it)."""
+    zenoh = pytest.importorskip("zenoh")
+    from fusemap.runtime.ros2 import TF, topic_key
+
+    bridge = A.ROLES["bridge"]
+    key = topic_key(0, "/tf_static", TF)                          # what the bridge subscribes to
+    publisher = topic_key(0, "/tf_static", TF, "RIHS01_" + "ab" * 32)
+    token = f"{publisher}/@adv/pub/{'1f' * 16}/7/_"               # an AdvancedPublisher's token and queryable
+
+    def may(right: tuple[str, ...], k: str) -> bool:
+        return any(zenoh.KeyExpr(rule).includes(zenoh.KeyExpr(k)) for rule in right)
+
+    assert bridge.query == (A.MAP, A.TF_STATIC_HISTORY) and bridge.sample_replies == (A.TF_STATIC,)
+    assert bridge.watch == ("fusemap/alive/ros2bridge/*", A.TF_STATIC_PUBLISHERS)
+    assert may(bridge.query, f"{key}/@adv/**") and may(bridge.query, token)       # history, a late publisher's
+    assert may(bridge.sample_replies, publisher) and may(bridge.watch, f"{key}/@adv/pub/**") and may(bridge.watch, token)
+    for other in ("/tf", "/camera/color/image_raw", "/robot1/tf_static"):           # no other topic's caches
+        for t in (TF, "sensor_msgs/msg/Image"):
+            k = topic_key(0, other, t)
+            assert not may(bridge.query + bridge.watch, f"{k}/@adv/**") and not may(bridge.sample_replies, k)
+    assert not may(bridge.query + bridge.watch, f"{topic_key(0, '/tf_static', 'std_msgs/msg/String')}/@adv/**")
+    assert not may(bridge.subscribe, token) and not may(bridge.query, key)   # the ROS 2 topic rules reach no @adv key
+    assert not any(r.sample_replies for r in A.ROLES.values() if r.name != "bridge")
+    rules = {r["id"]: r for r in bridge.rules()}
+    assert rules["bridge-sample-replies"] == {"id": "bridge-sample-replies", "permission": "allow", "flows": ["egress"],
+                                              "messages": ["reply"], "key_exprs": [A.TF_STATIC]}
 
 
 def test_the_development_credentials_are_the_marked_ones():
