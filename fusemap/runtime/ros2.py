@@ -181,6 +181,7 @@ class FrameAssembler:
     tf_static: dict = field(default_factory=dict)            # (parent, child) -> (t, q)
     dropped: int = 0                                         # colour images with no depth image in time
     child_frame: str = ""                                    # the first Odometry's child_frame_id
+    made: list = field(default_factory=list, repr=False)     # frames made before a refusal, for the next call
 
     # -- feeding --------------------------------------------------------------------------------
 
@@ -280,8 +281,17 @@ class FrameAssembler:
         return self._resolve()
 
     def _resolve(self) -> list[Frame]:
-        """The pending pairs whose pose is known, as frames (seq 0: the caller numbers them)."""
-        out = []
+        """The pending pairs whose pose is known, as frames (seq 0: the caller numbers them). A
+        pair refused on the way is popped and its refusal raised; the frames made before it are
+        kept and come out of the next call (the bridge's ``_rest`` makes it at once)."""
+        out, self.made = self.made, []
+        try:
+            return self._resolve_into(out)
+        except Refused:
+            self.made = out
+            raise
+
+    def _resolve_into(self, out: list) -> list[Frame]:
         while self.pending:
             c, depth = self.pending[0]
             if self.K is None:

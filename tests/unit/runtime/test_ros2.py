@@ -307,3 +307,35 @@ def test_a_pose_no_track_takes_is_refused_when_it_comes_and_kept_out():
     a.depth(image(1.5, MM, "16UC1"))
     (frame,) = a.pose(pose(2.0, 1.0))
     assert frame.T_map_cam[0, 3] == pytest.approx(0.5)
+
+
+def bridged(a, feed):
+    """``feed()``'s frames and refusals as the bridge takes them (services/ros2bridge ``_handle``
+    and ``_rest``: after a refusal, ``_resolve`` again until it refuses no more)."""
+    refused = []
+    try:
+        return feed(), refused
+    except Refused as e:
+        refused.append((e.topic, e.reason))
+    while True:
+        try:
+            return a._resolve(), refused
+        except Refused as e:
+            refused.append((e.topic, e.reason))
+
+
+def test_a_refusal_keeps_the_frames_made_before_it():
+    a = assembler(pose_type="pose_stamped")
+    a.camera_info(info())                                            # 8x6
+    a.pose(pose(1.0, 0.0))
+    a.colour(image(1.5, RGB, "rgb8"))
+    a.depth(image(1.5, MM, "16UC1"))
+    big = np.zeros((12, 16, 3), np.uint8)
+    a.colour(image(1.6, big, "rgb8"))
+    a.depth(image(1.6, np.full((12, 16), 1500, np.uint16), "16UC1"))
+    assert len(a.pending) == 2
+    frames, refused = bridged(a, lambda: a.pose(pose(2.0, 1.0)))
+    assert refused == [("/rgb", "image_size")]                       # once
+    assert [f.stamp for f in frames] == pytest.approx([1.5]) and not a.pending
+    frames, refused = bridged(a, lambda: a.pose(pose(3.0, 2.0)))        # nothing refused again, nothing left
+    assert frames == [] and refused == []
