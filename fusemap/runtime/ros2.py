@@ -28,7 +28,8 @@ composed with tf's chain from it to ``camera_frame`` (the colour images' ``heade
 empty), from /tf_static and /tf fed as the tf pose type's are: T_map_cam = T_map_base @
 T_base_cam, as the bag reader composes it. A frame waits until a pose at or after its stamp
 arrives, and until that chain connects (past :data:`CHAIN_WAIT` frames waiting, the oldest is
-refused: ``no_tf_chain``).
+refused: ``no_tf_chain``); past :data:`KEEP` frames waiting (a pose topic, a /tf edge, that
+stopped), the oldest is refused: ``no_pose``.
 Bad input raises :class:`Refused` naming the topic and the reason (the caller counts it): an
 unknown encoding, a depth image whose size differs from the colour's, no CameraInfo yet, a
 CameraInfo whose K is no camera matrix, a pose that cannot be interpolated, a tf chain from the
@@ -272,7 +273,12 @@ class FrameAssembler:
                                   f"depth image at {ds:.6f} is {depth.shape[1]}x{depth.shape[0]}, the colour "
                                   f"image it pairs with ({self.rgb_topic} at {c.stamp:.6f}) is "
                                   f"{c.rgb.shape[1]}x{c.rgb.shape[0]}; depth must be registered to colour")
+                old = self.pending.popleft() if len(self.pending) == KEEP else None
                 self.pending.append((c, depth))
+                if old is not None:                      # full: the oldest waiting goes, counted
+                    raise Refused(self.pose_topic, "no_pose",
+                                  f"{KEEP} frames wait for a pose at or after their stamp on {self.pose_topic} "
+                                  f"(or for a tf edge they need): the oldest, at {old[0].stamp:.6f}, is dropped")
             elif self.depths[-1][0] > c.stamp + self.max_difference:
                 self.colours.popleft()                   # no depth will come for it
                 self.dropped += 1

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("rosbags")
 
-from fusemap.runtime.ros2 import (CHAIN_WAIT, FrameAssembler, Refused, attachment, dds_type_name,  # noqa: E402
+from fusemap.runtime.ros2 import (CHAIN_WAIT, KEEP, FrameAssembler, Refused, attachment, dds_type_name,  # noqa: E402
                                   parse_attachment, topic_key, typestore)
 from tests.ros_messages import Messages, compressed_colour, compressed_depth  # noqa: E402
 
@@ -339,3 +339,18 @@ def test_a_refusal_keeps_the_frames_made_before_it():
     assert [f.stamp for f in frames] == pytest.approx([1.5]) and not a.pending
     frames, refused = bridged(a, lambda: a.pose(pose(3.0, 2.0)))        # nothing refused again, nothing left
     assert frames == [] and refused == []
+
+
+def test_frames_waiting_for_a_pose_past_keep_are_refused_not_dropped_silently():
+    a = assembler(pose_type="pose_stamped")                          # a pose topic that stopped
+    a.camera_info(info())
+    a.pose(pose(0.0, 0.0))
+    for k in range(KEEP):                                            # these wait for a pose after them
+        assert a.colour(image(1.0 + k, RGB, "rgb8")) + a.depth(image(1.0 + k, MM, "16UC1")) == []
+    a.colour(image(1.0 + KEEP, RGB, "rgb8"))
+    with pytest.raises(Refused) as e:
+        a.depth(image(1.0 + KEEP, MM, "16UC1"))
+    assert (e.value.topic, e.value.reason) == ("/pose", "no_pose") and "at 1.000000" in e.value.problem
+    assert len(a.pending) == KEEP and a.pending[0][0].stamp == 2.0 and a.pending[-1][0].stamp == 1.0 + KEEP
+    frames = a.pose(pose(100.0, 1.0))                                # the pose comes back: those kept go out
+    assert [f.stamp for f in frames] == pytest.approx([2.0 + k for k in range(KEEP)])
