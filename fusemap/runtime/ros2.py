@@ -53,6 +53,8 @@ from fusemap.types.frame import Frame
 
 TF = "tf2_msgs/msg/TFMessage"
 TF_TOPICS = ("/tf", "/tf_static")
+#: the topic a ``no_tf_chain`` refusal is labelled with: the chain's edges come on either of TF_TOPICS
+TF_CHAIN = "tf"
 #: what the pose topic carries, by the bridge's ``ros2_pose_type``
 POSE_TYPES = {"tf": TF, "pose_stamped": POSE_STAMPED, "odometry": ODOMETRY}
 #: what the colour and the depth topics carry, by the bridge's ``ros2_rgb_type`` and
@@ -404,7 +406,7 @@ class FrameAssembler:
                 return None
             why = (f"it has no frame {' or '.join(map(repr, missing))}" if missing else
                    f"{frame!r} reaches {' -> '.join(tree.up(frame))}, {camera!r} {' -> '.join(tree.up(camera))}")
-            raise Refused("/tf_static", "no_tf_chain",
+            raise Refused(TF_CHAIN, "no_tf_chain",
                           f"tf (/tf_static, /tf) never connects the pose's frame {frame!r} ({self.pose_topic}) to "
                           f"the camera's {camera!r} in {len(self.pending)} frames: {why}; its frames: "
                           f"{', '.join(sorted(known)) or 'none'}. The frame at {stamp:.6f} is dropped")

@@ -284,7 +284,7 @@ def test_a_pose_frame_tf_never_connects_to_the_camera_is_refused_naming_both():
     a.colour(image(1.0 + CHAIN_WAIT, RGB, "rgb8"))
     with pytest.raises(Refused) as e:
         a.depth(image(1.0 + CHAIN_WAIT, MM, "16UC1"))
-    assert (e.value.topic, e.value.reason) == ("/tf_static", "no_tf_chain")
+    assert (e.value.topic, e.value.reason) == ("tf", "no_tf_chain")          # /tf and /tf_static, not one
     assert "'base_link'" in e.value.problem and "'cam'" in e.value.problem and "at 1.000000" in e.value.problem
     assert len(a.pending) == CHAIN_WAIT                              # the oldest went, the rest wait
 
