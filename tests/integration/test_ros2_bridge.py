@@ -264,11 +264,12 @@ def test_the_bridge_role_gets_tf_static_from_the_robots_cache_through_the_shippe
                                 ("transport/auth/usrpwd", {"user": "robot", "password": "robot-password"})):
                 c.insert_json5(path, json.dumps(value))
             session = zenoh.open(c)
+            stack.callback(session.close)           # closed should open_router fail
         router = open_router([endpoint], config_file=str(tmp_path / "router.json5"), users_file=str(secrets / "users.txt"))
         stack.callback(router.close)
         if robot_joins == "before":
             session = robot_session(robot_config)
-        stack.callback(session.close)
+            stack.callback(session.close)
         robot = Robot(session, "odometry", base=True)
         robot.mount()
         bridge = Ros2BridgeService(bus=bridge_bus, instance="b1", ros2_job="job1", ros2_bridge_token="t" * 32,
