@@ -27,7 +27,9 @@ one beside the colour topic, ``<namespace>/camera_info``, is taken). Poses come 
 ``pose_topic`` names a tf topic, when ``camera_frame`` or ``world_frame`` is given (and
 ``pose_frame`` is not), or when the bag has /tf and no PoseStamped or Odometry topic.
 ``camera_frame`` defaults to the colour images' ``header.frame_id``, ``world_frame`` to the
-root of the tf tree above it.
+root of the tf tree above it. A bag with no pose source is refused, unless ``poses_required`` is
+False (the source service's ``options.poses: "odometry"``, which estimates the poses): then every
+frame's ``T_map_cam`` is the identity and ``metadata["poses"]`` is ``"none"``.
 
 Every stamp is the message's ``header.stamp`` (the bag's receive time where a header stamp is
 0). Colour and depth are paired as TUM's ``associate.py`` pairs them (:func:`associate`,
@@ -366,7 +368,7 @@ class RosbagSequence(Sequence):
     def __init__(self, path: str | Path, rgb_topic: str | None = None, depth_topic: str | None = None,
                  info_topic: str | None = None, pose_topic: str | None = None, camera_frame: str | None = None,
                  world_frame: str | None = None, pose_frame: str | None = None, max_difference: float = MAX_DIFFERENCE,
-                 name: str | None = None, class_list=CLASS_LIST, within=None):
+                 name: str | None = None, class_list=CLASS_LIST, poses_required: bool = True, within=None):
         from rosbags.highlevel import AnyReader  # lazy: rosbags, only the source service and the CLI read bags
 
         root = Path(path)
@@ -388,7 +390,7 @@ class RosbagSequence(Sequence):
         self._finalizer = weakref.finalize(self, _close_quietly, reader)
         try:
             self._open(root, rgb_topic, depth_topic, info_topic, pose_topic, camera_frame, world_frame,
-                       pose_frame, max_difference, name, class_list)
+                       pose_frame, max_difference, name, class_list, poses_required)
         except BaseException:
             self.close()
             raise
@@ -396,7 +398,7 @@ class RosbagSequence(Sequence):
     # -- opening --------------------------------------------------------------------------------
 
     def _open(self, root, rgb_topic, depth_topic, info_topic, pose_topic, camera_frame, world_frame,
-              pose_frame, max_difference, name, class_list):
+              pose_frame, max_difference, name, class_list, poses_required=True):
         self.bag = root
         self._firsts: dict[str, object] = {}
         with _bag_errors(root, "listing its topics"):
@@ -407,9 +409,11 @@ class RosbagSequence(Sequence):
             raise SequenceError(root, f"topic {rgb_topic} is both the colour and the depth topic: name the other "
                                       "one with rgb_topic or depth_topic")
         info_topic = self._pick_info(info_topic, rgb_topic)
-        pose_kind, pose_topics = self._pick_pose(pose_topic, camera_frame, world_frame, pose_frame)
-        self.topics = {"rgb": rgb_topic, "depth": depth_topic, "info": info_topic,
-                       "pose": ",".join(pose_topics)}
+        pose_kind, pose_topics = self._pick_pose(pose_topic, camera_frame, world_frame, pose_frame,
+                                                 poses_required)
+        self.topics = {"rgb": rgb_topic, "depth": depth_topic, "info": info_topic}
+        if pose_kind != "none":
+            self.topics["pose"] = ",".join(pose_topics)
         # a pose topic of another frame than the camera's (an Odometry's base_link): tf's edges to the camera
         mount = self._mount(pose_topics[0], rgb_topic, camera_frame, pose_frame) if pose_kind == "pose" else None
         mount_topics = [t for t in ("/tf", "/tf_static") if mount and t in self._of_type(TF_TYPES)]
@@ -483,7 +487,9 @@ class RosbagSequence(Sequence):
             raise SequenceError(root, f"no colour image on {rgb_topic} has a depth image on {depth_topic} "
                                       f"within {max_difference} s")
         stamps = rgb_stamps[[i for i, _ in pairs]]
-        if pose_kind == "tf":
+        if pose_kind == "none":                       # no poses: identity, for odometry to replace
+            T, valid, frames = np.tile(np.eye(4), (len(stamps), 1, 1)), np.ones(len(stamps), bool), {"poses": "none"}
+        elif pose_kind == "tf":
             T, valid, frames = self._tf_poses(tf_msgs, pose_topics, camera_frame, world_frame, rgb[pairs[0][0]],
                                               rgb_topic, stamps)
         else:
@@ -596,7 +602,8 @@ class RosbagSequence(Sequence):
         raise SequenceError(self.bag, f"several {CAMERA_INFO} topics ({', '.join(candidates)}) and none "
                                       f"is {beside}: name one with info_topic")
 
-    def _pick_pose(self, topic, camera_frame, world_frame, pose_frame) -> tuple[str, list[str]]:
+    def _pick_pose(self, topic, camera_frame, world_frame, pose_frame, required=True) -> tuple[str, list[str]]:
+        """("pose" or "tf", the topics), or ("none", []) for a bag with no pose source when not ``required``."""
         tf_topics = self._of_type(TF_TYPES)
         static = [t for t in tf_topics if t == "/tf_static"]
         if topic is not None:
@@ -625,8 +632,10 @@ class RosbagSequence(Sequence):
                                           "pose_topic")
         if dynamic:
             return "tf", [t for t in ("/tf", "/tf_static") if t in tf_topics]
+        if not required:
+            return "none", []
         raise SequenceError(self.bag, f"no pose source: no {POSE_STAMPED} or {ODOMETRY} topic and no /tf "
-                                      "(name one with pose_topic)")
+                                      "(name one with pose_topic; options.poses: \"odometry\" estimates them)")
 
     def _mount(self, pose_topic: str, rgb_topic: str, camera_frame, pose_frame) -> tuple[str, str] | None:
         """(the pose topic's frame, the camera's frame) where they differ, else None: the frame is

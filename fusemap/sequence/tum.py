@@ -16,6 +16,10 @@ ground-truth poses the same way, by the rgb stamp. Frames without a depth image 
 within the tolerance are dropped (counted in ``dropped``). Frames are in rgb-stamp order;
 ``seq`` is the position and ``stamp`` the rgb timestamp.
 
+Without groundtruth.txt the folder is refused, unless ``poses_required`` is False (the source
+service's ``options.poses: "odometry"``, which estimates the poses): then every associated pair
+is a frame, its ``T_map_cam`` the identity, and ``metadata["poses"]`` is ``"none"``.
+
 Intrinsics: ``intrinsics=K`` (3x3) wins; else ``camera=`` names one of :data:`TUM_CAMERAS`;
 else the camera is read off the folder name (``freiburg1``/``fr1``, ``freiburg2``/``fr2``,
 ``freiburg3``/``fr3``); else opening fails and asks for one. TUM's calibrated values are used
@@ -151,7 +155,7 @@ class TumSequence(Sequence):
 
     def __init__(self, path: str | Path, intrinsics=None, camera: str | None = None,
                  max_difference: float = MAX_DIFFERENCE, depth_scale: float = DEPTH_SCALE,
-                 name: str | None = None, class_list=CLASS_LIST, within=None):
+                 name: str | None = None, class_list=CLASS_LIST, poses_required: bool = True, within=None):
         root = Path(path)
         self.within = guard = as_within(within)
         guard.folder(root, "sequence folder")
@@ -162,16 +166,24 @@ class TumSequence(Sequence):
         rgb = read_list(guard.check(root / "rgb.txt", "rgb.txt"), 2)
         depth = read_list(guard.check(root / "depth.txt", "depth.txt"), 2)
         gt_path = guard.check(root / "groundtruth.txt", "groundtruth.txt")
-        gt = read_list(gt_path, 8)
+        posed = gt_path.is_file()
+        if not posed and poses_required:
+            raise SequenceError(gt_path, 'file is missing: the poses come from it (options.poses: "odometry" '
+                                         'estimates them)')
+        gt = read_list(gt_path, 8) if posed else None
         for what, items in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
-            if not items:
+            if items is not None and not items:
                 raise SequenceError(root / what, "lists nothing")
         pairs = associate([r[0] for r in rgb], [d[0] for d in depth], 0.0, max_difference)
-        with_pose = associate([rgb[i][0] for i, _ in pairs], [g[0] for g in gt], 0.0,
-                              max_difference)
+        if posed:
+            with_pose = associate([rgb[i][0] for i, _ in pairs], [g[0] for g in gt], 0.0,
+                                  max_difference)
+        else:                                          # no poses: identity, for odometry to replace
+            with_pose = [(k, None) for k in range(len(pairs))]
         if not with_pose:
             raise SequenceError(root, f"no rgb frame has both a depth image and a ground-truth "
-                                      f"pose within {max_difference} s")
+                                      f"pose within {max_difference} s" if posed else
+                                      f"no rgb frame has a depth image within {max_difference} s")
         self.dropped = len(rgb) - len(with_pose)
         self._stamps, self._rgb, self._depth, poses = [], [], [], []
         for k, g in with_pose:
@@ -180,6 +192,9 @@ class TumSequence(Sequence):
             self._rgb.append(member_path(root, rgb[i][1][0], root / "rgb.txt", rgb[i][2], "rgb"))
             self._depth.append(member_path(root, depth[j][1][0], root / "depth.txt", depth[j][2],
                                            "depth"))
+            if g is None:
+                poses.append(np.eye(4))
+                continue
             _, values, line = gt[g]
             try:
                 t, q = [float(v) for v in values[:3]], [float(v) for v in values[3:]]
@@ -193,8 +208,10 @@ class TumSequence(Sequence):
         require_files(self._depth, "depth image")
         self.depth_scale = float(depth_scale)
         first = read_gray16(self._depth[0], "depth")
-        super().__init__(root, name or folder, first.shape[1], first.shape[0], K, class_list,
-                         {"source": "tum", "camera": self.camera, "dropped": self.dropped})
+        metadata = {"source": "tum", "camera": self.camera, "dropped": self.dropped}
+        if not posed:
+            metadata["poses"] = "none"
+        super().__init__(root, name or folder, first.shape[1], first.shape[0], K, class_list, metadata)
 
     @staticmethod
     def _choose_intrinsics(root: Path, folder: str, K, camera: str | None):

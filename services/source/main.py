@@ -22,12 +22,15 @@ naming ``source``; the message states the cap and the variable.
 
 Poses and gravity (``docs/architecture.md`` "Poses", "Gravity"): a synthetic scene's reported
 poses drift with ``pose_noise: "odometry"``; ``poses: "odometry"`` replaces them by RGB-D
-odometry's; then ``gravity`` (``planes``, ``imu``, ``auto``) turns the map frame so that z is up,
-"up" estimated once per job (from 60 frames spread over the sequence; with odometry, its first
-60) before the first frame is sent, and kept, so that a re-send gives each frame the pose it
-had. ``imu`` is refused at once, naming ``options.gravity``, unless the sequence has TUM's
-``accelerometer.txt`` (checked inside the data root like its other files); a sequence whose
-depth gives no estimate fails the job with an error naming ``options.gravity``.
+odometry's (from the identity where the recording has none: a TUM folder without
+groundtruth.txt or a bag without a pose topic or tf is opened without poses only for such a job,
+and refused as ``bad_sequence`` otherwise); then ``gravity`` (``planes``, ``imu``, ``auto``)
+turns the map frame so that z is up, "up" estimated once per job (from 60 frames spread over
+the sequence; with odometry, its first 60) before the first frame is sent, and kept, so that a
+re-send gives each frame the pose it had. ``imu`` is refused at once, naming
+``options.gravity``, unless the sequence has TUM's ``accelerometer.txt`` (checked inside the
+data root like its other files); a sequence whose depth gives no estimate fails the job with an
+error naming ``options.gravity``.
 
 Then, on a thread of its own, the job's stream: the synthetic scene is rendered if it is not
 cached, then the frames (uint16-millimetre depth) are published on ``fusemap/jobs/{job}/frames``
@@ -75,11 +78,14 @@ import numpy as np
 from fusemap.jobs.options import GRAVITY, POSES, one_of
 from fusemap.runtime.bus import publish
 from fusemap.runtime.logs import log_event
-from fusemap.sequence import OutsideRoot, SequenceError, UnknownReaderOption, open_sequence
+from fusemap.sequence import (
+    SEQUENCE_FILE, OutsideRoot, SequenceError, UnknownReaderOption, detect_layout, open_sequence, reader_options,
+)
 from fusemap.sequence.gravity import (
     AlignedSequence, GravityError, UpEstimate, estimate_sequence_up, read_accelerometer,
 )
 from fusemap.sequence.odometry import OdometrySequence, ReposedSequence
+from fusemap.sequence.rosbag import METADATA_FILE
 from fusemap.sim.generate import GenerationCancelled, generate_sequence
 from fusemap.sim.pose_noise import POSE_NOISE
 from fusemap.sim.scenes import parse_scene
@@ -260,6 +266,11 @@ def job_gravity(seq, method: str, first: bool = False) -> UpEstimate:
         raise Refused("bad_sequence", "options.gravity", f"options.gravity {method!r}: {text}") from None
 
 
+def estimates_poses(request: SourceRequest) -> bool:
+    """The job's poses come from odometry (``options.poses: "odometry"``), not the recording."""
+    return request.options.get("poses", "recording") == "odometry"
+
+
 def with_poses(request: SourceRequest, seq, poses: list | None = None, gravity: UpEstimate | None = None):
     """The job's frames with the poses its options ask for: a synthetic scene's reported ones
     drifting (``pose_noise: "odometry"``), then, with ``poses: "odometry"``, RGB-D odometry's
@@ -271,15 +282,27 @@ def with_poses(request: SourceRequest, seq, poses: list | None = None, gravity: 
     if request.kind == "synthetic" and o.get("pose_noise", "none") != "none":
         world = World.build(request.source, o.get("seed", 0), o.get("time"))
         seq = ReposedSequence(seq, world.reported_trajectory(len(seq), o["pose_noise"]))
-    odometry = o.get("poses", "recording") == "odometry"
-    if odometry:
-        seq = ReposedSequence(seq, poses) if poses is not None and len(poses) == len(seq) else OdometrySequence(seq)
+    if estimates_poses(request):
+        # a recording without poses (opened so for this job): odometry's start at the identity
+        first = "identity" if getattr(seq, "metadata", {}).get("poses") == "none" else "recording"
+        seq = ReposedSequence(seq, poses) if poses is not None and len(poses) == len(seq) else \
+            OdometrySequence(seq, first_pose=first)
     method = o.get("gravity", "recording")
     if method != "recording":
         # odometry's poses are known in order: its first frames give the estimate
         seq = AlignedSequence(seq, gravity if gravity is not None else
                               job_gravity(seq, method, first=isinstance(seq, OdometrySequence)))
     return seq
+
+
+def poses_optional(path: Path) -> bool:
+    """Whether the reader of the sequence at ``path`` can open it without poses (``poses_required``:
+    TUM's, a bag's); False where its layout cannot be told (``open_sequence`` then says why)."""
+    root = path.parent if path.name in (SEQUENCE_FILE, METADATA_FILE) and path.is_file() else path
+    try:
+        return "poses_required" in reader_options(detect_layout(root))
+    except SequenceError:
+        return False
 
 
 def odometry_of(seq) -> OdometrySequence | None:
@@ -363,7 +386,7 @@ class SourceService(Service):
             stream.frames_total, _ = check_synthetic(request, self.max_pixels)
             return stream
         stream.path = self._resolve(request.source)
-        stream.sequence = self._open_sequence(stream.path, request.options.get("reader"))
+        stream.sequence = self._open_sequence(stream.path, request.options.get("reader"), estimates_poses(request))
         stream.frames_total = len(stream.sequence)
         check_pixels(stream.frames_total, stream.sequence.width, stream.sequence.height, self.max_pixels,
                      "source", request.source)
@@ -378,11 +401,15 @@ class SourceService(Service):
                               f"(use 'planes' or 'auto')")
         return stream
 
-    def _open_sequence(self, path: Path, reader: dict | None = None):
+    def _open_sequence(self, path: Path, reader: dict | None = None, without_poses: bool = False):
         """The sequence at ``path``, every file of it inside the data root, read with the job's
         reader options (``options.reader``: checked by the coordinator; ``intrinsics`` as
-        [fx, fy, cx, cy]); Refused otherwise, an option its layout does not take naming it."""
+        [fx, fy, cx, cy]); Refused otherwise, an option its layout does not take naming it.
+        ``without_poses`` (the job's ``options.poses`` is ``"odometry"``): a recording without
+        poses opens, at the identity, where its reader can open one so."""
         options = dict(reader or {})
+        if without_poses and poses_optional(path):
+            options["poses_required"] = False
         if "intrinsics" in options:
             fx, fy, cx, cy = (float(v) for v in options["intrinsics"])
             options["intrinsics"] = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
@@ -596,7 +623,8 @@ class SourceService(Service):
             path = self._synthetic(request, lambda: resend.cancel.is_set() or self.stopped.is_set())
             seq = open_sequence(path, within=self.data_root)
         else:
-            seq = self._open_sequence(self._resolve(request.source), request.options.get("reader"))
+            seq = self._open_sequence(self._resolve(request.source), request.options.get("reader"),
+                                      estimates_poses(request))
         return with_poses(request, seq, stream.poses, stream.gravity)
 
     def _run_resend(self, stream: Stream, resend: Resend) -> None:

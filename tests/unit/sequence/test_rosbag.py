@@ -548,6 +548,28 @@ def test_no_pose_source_is_refused(synthetic, tmp_path):
         open_sequence(one_frame_bag(tmp_path / "nopose.bag", seq, frames[0], pose=False))
 
 
+@pytest.mark.parametrize("ros", [1, 2])
+def test_a_bag_without_poses_opens_at_the_identity_when_poses_are_not_required(tum, tmp_path, ros):
+    """The TUM sample as a bag with no pose topic and no tf: refused naming options.poses;
+    with poses_required=False (options.poses "odometry") every frame at the identity."""
+    seq, frames = tum
+    bag = write_posed(tmp_path / ("noposes.bag" if ros == 1 else "noposes"), frames, seq.K, seq.width, seq.height,
+                      skip=("pose",))
+    with pytest.raises(SequenceError, match=r'no pose source.*options.poses: "odometry" estimates them'):
+        open_sequence(bag)
+    read = open_sequence(bag, poses_required=False)
+    assert (len(read), read.dropped, read.metadata["poses"]) == (5, 0, "none")
+    assert "pose" not in read.topics and "pose" not in read.metadata["topics"]
+    got = list(read)
+    assert all(np.array_equal(f.T_map_cam, np.eye(4)) for f in got)
+    same_frames(got, [dataclasses.replace(f, T_map_cam=np.eye(4)) for f in frames], depth_atol=0.0005)
+    # a bag with poses keeps them whatever poses_required says
+    posed = write_posed(tmp_path / "posed", frames[:2], seq.K, seq.width, seq.height)
+    with_poses = open_sequence(posed, poses_required=False)
+    assert "poses" not in with_poses.metadata
+    assert np.allclose(with_poses[1].T_map_cam, frames[1].T_map_cam, atol=1e-6)
+
+
 def test_a_tf_chain_that_never_connects_is_refused(synthetic, tmp_path):
     seq, frames = synthetic
     f = frames[0]

@@ -145,3 +145,28 @@ def test_no_association_is_an_error(tmp_path):
     (root / "groundtruth.txt").write_text(f"{T0 + 100:.4f} 0 0 0 0 0 0 1\n")
     with pytest.raises(SequenceError, match="no rgb frame"):
         open_sequence(root)
+
+
+def test_a_folder_without_groundtruth_is_refused_unless_poses_are_not_required(tmp_path):
+    """The TUM sample without groundtruth.txt: refused naming options.poses; with
+    poses_required=False (options.poses "odometry") every frame opens at the identity."""
+    import shutil
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[2] / "data" / "tum_freiburg1_rpy"
+    root = tmp_path / "tum_freiburg1_rpy"
+    shutil.copytree(sample, root)
+    (root / "groundtruth.txt").unlink()
+    with pytest.raises(SequenceError, match=r'groundtruth.txt: file is missing.*options.poses: "odometry"'):
+        open_sequence(root)
+    posed = TumSequence(sample)
+    seq = open_sequence(root, poses_required=False)
+    assert seq.metadata["poses"] == "none" and "poses" not in posed.metadata
+    assert (len(seq), seq.dropped) == (len(posed), posed.dropped) == (5, 0)   # every sample frame has a pose
+    frames = list(seq)
+    assert all(np.array_equal(f.T_map_cam, np.eye(4)) for f in frames)
+    by_stamp = {f.stamp: f for f in frames}
+    for f in posed:                                # the same images, only the poses are gone
+        assert np.array_equal(by_stamp[f.stamp].rgb, f.rgb) and np.array_equal(by_stamp[f.stamp].depth, f.depth)
+    # a folder that has groundtruth.txt keeps its poses whatever poses_required says
+    assert np.array_equal(open_sequence(sample, poses_required=False)[0].T_map_cam, posed[0].T_map_cam)
