@@ -47,8 +47,8 @@ DEPTH_RANGES = (4.0,)           # metres: a registration uses the depth up to ea
 AGREEMENT_DEPTH = (0.02, 0.02)  # a point agrees with the other image's depth within 2 cm + 2 % of it
 AGREEMENT_INTENSITY = 0.10      # ... and with its intensity (0..1) within this
 AGREEMENT_STEP = 4              # pixels between the points checked
-MAX_JUMP = 0.10                 # metres a registration may land from the constant-velocity prediction
-MAX_TURN = 20.0                 # degrees likewise: a registration further off is taken as failed
+MAX_JUMP = 0.5                  # metres a registration may land from the constant-velocity prediction (15 m/s at 30 frames/s)
+MAX_TURN = 45.0                 # degrees likewise: a registration further off is taken as failed
 ITERATIONS = (20, 10, 5)        # Gauss-Newton iterations per pyramid level, coarse last (Open3D's order: fine first)
 
 
