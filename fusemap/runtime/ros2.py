@@ -371,20 +371,33 @@ class FrameAssembler:
         return camera
 
     def _tf_at(self, c: _Colour):
-        for samples in self.tf.values():
-            if samples[-1][0] < c.stamp:
-                return None                              # an edge not yet known at this stamp
-        tree = self._tf_tree()
-        if tree is None:
-            return None
+        """T_world_camera along tf at the colour stamp; None: not yet known (the camera or the
+        world frame not yet in tf, an edge of the chain between them not yet at the stamp);
+        False: never will be. Only the chain's own /tf edges are waited for."""
+        tree = self._frames()
         camera = self._camera(c)
         if camera not in tree.frames():
             return None
         world = frame_name(self.world_frame) or tree.root(camera)
-        if world not in tree.frames():
+        if world not in tree.frames() or tree.root(world) != tree.root(camera):
             return None
-        T, valid = tree.chain(world, camera, [c.stamp])
+        chain = self._chain_edges(tree, world, camera, c.stamp)
+        if chain is None:
+            return None
+        T, valid = self._tf_tree(chain).chain(world, camera, [c.stamp])
         return check_pose(T[0]) if valid[0] else False
+
+    def _frames(self) -> TfTree:
+        """The frames tf has told of, as a tree (no pose read)."""
+        return TfTree(dict.fromkeys([*self.tf_static, *self.tf]), "tf")
+
+    def _chain_edges(self, tree: TfTree, a: str, b: str, stamp: float):
+        """The edges between frames ``a`` and ``b`` of one tree (under their common frame); None
+        while a /tf edge among them has not reached ``stamp``."""
+        chain = {(tree.parent[f], f) for f in set(tree.up(a)) ^ set(tree.up(b))}
+        if any(self.tf[edge][-1][0] < stamp for edge in chain if edge in self.tf):
+            return None
+        return chain
 
     def _mount(self, c: _Colour) -> tuple[str, str] | None:
         """(the pose's frame, the camera's) where they differ, else None (the pose is the camera's)."""
@@ -398,7 +411,7 @@ class FrameAssembler:
         """T_frame_camera at ``stamp`` along tf; None: not yet known (the chain not yet connected, an
         edge on it not yet at ``stamp``); False: never will be. Past :data:`CHAIN_WAIT` frames
         waiting for it to connect, the oldest is refused."""
-        tree = TfTree(dict.fromkeys([*self.tf_static, *self.tf]), "tf")   # the frames alone, no pose read
+        tree = self._frames()
         known = tree.frames()
         missing = [f for f in (frame, camera) if f not in known]
         if missing or tree.root(frame) != tree.root(camera):
@@ -410,8 +423,8 @@ class FrameAssembler:
                           f"tf (/tf_static, /tf) never connects the pose's frame {frame!r} ({self.pose_topic}) to "
                           f"the camera's {camera!r} in {len(self.pending)} frames: {why}; its frames: "
                           f"{', '.join(sorted(known)) or 'none'}. The frame at {stamp:.6f} is dropped")
-        chain = {(tree.parent[f], f) for f in set(tree.up(frame)) ^ set(tree.up(camera))}   # under their common frame
-        if any(self.tf[edge][-1][0] < stamp for edge in chain if edge in self.tf):
+        chain = self._chain_edges(tree, frame, camera, stamp)
+        if chain is None:
             return None                                  # an edge of the chain not yet known at this stamp
         T, valid = self._tf_tree(chain).chain(frame, camera, [stamp])
         return T[0] if valid[0] else False

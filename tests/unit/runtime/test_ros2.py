@@ -354,3 +354,17 @@ def test_frames_waiting_for_a_pose_past_keep_are_refused_not_dropped_silently():
     assert len(a.pending) == KEEP and a.pending[0][0].stamp == 2.0 and a.pending[-1][0].stamp == 1.0 + KEEP
     frames = a.pose(pose(100.0, 1.0))                                # the pose comes back: those kept go out
     assert [f.stamp for f in frames] == pytest.approx([2.0 + k for k in range(KEEP)])
+
+
+def test_the_tf_pose_waits_only_for_its_own_chains_edges():
+    # a /tf edge off the camera's chain (a gripper that stopped publishing) holds no frame back:
+    # only map -> base -> cam is waited for
+    a = assembler(pose_type="tf", pose_topic="/tf", world_frame="map")
+    a.camera_info(info())
+    a.pose(tf(0.0, "base", "cam", 0.25), "/tf_static")
+    a.pose(tf(0.0, "map", "gripper", 0.0), "/tf")          # never again
+    a.pose(tf(1.0, "map", "base", 0.0), "/tf")
+    a.colour(image(1.5, RGB, "rgb8"))
+    assert a.depth(image(1.5, MM, "16UC1")) == []          # its chain's /tf edge is not yet at 1.5
+    (frame,) = a.pose(tf(2.0, "map", "base", 1.0), "/tf")
+    assert frame.T_map_cam[0, 3] == pytest.approx(0.75)
