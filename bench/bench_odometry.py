@@ -8,6 +8,7 @@ the odometry-corrected poses.
     python bench/bench_odometry.py [--sequence /work/data/rgbd_dataset_freiburg1_rpy] [--first-half]
                                    [--step 1] [--split test] [--scenes miniroom:5 ...] [--frames 60]
                                    [--dense 16] [--size 320x240] [--no-omq] [--no-tum]
+                                   [--depth-ranges 4 8]
 
 TUM: every ``--step``-th frame of the whole sequence (``--first-half``: the first half, where
 parameters are chosen). Synthetic: each scene's loop rendered at ``--dense`` times ``--frames``
@@ -89,7 +90,7 @@ def evo_numbers(est, gt, stamps):
 def run_tum(args) -> None:
     seq = open_sequence(args.sequence)
     n = len(seq) // 2 if args.first_half else len(seq)
-    track = RgbdOdometry()
+    track = RgbdOdometry(**args.odometry)
     est, gt, stamps = [], [], []
     t0 = time.perf_counter()
     for i in range(0, n, args.step):
@@ -120,7 +121,7 @@ def run_scene(args, scene: str, pipe) -> dict:
     poses, stamps = world.trajectory(dense)
     noisy = world.reported_trajectory(dense, "odometry")
     K = world.intrinsics(args.width, args.height)
-    track = RgbdOdometry()
+    track = RgbdOdometry(**args.odometry)
     est, mapped = [], {"true": [], "noisy": [], "odometry": []}
     for i in range(dense):
         out = world.render(poses[i], args.width, args.height, i)
@@ -156,7 +157,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-omq", action="store_true")
     ap.add_argument("--no-tum", action="store_true")
     ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--depth-ranges", type=float, nargs="+", default=None,
+                    help="the odometry's depth ranges in metres (default: fusemap.sequence.odometry.DEPTH_RANGES)")
     args = ap.parse_args(argv)
+    args.odometry = {} if args.depth_ranges is None else {"depth_ranges": tuple(args.depth_ranges)}
     args.width, args.height = parse_size(args.size)
     print(f"machine: {describe()}")
     if not args.no_tum:

@@ -17,8 +17,10 @@ accumulate (each frame is one registration from a keyframe), and a camera that c
 where it was registers against the keyframe it made there, so the drift grows with the ground
 covered rather than with the frames. The last ``keyframes_kept`` keyframes are kept (the least
 recently used goes). A registration landing further than ``max_jump`` / ``max_turn`` from the
-prediction is not believed; then the last keyframe used, then the previous frame are tried, and
-when all fail the frame keeps the prediction (``lost`` counts them).
+prediction, or one the two images agree with less than with the prediction it started from
+(:func:`agreement`, by more than ``agreement_slack``: it slid off into a wrong minimum), is not
+believed; then the last keyframe used, then the previous frame are tried, and when all fail the
+frame keeps the prediction (``lost`` counts them).
 
 The first frame's pose is the recording's when it has one (the map stays in the recording's
 frame), else identity (``first_pose="identity"``). The class is a streaming wrapper: it holds
@@ -43,9 +45,10 @@ KEYFRAMES_KEPT = 32             # keyframes kept to return to (about 2.4 MB each
 METRES_PER_DEGREE = 0.01        # how a keyframe's distance from the prediction weighs turning against moving
 MIN_INLIER_SHARE = 0.30         # pixels of the frame with a correspondence in the keyframe, below which it becomes one
 DEPTH_DIFF_MAX = 0.07           # metres: a correspondence's depths may differ by this much
-DEPTH_RANGES = (4.0,)           # metres: a registration uses the depth up to each (with several, the one the images agree with more is kept)
+DEPTH_RANGES = (8.0,)           # metres: a registration uses the depth up to each (with several, the one the images agree with more is kept)
 AGREEMENT_DEPTH = (0.02, 0.02)  # a point agrees with the other image's depth within 2 cm + 2 % of it
 AGREEMENT_INTENSITY = 0.10      # ... and with its intensity (0..1) within this
+AGREEMENT_SLACK = 0.02          # a registration the images agree with less than with its start, by more than this, failed
 AGREEMENT_STEP = 4              # pixels between the points checked
 MAX_JUMP = 0.5                  # metres a registration may land from the constant-velocity prediction (15 m/s at 30 frames/s)
 MAX_TURN = 45.0                 # degrees likewise: a registration further off is taken as failed
@@ -86,7 +89,7 @@ class RgbdOdometry:
                  keyframe_rotation: float = KEYFRAME_ROTATION, min_inlier_share: float = MIN_INLIER_SHARE,
                  depth_diff_max: float = DEPTH_DIFF_MAX, depth_ranges: tuple[float, ...] = DEPTH_RANGES,
                  iterations: tuple[int, ...] = ITERATIONS, keyframes_kept: int = KEYFRAMES_KEPT,
-                 max_jump: float = MAX_JUMP, max_turn: float = MAX_TURN):
+                 max_jump: float = MAX_JUMP, max_turn: float = MAX_TURN, agreement_slack: float = AGREEMENT_SLACK):
         if first_pose not in ("recording", "identity"):
             raise ValueError(f"first_pose must be 'recording' or 'identity', got {first_pose!r}")
         if int(keyframes_kept) < 1:
@@ -97,6 +100,7 @@ class RgbdOdometry:
         self.min_inlier_share = float(min_inlier_share)
         self.keyframes_kept = int(keyframes_kept)
         self.max_jump, self.max_turn = float(max_jump), np.radians(float(max_turn))
+        self.agreement_slack = float(agreement_slack)
         if not depth_ranges or min(depth_ranges) <= 0:
             raise ValueError(f"depth_ranges must be positive metres, got {depth_ranges!r}")
         self.depth_max = float(max(depth_ranges))
@@ -171,21 +175,22 @@ class RgbdOdometry:
         """(success, T_target_source, share of the source's pixels with a correspondence): run
         once per depth range, the result the two images agree with most kept
         (:func:`agreement`); a result further than ``max_jump`` / ``max_turn`` from ``init``
-        (the prediction) failed."""
+        (the prediction), or agreed with by ``agreement_slack`` less than ``init``, failed."""
         best = None
         for option in self.options:
             ok, T, info = o3d.pipelines.odometry.compute_rgbd_odometry(
                 source, target, intrinsic, np.asarray(init, np.float64), self.jacobian, option)
             if not ok or not np.all(np.isfinite(T)):
                 continue
-            score = agreement(source, target, T, self._K) if len(self.options) > 1 else 1.0
+            score = agreement(source, target, T, self._K)
             if best is None or score > best[0]:
                 best = (score, np.asarray(T, np.float64), info)
         if best is None:
             return False, np.eye(4), 0.0
-        _, T, info = best
+        score, T, info = best
         off = invert_pose(init) @ T
-        if np.linalg.norm(off[:3, 3]) > self.max_jump or rotation_angle(off) > self.max_turn:
+        if (np.linalg.norm(off[:3, 3]) > self.max_jump or rotation_angle(off) > self.max_turn
+                or score < agreement(source, target, np.asarray(init, np.float64), self._K) - self.agreement_slack):
             self.rejected += 1
             return False, np.eye(4), 0.0
         # the information matrix's translation block scales with the correspondences used

@@ -149,3 +149,29 @@ def test_agreement_prefers_the_true_registration():
     assert agreement(rb, ra, true, a.K) == agreement(rb, ra, true, a.K)
     with pytest.raises(ValueError, match="depth_ranges"):
         RgbdOdometry(depth_ranges=())
+
+
+def test_a_registration_the_images_agree_with_less_than_its_start_failed():
+    # the check that keeps a registration from sliding off (on our validation rooms it took the
+    # whole-loop ATE from metres to centimetres, docs/architecture.md "Poses"): a result is kept
+    # only when the two images agree with it at least about as well as with where it started
+    from fusemap.ops.geometry import invert_pose
+    from fusemap.sequence.odometry import agreement
+    a, b = synthetic_frames(n=2, dense=960, size=(320, 240))
+    track = RgbdOdometry()
+    track.track(a)                                             # sets the camera
+    ra, rb = track._rgbd(a), track._rgbd(b)
+    intrinsic = track._camera(b)
+    true = invert_pose(a.T_map_cam) @ b.T_map_cam
+    off = true.copy()
+    off[:3, 3] += (0.06, 0.0, 0.0)                             # started 6 cm off: it comes back, and the images agree more
+    ok, T, share = track._register(rb, ra, intrinsic, off)
+    assert ok and share > 0.3 and np.linalg.norm(T[:3, 3] - true[:3, 3]) < 0.005
+    assert agreement(rb, ra, T, a.K) > agreement(rb, ra, off, a.K) + 0.05
+    # the same registration held to agree by 0.5 more than its start (never possible from the
+    # truth) is refused and counted
+    strict = RgbdOdometry(agreement_slack=-0.5)
+    strict.track(a)
+    ok, T, share = strict._register(rb, ra, strict._camera(b), true)
+    assert not ok and share == 0.0 and strict.rejected == 1
+    assert track._register(rb, ra, intrinsic, true)[0]       # from the truth, the default keeps it
