@@ -8,17 +8,24 @@ the odometry-corrected poses.
     python bench/bench_odometry.py [--sequence /work/data/rgbd_dataset_freiburg1_rpy] [--first-half]
                                    [--step 1] [--split test] [--scenes miniroom:5 ...] [--frames 60]
                                    [--dense 16] [--size 320x240] [--no-omq] [--no-tum]
-                                   [--depth-ranges 4 8]
+                                   [--set depth_ranges=[4,8] --set agreement_slack=0.05 ...]
+                                   [--cache DIR]
 
 TUM: every ``--step``-th frame of the whole sequence (``--first-half``: the first half, where
 parameters are chosen). Synthetic: each scene's loop rendered at ``--dense`` times ``--frames``
 frames for the odometry (it needs small steps), every ``--dense``-th frame mapped (day).
 Choose nothing on the test split (variation 5) or the second half of fr1_rpy.
+
+``--set NAME=VALUE`` passes a setting to :class:`RgbdOdometry` (the value read as JSON).
+``--cache DIR`` keeps each synthetic scene's rendered loop there (its colour and depth images,
+about 0.5 GB a scene at 320x240 and 960 frames) and reads it back on the next run, so comparing
+odometry settings with ``--no-omq`` costs the odometry alone (about 100 s a scene on two cores).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -115,6 +122,41 @@ def run_tum(args) -> None:
     print("  evo: " + ("not installed" if ev is None else f"ATE RMSE {ev[0]:.4f} m, RPE (1 s) {ev[1]:.4f} m"))
 
 
+def rendered_loop(world: World, scene: str, poses, args):
+    """The images of the loop's ``poses``: (i, rgb, depth, instance, semantic) a frame, rendered,
+    or read from ``args.cache`` when that holds this scene at this size and frame count (and
+    written there after rendering)."""
+    n = len(poses)
+    folder = None if args.cache is None else args.cache / f"{scene.replace(':', '_')}_{args.width}x{args.height}_{n}"
+    if folder is not None and (folder / "done").exists():
+        rgb, depth = np.load(folder / "rgb.npy", mmap_mode="r"), np.load(folder / "depth.npy", mmap_mode="r")
+        instance, semantic = np.load(folder / "instance.npy"), np.load(folder / "semantic.npy")
+        for i in range(n):
+            mapped = i // args.dense if i % args.dense == 0 else None
+            yield (i, np.array(rgb[i]), np.array(depth[i]), None if mapped is None else instance[mapped],
+                   None if mapped is None else semantic[mapped])
+        return
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        rgb = np.lib.format.open_memmap(folder / "rgb.npy", "w+", np.uint8, (n, args.height, args.width, 3))
+        depth = np.lib.format.open_memmap(folder / "depth.npy", "w+", np.float32, (n, args.height, args.width))
+        instance, semantic = [], []
+    for i in range(n):
+        out = world.render(poses[i], args.width, args.height, i)
+        if folder is not None:
+            rgb[i], depth[i] = out.rgb, out.depth
+            if i % args.dense == 0:
+                instance.append(out.instance)
+                semantic.append(out.semantic)
+        yield i, out.rgb, out.depth, out.instance, out.semantic
+    if folder is not None:
+        rgb.flush()
+        depth.flush()
+        np.save(folder / "instance.npy", np.array(instance))
+        np.save(folder / "semantic.npy", np.array(semantic))
+        (folder / "done").touch()
+
+
 def run_scene(args, scene: str, pipe) -> dict:
     world = World.build(scene, 0, "day")
     dense = args.frames * args.dense
@@ -123,10 +165,9 @@ def run_scene(args, scene: str, pipe) -> dict:
     K = world.intrinsics(args.width, args.height)
     track = RgbdOdometry(**args.odometry)
     est, mapped = [], {"true": [], "noisy": [], "odometry": []}
-    for i in range(dense):
-        out = world.render(poses[i], args.width, args.height, i)
-        f = Frame(seq=i, stamp=float(stamps[i]), rgb=out.rgb, depth=out.depth, K=K, T_map_cam=noisy[i],
-                  instance=out.instance, semantic=out.semantic)
+    for i, rgb, depth, instance, semantic in rendered_loop(world, scene, poses, args):
+        f = Frame(seq=i, stamp=float(stamps[i]), rgb=rgb, depth=depth, K=K, T_map_cam=noisy[i],
+                  instance=instance, semantic=semantic)
         est.append(track.track(f))                      # corrects the noisy recording from its first pose on
         if i % args.dense == 0:
             for name, T in (("true", poses[i]), ("noisy", noisy[i]), ("odometry", est[-1])):
@@ -144,6 +185,18 @@ def run_scene(args, scene: str, pipe) -> dict:
     return row
 
 
+def odometry_setting(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of ``--set``: (name, the value read as JSON, a list as a tuple)."""
+    name, sep, value = text.partition("=")
+    if not sep or not name.isidentifier():
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=VALUE")
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not JSON (a number, or a list such as [4,8])") from None
+    return name, tuple(parsed) if isinstance(parsed, list) else parsed
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequence", type=Path, default=TUM_DEFAULT)
@@ -157,10 +210,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-omq", action="store_true")
     ap.add_argument("--no-tum", action="store_true")
     ap.add_argument("--no-synthetic", action="store_true")
-    ap.add_argument("--depth-ranges", type=float, nargs="+", default=None,
-                    help="the odometry's depth ranges in metres (default: fusemap.sequence.odometry.DEPTH_RANGES)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", type=odometry_setting,
+                    help="a setting of RgbdOdometry, the value as JSON (depth_ranges=[4,8], agreement_slack=0.05)")
+    ap.add_argument("--cache", type=Path, default=None, help="keep the synthetic scenes' rendered loops here")
     args = ap.parse_args(argv)
-    args.odometry = {} if args.depth_ranges is None else {"depth_ranges": tuple(args.depth_ranges)}
+    args.odometry = dict(args.set)
+    try:
+        RgbdOdometry(**args.odometry)
+    except (TypeError, ValueError) as e:
+        ap.error(f"--set: {e}")
     args.width, args.height = parse_size(args.size)
     print(f"machine: {describe()}")
     if not args.no_tum:
