@@ -3,19 +3,23 @@
 Sessions run on the execution providers given to :func:`load_session`, or else on the process's
 default (:func:`set_default_providers`; the CPU unless a service sets another: the 2D worker
 sets its ``FUSEMAP_DETECTOR2D_PROVIDERS``). Providers are onnxruntime's names, in order of
-preference (``CUDAExecutionProvider``, ``CPUExecutionProvider``); each must be available in the
-onnxruntime installed (CUDA needs the ``onnxruntime-gpu`` package and a GPU), and a session that
-cannot use the first one is refused rather than left to fall back to the CPU unnoticed.
+preference (``CUDAExecutionProvider,CPUExecutionProvider``; CUDA needs the ``onnxruntime-gpu``
+package and a GPU). A preferred provider that this onnxruntime lacks, or that a session could not
+start (its CUDA libraries failed to load), falls back to the next one named, with one WARNING
+log line naming both (``provider_fallback``); when none of those named can run, the providers
+are refused (:class:`ProviderError`): ``CUDAExecutionProvider`` alone means the GPU or nothing.
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Iterable
 
 import onnxruntime as ort
 
 CPU = "CPUExecutionProvider"
+log = logging.getLogger("fusemap.models")
 _default_providers: tuple[str, ...] = (CPU,)
 
 
@@ -53,17 +57,42 @@ def check_providers(providers: str | Iterable[str]) -> tuple[str, ...]:
     available = ort.get_available_providers()
     missing = [n for n in names if n not in available]
     if missing:
-        hint = " (CUDA needs the onnxruntime-gpu package in place of onnxruntime)" if any("CUDA" in n or "Tensorrt" in n for n in missing) else ""
         raise ProviderError(f"execution provider {', '.join(missing)} not available in onnxruntime "
-                            f"{ort.__version__}, which has {', '.join(available)}{hint}")
+                            f"{ort.__version__}, which has {', '.join(available)}{_hint(missing)}")
     return names
 
 
+def usable_providers(providers: str | Iterable[str]) -> tuple[str, ...]:
+    """The providers of ``providers`` this onnxruntime has, in their order: a preferred one it
+    lacks is left out with a WARNING line naming it and what runs instead; none left is the
+    :class:`ProviderError` of :func:`check_providers`."""
+    names = parse_providers(providers)
+    available = ort.get_available_providers()
+    usable = tuple(n for n in names if n in available)
+    if not usable:
+        check_providers(names)                       # raises, naming what is missing
+    missing = list(names[:names.index(usable[0])])      # preferred to the first that runs
+    if missing:
+        _fallback(f"execution provider {', '.join(missing)} not available in onnxruntime {ort.__version__}"
+                  + _hint(missing), missing, usable[0])
+    return usable
+
+
+def _hint(names) -> str:
+    return " (CUDA needs the onnxruntime-gpu package in place of onnxruntime)" if any(
+        "CUDA" in n or "Tensorrt" in n for n in names) else ""
+
+
+def _fallback(problem: str, preferred, running: str) -> None:
+    log.warning(f"{problem}: running on {running}",
+                extra={"fields": {"event": "provider_fallback", "preferred": list(preferred), "running": running}})
+
+
 def set_default_providers(providers: str | Iterable[str]) -> tuple[str, ...]:
-    """Make ``providers`` (checked by :func:`check_providers`) the default of every later
-    :func:`load_session` of this process; returns them."""
+    """Make ``providers`` (those of them this onnxruntime has, :func:`usable_providers`) the
+    default of every later :func:`load_session` of this process; returns them."""
     global _default_providers
-    _default_providers = check_providers(providers)
+    _default_providers = usable_providers(providers)
     return _default_providers
 
 
@@ -77,10 +106,11 @@ def load_session(path, threads: int = 1, inputs: dict[str, int] | None = None,
     (default: :func:`default_providers`, the CPU unless the process set others).
 
     ``inputs`` maps the input names the caller needs to their rank; a model without them is
-    refused as the wrong kind of model. Providers that are not available raise
-    :class:`ProviderError`, and so does a session that could not take the first one.
+    refused as the wrong kind of model. A provider that is not available, or that the session
+    could not start, falls back to the next one named (a WARNING line); :class:`ProviderError`
+    when none of them runs.
     """
-    chosen = check_providers(providers if providers is not None else _default_providers)
+    chosen = usable_providers(providers if providers is not None else _default_providers)
     p = Path(path)
     if not p.is_file():
         raise ModelError(p, "no such model file")
@@ -95,9 +125,13 @@ def load_session(path, threads: int = 1, inputs: dict[str, int] | None = None,
     except Exception as e:  # onnxruntime raises its own exception types for unreadable files
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ModelError(p, f"not a loadable ONNX model ({first})") from None
-    if session.get_providers()[:1] != [chosen[0]]:   # e.g. CUDA listed but its libraries failed to load
-        raise ProviderError(f"{p}: onnxruntime could not start {chosen[0]}; the session has "
-                            f"{', '.join(session.get_providers())}")
+    running = session.get_providers()[:1]
+    if running != [chosen[0]]:                      # e.g. CUDA listed but its libraries failed to load
+        if not running or running[0] not in chosen:
+            raise ProviderError(f"{p}: onnxruntime could not start {', '.join(chosen)}; the session has "
+                                f"{', '.join(session.get_providers())}")
+        _fallback(f"{p}: onnxruntime could not start {', '.join(chosen[:chosen.index(running[0])])}",
+                  chosen[:chosen.index(running[0])], running[0])
     if inputs:
         have = {i.name: len(i.shape) for i in session.get_inputs()}
         for name, rank in inputs.items():

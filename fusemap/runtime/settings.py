@@ -111,7 +111,9 @@ class Detector2DSettings(DetectorSettings):
         "CPUExecutionProvider",
         description="comma-separated onnxruntime execution providers of the 2D model, in order of preference: "
                     "`CUDAExecutionProvider,CPUExecutionProvider` on an NVIDIA GPU (needs the onnxruntime-gpu "
-                    "package); each must be available, and the first must start, or the worker stops")
+                    "package); one that cannot run (not in the installed onnxruntime, or its libraries fail to load) "
+                    "falls back to the next one named with a WARNING line (`provider_fallback`), and when none "
+                    "can the worker stops")
 
     @field_validator("detector2d_providers")
     @classmethod

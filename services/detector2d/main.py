@@ -7,7 +7,8 @@ Frames on ``fusemap/workers/detector2d/{worker}/infer`` with Detections2D, or wi
 reply naming what is wrong with the frame. Settings (:class:`fusemap.runtime.settings.Detector2DSettings`):
 the model (``instance2d``, ours, or ``maskrcnn``, a user's torchvision export), its file, threads,
 and onnxruntime's execution providers (``FUSEMAP_DETECTOR2D_PROVIDERS``: the CPU by default, CUDA
-on a GPU node; a provider this onnxruntime lacks stops the worker at start, naming the variable).
+on a GPU node; a preferred provider this onnxruntime lacks falls back to the next one named with a
+WARNING line, and when none of them can run the worker stops at start, naming the variable).
 """
 
 from __future__ import annotations

@@ -1,8 +1,11 @@
 """onnxruntime's execution providers as a setting: the CPU by default, any provider named by
 FUSEMAP_DETECTOR2D_PROVIDERS, checked for form when the settings are read and for availability
-when the 2D worker starts, and used by every session the worker's model opens."""
+when the 2D worker starts (a preferred one missing falls back to the next with a log line, none
+able to run stops the worker), and used by every session the worker's model opens."""
 
 from __future__ import annotations
+
+import logging
 
 import pytest
 
@@ -44,17 +47,34 @@ def test_sessions_run_on_the_cpu_by_default_and_on_the_providers_given():
     assert load_session(MODEL, providers="CPUExecutionProvider").get_providers() == [CPU]
 
 
-def test_a_provider_this_onnxruntime_lacks_is_refused_not_left_to_fall_back():
+def test_a_preferred_provider_this_onnxruntime_lacks_falls_back_to_the_next_with_a_log_line(caplog):
+    import onnxruntime as ort
+
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has CUDA")
+    with caplog.at_level(logging.WARNING, logger="fusemap.models"):
+        session = load_session(MODEL, providers="CUDAExecutionProvider,CPUExecutionProvider")
+    assert session.get_providers() == [CPU]
+    [line] = [r for r in caplog.records if r.name == "fusemap.models"]
+    assert "CUDAExecutionProvider not available" in line.getMessage() and "onnxruntime-gpu" in line.getMessage()
+    assert line.getMessage().endswith("running on CPUExecutionProvider")
+    assert line.fields == {"event": "provider_fallback", "preferred": ["CUDAExecutionProvider"], "running": CPU}
+    assert ort_.set_default_providers(["CUDAExecutionProvider", CPU]) == (CPU,)
+    assert load_session(MODEL).get_providers() == [CPU]
+    # check_providers stays strict: every one named must be there
+    with pytest.raises(ProviderError, match="CUDAExecutionProvider not available.*onnxruntime-gpu"):
+        check_providers("CUDAExecutionProvider,CPUExecutionProvider")
+
+
+def test_with_none_of_the_named_providers_able_to_run_they_are_refused():
     import onnxruntime as ort
 
     if "CUDAExecutionProvider" in ort.get_available_providers():
         pytest.skip("this onnxruntime has CUDA")
     with pytest.raises(ProviderError, match="CUDAExecutionProvider not available.*onnxruntime-gpu"):
-        check_providers("CUDAExecutionProvider,CPUExecutionProvider")
-    with pytest.raises(ProviderError, match="not available"):
         load_session(MODEL, providers=["CUDAExecutionProvider"])
-    with pytest.raises(ProviderError):
-        ort_.set_default_providers(["CUDAExecutionProvider"])
+    with pytest.raises(ProviderError, match="not available"):
+        ort_.set_default_providers(["CUDAExecutionProvider", "TensorrtExecutionProvider"])
     assert ort_.default_providers() == (CPU,)            # unchanged by the refusal
 
 
@@ -75,13 +95,13 @@ def test_the_process_default_reaches_sessions_opened_without_providers(monkeypat
     assert parse_providers(["A1ExecutionProvider", "", "CPUExecutionProvider"]) == ("A1ExecutionProvider", CPU)
 
 
-def test_the_2d_worker_stops_at_start_on_a_provider_it_cannot_use():
+def test_the_2d_worker_stops_at_start_when_none_of_its_providers_can_run():
     import onnxruntime as ort
     from services.detector2d.main import Detector2DService
 
     if "CUDAExecutionProvider" in ort.get_available_providers():
         pytest.skip("this onnxruntime has CUDA")
-    s = load(Detector2DSettings, detector2d_providers="CUDAExecutionProvider,CPUExecutionProvider")
-    with pytest.raises(SettingsError, match=r"FUSEMAP_DETECTOR2D_PROVIDERS='CUDAExecutionProvider,CPUExecutionProvider'.*"
+    s = load(Detector2DSettings, detector2d_providers="CUDAExecutionProvider")
+    with pytest.raises(SettingsError, match=r"FUSEMAP_DETECTOR2D_PROVIDERS='CUDAExecutionProvider'.*"
                                             r"not available"):
         Detector2DService(s)                          # before it loads a model or opens a session
