@@ -6,12 +6,13 @@ script runs longer ones: ``.venv/bin/python bench/api_fuzz.py --max-examples 500
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("schemathesis")
+
+from tests import bench_scripts  # noqa: E402
 
 SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "api_fuzz.py"
 MAX_EXAMPLES = 200
@@ -22,10 +23,7 @@ KNOWN: dict[tuple[str, str], str] = {}
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("api_fuzz", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return bench_scripts.load_script(SCRIPT, "api_fuzz")
 
 
 @pytest.mark.slow

@@ -1,17 +1,12 @@
 """bench/bench_modes.py end to end on one tiny scene with the 2D oracle (no model to load)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "bench_modes.py"
+from tests.bench_scripts import load_bench
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("bench_modes", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("bench_modes")
 
 
 def test_oracle_breakdown_and_json(tmp_path, capsys):

@@ -2,22 +2,16 @@
 rendering) and ``--set`` (the odometry's settings from the command line, refused when wrong)."""
 
 import argparse
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fusemap.sim.world import World
-
-SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "bench_odometry.py"
+from tests.bench_scripts import load_bench
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("bench_odometry", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("bench_odometry")
 
 
 def test_a_cached_loop_is_read_back_exactly_without_rendering(tmp_path, monkeypatch):

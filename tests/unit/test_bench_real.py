@@ -1,7 +1,6 @@
 """bench/bench_real.py end to end on the committed TUM RGB-D sample (five real frames of
 freiburg1_rpy) against the hand-built ground truth of that desk, and the ground truth itself."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,18 +9,15 @@ import numpy as np
 from fusemap.eval import evaluate
 from fusemap.eval.formats import load_ground_truth
 from fusemap.sequence import open_sequence
+from tests.bench_scripts import load_bench
 
 REPO = Path(__file__).resolve().parents[2]
-SCRIPT = REPO / "bench" / "bench_real.py"
 SAMPLE = REPO / "tests" / "data" / "tum_freiburg1_rpy"
 GROUND_TRUTH = REPO / "bench" / "real" / "fr1_rpy_ground_truth.json"
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("bench_real", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("bench_real")
 
 
 def test_the_ground_truth_of_the_desk_is_a_benchbot_document_of_its_objects():

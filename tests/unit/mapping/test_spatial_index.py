@@ -9,8 +9,6 @@ reported changed.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,20 +19,14 @@ from fusemap.mapping.spatial import BoxIndex, frustum_bounds
 from fusemap.mapping.visibility import visible_points
 from fusemap.ops.geometry import intrinsics_for_fov
 from fusemap.types import Camera, DepthView
+from tests.bench_scripts import load_script
 
 BENCH = Path(__file__).resolve().parents[3] / "bench"
 
 
 @pytest.fixture(scope="module")
 def bench():
-    sys.path.insert(0, str(BENCH))
-    try:
-        spec = importlib.util.spec_from_file_location("bench_mapper_for_tests", BENCH / "bench_mapper.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(BENCH))
+    return load_script(BENCH / "bench_mapper.py", "bench_mapper_for_tests")
 
 
 def reference_and_indexed():
