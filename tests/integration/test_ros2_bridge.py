@@ -210,17 +210,17 @@ def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera(bus_co
             keys.frames("job1"), lambda s: sent.append(FrameMessage.decode(s.payload.to_bytes()))).undeclare)
         robot.wait_matched()
         a = bridge.assembler
+        # first the bridge holds a CameraInfo (a put right after the subscriber matched can reach
+        # no one, and a frame before any CameraInfo is refused)
+        h, w = frames[0].depth.shape
+
+        def bridge_holds_camera_info() -> bool:
+            robot.camera_info(EPOCH - 0.5, frames[0].K, w, h)
+            return wait_for(lambda: a.K is not None, 0.2)
+
+        assert wait_for(bridge_holds_camera_info, 20), bridge.refused
         if mounted_first:
             assert wait_for(lambda: len(a.tf_static) == len(MOUNT), 20), bridge.refused   # from the robot's cache
-            # the frames come at once here: first the bridge holds a CameraInfo (a put right after
-            # the subscriber matched can reach no one, and a frame before any CameraInfo is refused)
-            h, w = frames[0].depth.shape
-
-            def bridge_holds_camera_info() -> bool:
-                robot.camera_info(EPOCH - 0.5, frames[0].K, w, h)
-                return wait_for(lambda: a.K is not None, 0.2)
-
-            assert wait_for(bridge_holds_camera_info, 20), bridge.refused
         else:
             robot.frame(frames[0], EPOCH)               # before the chain: it waits
             assert wait_for(lambda: len(a.pending) == 1 and len(a.poses) == 2, 20), bridge.refused  # images and poses came
