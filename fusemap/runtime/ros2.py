@@ -31,9 +31,11 @@ arrives, and until that chain connects (past :data:`CHAIN_WAIT` frames waiting, 
 refused: ``no_tf_chain``); past :data:`KEEP` frames waiting (a pose topic, a /tf edge, that
 stopped), the oldest is refused: ``no_pose``.
 Bad input raises :class:`Refused` naming the topic and the reason (the caller counts it): an
-unknown encoding, a depth image whose size differs from the colour's, no CameraInfo yet, a
+unknown encoding, a depth image whose size differs from the colour's, no CameraInfo in time, a
 CameraInfo whose K is no camera matrix, a pose that cannot be interpolated, a tf chain from the
-pose's frame to the camera's that never connects.
+pose's frame to the camera's that never connects. Frames wait for the first CameraInfo as they
+wait for a pose (a camera driver publishes it beside each image, and it may come after the image);
+past :data:`KEEP` frames waiting with none, the oldest is refused: ``no_camera_info``.
 """
 
 from __future__ import annotations
@@ -277,6 +279,10 @@ class FrameAssembler:
                                   f"{c.rgb.shape[1]}x{c.rgb.shape[0]}; depth must be registered to colour")
                 old = self.pending.popleft() if len(self.pending) == KEEP else None
                 self.pending.append((c, depth))
+                if old is not None and self.K is None:   # full, and no CameraInfo has come
+                    raise Refused(self.info_topic, "no_camera_info",
+                                  f"{KEEP} frames wait for a CameraInfo on {self.info_topic}: the oldest, "
+                                  f"at {old[0].stamp:.6f}, is dropped")
                 if old is not None:                      # full: the oldest waiting goes, counted
                     raise Refused(self.pose_topic, "no_pose",
                                   f"{KEEP} frames wait for a pose at or after their stamp on {self.pose_topic} "
@@ -303,9 +309,7 @@ class FrameAssembler:
         while self.pending:
             c, depth = self.pending[0]
             if self.K is None:
-                self.pending.popleft()
-                raise Refused(self.info_topic, "no_camera_info",
-                              f"no CameraInfo yet: the colour image at {c.stamp:.6f} is dropped")
+                break                                    # the camera's CameraInfo has not come yet
             if self.size is not None and self.size != (c.rgb.shape[1], c.rgb.shape[0]):
                 self.pending.popleft()
                 raise Refused(self.rgb_topic, "image_size",

@@ -4,9 +4,10 @@ rosbags (rgb8 colour, 16UC1 depth, CameraInfo, PoseStamped or tf; or jpeg / png 
 colour and compressedDepth depth) on rmw_zenoh's keys, with rmw_zenoh's attachment; the real
 bridge makes a live job through the real API, the real coordinator, source, fusion, mapper and 3D
 worker map it, and the job completes with every frame in its map (and its frame total) after the
-bridge's idle end-of-stream. Compressed topics give the frames plain Images give. Bad messages (an
-unknown encoding, a depth size unlike the colour's, no CameraInfo yet, a payload that is no
-CDR of its type) are refused one by one and counted, and the bridge goes on. An Odometry of the
+bridge's idle end-of-stream. Compressed topics give the frames plain Images give. A frame before
+the first CameraInfo waits for it. Bad messages (an unknown encoding, a depth size unlike the
+colour's, a payload that is no CDR of its type) are refused one by one and counted, and the bridge
+goes on. An Odometry of the
 robot's base_link, with /tf_static's chain from it to the camera's optical frame, gives the
 camera's poses, /tf_static published (TRANSIENT_LOCAL, an AdvancedPublisher's cache) before the
 bridge started or after."""
@@ -90,10 +91,10 @@ def test_bad_messages_are_refused_and_counted_and_the_bridge_goes_on(bus_config)
             assert wait_for(lambda: bridge.refused[(topic, reason)] == n, 20), bridge.refused
 
         robot.pose(EPOCH - 1.0, f.T_map_cam)
-        # a colour and a depth pair before any CameraInfo
+        # a colour and a depth pair before any CameraInfo: it waits for one (and goes out below)
         robot.image(RGB, EPOCH, f.rgb, "rgb8")
         robot.image(DEPTH, EPOCH, mm, "16UC1")
-        refused(INFO, "no_camera_info")
+        assert wait_for(lambda: len(bridge.assembler.pending) == 1, 20), bridge.refused
         robot.camera_info(EPOCH, f.K, w, h)
         # an encoding the bridge does not read, on each image topic
         robot.image(RGB, EPOCH + 0.1, f.rgb[:, :, :2].copy(), "yuv422")
@@ -110,10 +111,12 @@ def test_bad_messages_are_refused_and_counted_and_the_bridge_goes_on(bus_config)
         # and a good frame still makes it through
         robot.frame(f, EPOCH + 0.3)
         robot.pose(EPOCH + 1.0, f.T_map_cam)
-        assert wait_for(lambda: len(sent) == 1, 20), bridge.refused
-        assert sent[0].seq == 0 and sent[0].token == "t" * 32 and sent[0].rgb.shape == (h, w, 3)
-        assert np.array_equal(sent[0].depth, mm) and np.allclose(sent[0].T_map_cam, f.T_map_cam, atol=1e-6)
-        assert sum(bridge.refused.values()) == 5, bridge.refused
+        assert wait_for(lambda: len(sent) == 2, 20), bridge.refused
+        assert [m.seq for m in sent] == [0, 1] and [m.stamp for m in sent] == pytest.approx([EPOCH, EPOCH + 0.3])
+        for m in sent:
+            assert m.token == "t" * 32 and m.rgb.shape == (h, w, 3) and np.array_equal(m.depth, mm)
+            assert np.allclose(m.T_map_cam, f.T_map_cam, atol=1e-6)
+        assert sum(bridge.refused.values()) == 4, bridge.refused
 
 
 @pytest.mark.parametrize("colour,depth", [("rgb8", "16UC1"), ("png", "16UC1 png"), ("jpeg", "16UC1 rvl"),
@@ -211,7 +214,7 @@ def test_an_odometry_of_the_base_is_composed_with_tf_static_to_the_camera(bus_co
         robot.wait_matched()
         a = bridge.assembler
         # first the bridge holds a CameraInfo (a put right after the subscriber matched can reach
-        # no one, and a frame before any CameraInfo is refused)
+        # no one, and the frames would wait for one)
         h, w = frames[0].depth.shape
 
         def bridge_holds_camera_info() -> bool:

@@ -179,12 +179,32 @@ def test_bad_input_is_refused_naming_the_topic_and_the_reason(feed, topic, reaso
     assert (e.value.topic, e.value.reason) == (topic, reason)
 
 
-def test_a_frame_before_any_camera_info_or_any_pose_is_refused():
+def test_a_frame_before_the_first_camera_info_waits_for_it():
+    """A driver publishes CameraInfo beside each image, and it may come after the image: the pair
+    waits, and comes out with the CameraInfo's K once it and a pose after its stamp are there."""
     a = assembler(pose_type="pose_stamped")
+    a.pose(pose(0.5, 0.0))
     a.colour(image(1.0, RGB, "rgb8"))
+    assert a.depth(image(1.0, MM, "16UC1")) == [] and len(a.pending) == 1
+    assert a.pose(pose(2.0, 0.0)) == []                              # the pose is there, K is not
+    made = a.camera_info(info())
+    assert [f.stamp for f in made] == [1.0] and np.array_equal(made[0].K, K) and not a.pending
+
+
+def test_frames_past_the_wait_with_no_camera_info_are_refused_oldest_first():
+    a = assembler(pose_type="pose_stamped")
+    for i in range(KEEP):
+        a.colour(image(1.0 + i, RGB, "rgb8"))
+        assert a.depth(image(1.0 + i, MM, "16UC1")) == []
+    a.colour(image(1.0 + KEEP, RGB, "rgb8"))
     with pytest.raises(Refused) as e:
-        a.depth(image(1.0, MM, "16UC1"))
-    assert e.value.reason == "no_camera_info" and not a.pending
+        a.depth(image(1.0 + KEEP, MM, "16UC1"))
+    assert (e.value.topic, e.value.reason) == ("/info", "no_camera_info") and "at 1.000000" in str(e.value)
+    assert len(a.pending) == KEEP and a.pending[0][0].stamp == 2.0
+
+
+def test_a_frame_with_no_pose_or_another_size_than_its_camera_info_is_refused():
+    a = assembler(pose_type="pose_stamped")
     a.camera_info(info())
     a.pose(pose(2.0, 0.0))
     a.colour(image(1.5, RGB, "rgb8"))
