@@ -78,13 +78,20 @@ class JobCancelled(_Model):
 
 
 class FrameCounts(_Model):
-    """A job's frames along the pipeline. ``sent - fused - failed`` are still in flight (or were
-    lost before fusion); a job that ended ``completed`` has every sent frame integrated."""
+    """A job's frames along the pipeline. ``sent - fused - failed - skipped`` are still in flight
+    (or were lost before fusion); a job that ended ``completed`` has every sent frame integrated
+    but the skipped ones."""
 
     total: int | None = Field(description="frames in the source (null for live until end-of-stream)")
     sent: int = Field(description="frames the source published (re-sent ones not counted again)")
     fused: int = Field(description="distinct frames fusion published fused detections for")
     failed: int = Field(0, description="frames fusion could not fuse (each announced by a FrameError)")
+    skipped: int = Field(0, description="frames fusion did not map: no keyframe (the camera had not moved or turned "
+                                        "enough since the last frame mapped) or, of a live job, waited past its "
+                                        "max_lag (skipped_lag of them); a completed job has every other sent frame "
+                                        "integrated")
+    skipped_lag: int = Field(0, description="of the skipped frames, those a live job skipped because they waited "
+                                            "past its options.fusion.max_lag (fusion could not keep up with the camera)")
     integrated: int | None = Field(None, description="frames in the map, as the mapper last said (null until "
                                                      "the API has asked it)")
     resent: int = Field(0, description="frames asked again of the source because the map lacked them "

@@ -10,7 +10,8 @@ these stage times) and a quick way to compare modes offline::
 Each frame goes through each branch once; its detections are then fused and mapped once per
 mode, so comparing modes costs one pass of the detectors; the 3D branch's depth segmentation
 (:meth:`fusemap.models.branch3d.Branch3D.detect`) is the one Algorithm 1 uses, so a frame is
-segmented once. It uses the same functions as the
+segmented once. A keyframe policy in the ``fusion`` options (``keyframe_translation`` ...,
+:mod:`fusemap.perception.keyframes`) skips frames as the fusion service does. It uses the same functions as the
 services: the models behind the detector workers, :func:`fusemap.perception.fusion.fuse_frame` as the
 fusion service calls it, :class:`fusemap.mapping.ObjectMap` as the mapper keeps it, and the
 models of :mod:`fusemap.models.registry` as the detector workers load them.
@@ -29,7 +30,8 @@ from fusemap.perception.fusion import BRANCHES, VIEW_STEP, FusionSettings, fuse_
 @dataclass
 class PipelineResult:
     map: ObjectMap
-    frames: int = 0
+    frames: int = 0                                      # frames mapped
+    skipped: int = 0                                     # frames the keyframe policy skipped (not mapped)
     stage_seconds: dict = field(default_factory=dict)     # total seconds per stage
     detections: dict = field(default_factory=dict)        # branch -> detections over all frames
     fused: int = 0
@@ -70,7 +72,14 @@ class Pipeline:
 
     def run(self, frames, job: str = "local", progress=None) -> dict[str, PipelineResult]:
         results = {m: PipelineResult(ObjectMap(job, settings=self.mapper_settings)) for m in self.settings}
+        gate = next(iter(self.settings.values())).keyframe_gate()   # the policy is the modes' shared options'
         for frame in frames:
+            if not gate.admit(frame.T_map_cam, frame.stamp):
+                for res in results.values():
+                    res.skipped += 1
+                if progress is not None:
+                    progress.update()
+                continue
             outputs, segmentation = {}, None
             for kind, model in self.detectors.items():
                 if model is not None:

@@ -13,11 +13,13 @@ from proto.codec import SCHEMA_VERSION, ProtoError, decode, encode
 from proto import keys
 from proto.messages import (
     Control, Detection2D, Detections2D, Detections3D, ErrorReply, FrameError, FrameMessage, FusedDetections, FusedProgress, JobCommand,
-    JobReply, MapObject, MapSnapshot, MapUpdate, MAX_SEQ, MESSAGE_TYPES, OWNER_ROLES, Owned, SourceRequest, SourceStatus,
+    JobReply, MapObject, MapSnapshot, MapUpdate, MAX_SEQ, MESSAGE_TYPES, OWNER_ROLES, Owned, SKIP_REASONS, SourceRequest,
+    SourceStatus,
 )
 
 __all__ = [
     "SCHEMA_VERSION", "ProtoError", "encode", "decode", "keys", "MAX_SEQ", "MESSAGE_TYPES",
     "FrameMessage", "Detection2D", "Detections2D", "Detections3D", "FusedDetections", "MapObject", "MapUpdate", "MapSnapshot", "Control", "ErrorReply",
     "SourceRequest", "SourceStatus", "FrameError", "FusedProgress", "JobCommand", "JobReply", "Owned", "OWNER_ROLES",
+    "SKIP_REASONS",
 ]

@@ -321,6 +321,7 @@ class FusedDetections:
     points: list | None = None                           # per detection (k, 3) float32 map-frame points
     view_depth: np.ndarray | None = None                 # (h, w) uint16 mm: the frame's depth, subsampled
     view_K: np.ndarray | None = None                     # (3, 3) intrinsics of view_depth
+    skipped: str | None = None                           # not mapped, and why (SKIP_REASONS): no detections then
     TYPE = "fused"
 
     def encode(self) -> bytes:
@@ -337,6 +338,8 @@ class FusedDetections:
         if self.view_depth is not None:
             body["view_depth"] = np.asarray(self.view_depth, np.uint16)
             body["view_K"] = np.asarray(self.view_K, np.float64)
+        if self.skipped is not None:
+            body["skipped"] = str(self.skipped)
         return encode(body)
 
     @classmethod
@@ -355,8 +358,21 @@ class FusedDetections:
         if view_depth is not None:
             view_K = f.array("view_K", dtypes=[np.float64], shape=(3, 3), finite=True)
             check_intrinsics(view_K, "view_K")
+        skipped = _skipped(f)
+        if skipped is not None and len(c):
+            raise ProtoError("skipped", f"a skipped frame carries no detections, this one {len(c)}")
         return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), f.float("stamp"), f.str("mode"), c, e, p, s, prov, late, timings, cl,
-                   _optional_pose(f, "T_map_cam"), _points(f, len(c)), view_depth, view_K)
+                   _optional_pose(f, "T_map_cam"), _points(f, len(c)), view_depth, view_K, skipped)
+
+
+#: why fusion skipped a frame (FusedDetections.skipped): ``keyframe``, the camera had not moved or
+#: turned enough since the last frame mapped (the job's keyframe policy); ``lag``, it waited past
+#: the live job's ``max_lag`` for its turn
+SKIP_REASONS = ("keyframe", "lag")
+
+
+def _skipped(f) -> str | None:
+    return f.str("skipped", choices=SKIP_REASONS, optional=True)
 
 
 @dataclass
@@ -370,13 +386,14 @@ class FusedProgress:
     seq: int
     timings: dict
     late: list
+    skipped: str | None = None
 
     @classmethod
     def decode(cls, payload: bytes) -> "FusedProgress":
         f = decode(payload, FusedDetections.TYPE)
         tm = f.map("timings", optional=True)
         timings = {k: tm.float(k, lo=0.0) for k in tm.body} if tm is not None else {}
-        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), timings, f.strs("late", optional=True) or [])
+        return cls(_job(f), f.int("seq", lo=0, hi=MAX_SEQ), timings, f.strs("late", optional=True) or [], _skipped(f))
 
 
 def _optional_pose(f: Fields, key: str) -> np.ndarray | None:

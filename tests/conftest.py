@@ -1,12 +1,22 @@
 """Shared fixtures: a real zenoh router on a free loopback port, the bus configuration of a
-client of it (for services under test), and sessions connected to it."""
+client of it (for services under test), and sessions connected to it.
+
+Live jobs map every frame here unless a test asks for the live policy (a lag bound, keyframes:
+``FUSEMAP_LIVE_*``, on by default for users): the suite's tests of live jobs count every frame in
+the map, and a loaded CI machine must not make a frame wait past a lag bound. The tests of the
+policy set it in the job's options or the coordinator's settings."""
 
 from __future__ import annotations
 
+import os
 import socket
 from contextlib import contextmanager
 
 import pytest
+
+for _name in ("FUSEMAP_LIVE_MAX_LAG", "FUSEMAP_LIVE_KEYFRAME_TRANSLATION", "FUSEMAP_LIVE_KEYFRAME_ROTATION",
+              "FUSEMAP_LIVE_KEYFRAME_INTERVAL"):
+    os.environ.setdefault(_name, "0")
 
 from tests.waiting import wait_until
 

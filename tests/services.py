@@ -29,11 +29,12 @@ class Services:
 
 def start_services(stack: ExitStack, bus_config, tmp_path: Path, fusions=("fusion-a", "fusion-b"),
                    mappers=("mapper-a", "mapper-b"), shared_state: bool = True, coordinator: bool = True,
-                   mapper_grace: float = 5.0, **coordinator_settings) -> Services:
+                   mapper_grace: float = 5.0, fusion_settings: dict | None = None, **coordinator_settings) -> Services:
     """Start the services (each closed by ``stack``): the ``fusions`` and ``mappers`` instances by
     id, the mappers' state in ``<tmp>/mapper/{instance}`` (``shared_state``: one folder they share,
     so a taker-over reads a lost one's map; else a folder each of their own; ``mapper_grace``: the
-    mappers' wait for missing frames after end-of-stream), and the coordinator
+    mappers' wait for missing frames after end-of-stream; ``fusion_settings``: the fusions' own, as
+    ``fusion_threads=1``), and the coordinator
     with :data:`FAST` waits and ``coordinator_settings`` (by default: 8 active jobs, owners lost
     after 1 s)."""
     def keep(service):
@@ -45,7 +46,8 @@ def start_services(stack: ExitStack, bus_config, tmp_path: Path, fusions=("fusio
     state = tmp_path / "mapper" if shared_state else tmp_path / "own"
     worker = keep(Detector3DService(bus=bus_config, instance="d3"))
     source = keep(SourceService(bus=bus_config, data_root=data, instance="src"))
-    fusion = {i: keep(FusionService(bus=bus_config, instance=i, branch_deadline=30.0)) for i in fusions}
+    fusion = {i: keep(FusionService(bus=bus_config, instance=i, **{"branch_deadline": 30.0, **(fusion_settings or {})}))
+              for i in fusions}
     mapper = {i: keep(MapperService(bus=bus_config, instance=i, mapper_grace=mapper_grace,
                                     state_dir=str(state / "{instance}") if shared_state else str(state / i)))
               for i in mappers}

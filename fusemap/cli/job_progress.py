@@ -69,9 +69,12 @@ class JobProgress:
         fr = job.frames
         total = fr.total
         line = f"job {job.id} {job.state.value}: "
+        done = fr.fused + fr.skipped                     # a skipped frame is done with, as a fused one
         if self.tty and total:
-            line += bar(fr.fused, total) + " "
+            line += bar(done, total) + " "
         line += f"{fr.fused}/{total if total is not None else '?'} frames fused"
+        if fr.skipped:
+            line += f", {fr.skipped} skipped" + (f" ({fr.skipped_lag} for lag)" if fr.skipped_lag else "")
         if fr.failed:
             line += f", {fr.failed} failed"
         if fr.resent:
@@ -80,7 +83,7 @@ class JobProgress:
         if rate and not job.state.ended:
             line += f", {rate:.1f} frames/s"
             if total:
-                line += f", ETA {duration(max(total - fr.fused, 0) / rate)}"
+                line += f", ETA {duration(max(total - done, 0) / rate)}"
         return line
 
     def update(self, job: JobDetail) -> None:

@@ -111,13 +111,17 @@ class JobCoordinator:
     """The jobs: created, followed, cancelled, deleted, kept in a store (``state_dir`` None:
     in memory only). ``source_wait`` is how long a new job waits for a source service to be seen;
     ``source_timeout`` how long the source may take to answer. ``timing`` holds the delivery's
-    waits (:class:`~fusemap.jobs.delivery.Timing`); ``map_query_timeout`` bounds each map query."""
+    waits (:class:`~fusemap.jobs.delivery.Timing`); ``map_query_timeout`` bounds each map query;
+    ``live_fusion`` is a live job's fusion options where its own do not say (its lag bound and
+    keyframe policy: the coordinator service's ``FUSEMAP_LIVE_*`` settings)."""
 
     def __init__(self, session, state_dir: str | Path | None = None, window: int = 4, timing: Timing | None = None,
                  source_wait: float = 5.0, source_timeout: float = 30.0, max_active_jobs: int = 4,
                  retain_jobs: int = 0, retain_seconds: float = 0.0, map_query_timeout: float = 5.0,
-                 metrics=None, store_timeout: float = 10.0, owner_lost: float = 10.0):
+                 metrics=None, store_timeout: float = 10.0, owner_lost: float = 10.0, live_fusion: dict | None = None):
         self.session = session
+        # a live job's fusion options where it gives none (its lag bound, keyframes; those off are left out)
+        self.live_fusion = {k: v for k, v in (live_fusion or {}).items() if v}
         self.metrics = metrics                  # fusemap.runtime.metrics.Metrics of the service, or None
         self.window, self.timing = window, timing or Timing()
         self.source_wait, self.source_timeout = source_wait, source_timeout
@@ -157,6 +161,8 @@ class JobCoordinator:
         opened (the source service's refusal raised as its error)."""
         options = dict(options or {})
         kind = check_request(source, mode, options)
+        if kind is SourceKind.LIVE and self.live_fusion:
+            options["fusion"] = {**self.live_fusion, **options.get("fusion", {})}
         token = secrets.token_urlsafe(32)
         job = Job(id=uuid.uuid4().hex[:12], source=source, source_kind=kind, mode=mode, options=options,
                   token_sha256=hashlib.sha256(token.encode()).hexdigest())
@@ -509,7 +515,13 @@ class JobCoordinator:
             return                          # the mapper counts malformed fused messages
         with self.lock:
             entry = self._live_entry(msg.job)
-            if entry is None or not entry.delivery.fused(msg.seq, time.monotonic()):
+            if entry is None:
+                return
+            if msg.skipped is not None:
+                if entry.delivery.skipped(msg.seq, msg.skipped, time.monotonic()):
+                    self._sync(entry)
+                return
+            if not entry.delivery.fused(msg.seq, time.monotonic()):
                 return
             job = entry.job
             for stage, sec in msg.timings.items():
@@ -603,6 +615,7 @@ class JobCoordinator:
         job, d = entry.job, entry.delivery
         job.frames_total, job.frames_sent = d.frames_total, d.frames_sent
         job.frames_fused, job.failed_seqs, job.frames_failed = len(d.fused_seqs), set(d.failed_seqs), len(d.failed_seqs)
+        job.frames_skipped, job.frames_skipped_lag = len(d.skipped_seqs), d.skipped_lag
         job.frame_error, job.frames_integrated, job.frames_resent = d.frame_error, d.frames_integrated, d.frames_resent
         job.missing_seqs, job.missing_unknown, job.source_state = set(d.missing_seqs), d.missing_unknown, d.source_state
         if d.source_error and job.error is None and not job.ended:

@@ -17,12 +17,13 @@ The phases of a scene's or a sequence's job:
     frame of the source (``MAPPING``). A poll that gets no answer at all (a busy source) is no
     reason to take over.
 ``DRAINING``
-    after the source's end-of-stream: until every frame sent is fused or failed, or nothing was
+    after the source's end-of-stream: until every frame sent is fused, failed or skipped (fusion's
+    keyframe policy, a live job's lag bound: a skipped frame is done with, never mapped), or nothing was
     heard of the job for ``min(stall_timeout, resend_wait)`` seconds (a frame lost before fusion,
     which the re-send rounds bring again).
 ``MAPPING``
-    the end-of-stream again every ``eos_interval`` seconds with the seqs that will never come as
-    ``skip``; the map queried; when the mapper names ``missing`` seqs that did not fail in fusion
+    the end-of-stream again every ``eos_interval`` seconds with the seqs that will never come
+    (failed, skipped, given up) as ``skip``; the map queried; when the mapper names ``missing`` seqs that did not fail in fusion
     and the job has been quiet for ``resend_wait`` seconds, a re-send round, at most
     ``resend_rounds`` of them, then those seqs are given up (skipped); the map asked every
     ``map_poll`` seconds; the complete map decides
@@ -32,7 +33,7 @@ The phases of a scene's or a sequence's job:
     a robot bridge streams: the map queried every ``live_poll`` seconds until it is complete (no
     source to re-send from). The bridge's end-of-stream (:meth:`Delivery.bridge_end`, refused when
     it announces fewer frames than have been fused) goes to the mapper, and again when a snapshot
-    says the mapper does not know it; no frame (fused or failed) for ``live_idle`` seconds ends the
+    says the mapper does not know it or a frame failed or was skipped since it went out; no frame (fused or failed) for ``live_idle`` seconds ends the
     job ``failed``, saying so, so a bridge that went away holds no slot for ever.
 ``CANCELLING``
     a user cancelled while the source streamed: its stream is told to stop, and the job ends
@@ -160,6 +161,8 @@ class Delivery:
     # what fusion and the mapper said
     fused_seqs: set = field(default_factory=set)
     failed_seqs: set = field(default_factory=set)
+    skipped_seqs: set = field(default_factory=set)   # fusion skipped them (keyframe policy, lag bound): never mapped
+    skipped_lag: int = 0                             # of them, those skipped for the live job's lag bound
     frame_error: str | None = None
     heard: float = 0.0                           # when a fused message or a FrameError last came
     frames_integrated: int | None = None
@@ -170,6 +173,7 @@ class Delivery:
     # MAPPING's clocks
     rounds: int = 0
     last_eos: float | None = None
+    eos_skip: set = field(default_factory=set)   # the seqs the last end-of-stream said will never come
     last_round: float = 0.0
     progress: float = 0.0
     map_frames: int = -1
@@ -221,12 +225,23 @@ class Delivery:
             return False
         self.fused_seqs.add(seq)
         self.failed_seqs.discard(seq)            # fused after all (sent again, fused this time)
+        self.skipped_seqs.discard(seq)
+        return True
+
+    def skipped(self, seq: int, reason: str, now: float) -> bool:
+        """A skipped frame's fused message (``reason``: ``proto.SKIP_REASONS``); True the first
+        time its seq is heard of. It is done with, as a fused one is, but not in the map."""
+        self.heard = now
+        if seq in self.fused_seqs or seq in self.failed_seqs or seq in self.skipped_seqs:
+            return False
+        self.skipped_seqs.add(seq)
+        self.skipped_lag += reason == "lag"
         return True
 
     def failed(self, seq: int, error: str, now: float) -> bool:
         """A FrameError of the job; True when its seq is newly counted as failed."""
         self.heard = now
-        if seq in self.fused_seqs or seq in self.failed_seqs:
+        if seq in self.fused_seqs or seq in self.failed_seqs or seq in self.skipped_seqs:
             return False
         self.failed_seqs.add(seq)
         if self.frame_error is None:
@@ -247,7 +262,9 @@ class Delivery:
             # after the bridge's end-of-stream, a mapper that does not know it (it restarted) gets it
             # again; never more often (each restarts the mapper's grace clock)
             lacks = missing is None and self.last_eos is not None and now - self.last_eos >= self.timing.eos_interval
-            return [self._eos(now)] if lacks else []
+            # frames failed or skipped after it went out: the mapper hears of them with it again
+            stale = self.last_eos is not None and self.eos_skip != self.failed_seqs | self.given_up | self.skipped_seqs
+            return [self._eos(now)] if lacks or stale else []
         return self._maybe_resend(missing, now)
 
     def bridge_end(self, frames: int, now: float) -> list:
@@ -258,7 +275,7 @@ class Delivery:
         (a live job has none before)."""
         if self.phase is not Phase.LIVE:
             raise EndOfStreamRefused(f"the job is {self.phase.value}, not live")
-        seen = self.fused_seqs | self.failed_seqs
+        seen = self.fused_seqs | self.failed_seqs | self.skipped_seqs
         if seen and max(seen) >= frames:
             raise EndOfStreamRefused(f"it announces {frames} frames, but seq {max(seen)} has already been fused")
         self.frames_sent = self.frames_total = frames
@@ -339,7 +356,8 @@ class Delivery:
 
     def _draining(self, now: float) -> list:
         quiet = min(self.timing.stall_timeout, self.timing.resend_wait)
-        if len(self.fused_seqs) + len(self.failed_seqs) >= self.frames_sent or now - self.heard > quiet:
+        if len(self.fused_seqs) + len(self.failed_seqs) + len(self.skipped_seqs) >= self.frames_sent or \
+                now - self.heard > quiet:
             return self._enter_mapping(now)
         return []
 
@@ -365,12 +383,13 @@ class Delivery:
 
     def _eos(self, now: float) -> PublishEndOfStream:
         self.last_eos = now
-        return PublishEndOfStream(self.frames_sent, tuple(sorted(self.failed_seqs | self.given_up)))
+        self.eos_skip = self.failed_seqs | self.given_up | self.skipped_seqs
+        return PublishEndOfStream(self.frames_sent, tuple(sorted(self.eos_skip)))
 
     def _maybe_resend(self, missing, now: float) -> list:
         if missing is None:
             return []                            # the mapper has not got the end-of-stream (yet)
-        lost = {int(q) for q in missing} - self.failed_seqs - self.given_up
+        lost = {int(q) for q in missing} - self.failed_seqs - self.given_up - self.skipped_seqs
         if not lost or now - max(self.heard, self.last_round) < self.timing.resend_wait:
             return []
         self.last_round = now
@@ -387,11 +406,11 @@ class Delivery:
     def _settle(self, frames: int, missing) -> list:
         failed = set(self.failed_seqs)
         named = missing is not None
-        lost = (({int(q) for q in missing} if named else set()) | self.given_up) - failed
-        # the verdict counts for itself: every frame sent, less the failed ones, must be in the map,
-        # whatever the map says it lacks (a mapper that names nothing, or one an end-of-stream
-        # announcing fewer frames than were sent completed early)
-        expected = self.frames_sent - len(failed) if not self.live else 0
+        lost = (({int(q) for q in missing} if named else set()) | self.given_up) - failed - self.skipped_seqs
+        # the verdict counts for itself: every frame sent, less the failed and the skipped ones,
+        # must be in the map, whatever the map says it lacks (a mapper that names nothing, or one
+        # an end-of-stream announcing fewer frames than were sent completed early)
+        expected = self.frames_sent - len(failed) - len(self.skipped_seqs) if not self.live else 0
         unknown = max(0, expected - frames - len(lost))
         self.frames_integrated, self.missing_seqs, self.missing_unknown = frames, lost, unknown
         state, error = delivery_verdict(self.frames_sent or self.frames_total or 0, frames, failed, lost, unknown,

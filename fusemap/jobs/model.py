@@ -68,6 +68,8 @@ class Job:
     frames_fused: int = 0
     frames_failed: int = 0                      # frames fusion could not fuse (FrameErrors)
     failed_seqs: set = field(default_factory=set)
+    frames_skipped: int = 0                     # frames fusion skipped (keyframe policy, a live job's lag bound)
+    frames_skipped_lag: int = 0                 # of them, those that waited past the live job's max_lag
     frame_error: str | None = None              # the first FrameError's text ("fusion: ...")
     frames_integrated: int | None = None        # frames in the map, as the mapper last said
     frames_resent: int = 0                      # frames asked again of the source (re-send rounds)

@@ -123,6 +123,21 @@ class FusionOptions(_Request):
     min_score: Annotated[float, Field(strict=True, ge=0, le=1, allow_inf_nan=False),
                          rule("must be a number in [0, 1]")] = Field(
         None, description="detections under this score are dropped (0.05)")
+    keyframe_translation: Annotated[float, Field(strict=True, ge=0, le=100, allow_inf_nan=False),
+                                    rule("must be a number in [0, 100]")] = Field(
+        None, description="keyframes: metres the camera moves from the last mapped frame that make a frame worth "
+                          "mapping; the others are skipped (0: off; a live job's default FUSEMAP_LIVE_KEYFRAME_TRANSLATION)")
+    keyframe_rotation: Annotated[float, Field(strict=True, ge=0, le=180, allow_inf_nan=False),
+                                 rule("must be a number in [0, 180]")] = Field(
+        None, description="keyframes: degrees the camera turns likewise (0: off; live: FUSEMAP_LIVE_KEYFRAME_ROTATION)")
+    keyframe_interval: Annotated[float, Field(strict=True, ge=0, le=3600, allow_inf_nan=False),
+                                 rule("must be a number in [0, 3600]")] = Field(
+        None, description="keyframes: seconds (of the frames' stamps) after the last mapped frame that make one "
+                          "anyway (0: never; live: FUSEMAP_LIVE_KEYFRAME_INTERVAL)")
+    max_lag: Annotated[float, Field(strict=True, ge=0, le=60, allow_inf_nan=False),
+                       rule("must be a number in [0, 60]")] = Field(
+        None, description="live jobs: seconds a frame may wait in fusion for its turn before it is skipped, so the "
+                          "map never falls behind the camera by much more (0: never; FUSEMAP_LIVE_MAX_LAG)")
 
     @model_validator(mode="before")
     @classmethod
@@ -302,6 +317,9 @@ def check_request(source: str, mode: str, options: dict) -> SourceKind:
     fusion_mode = options.get("fusion", {}).get("mode")
     if fusion_mode is not None and fusion_mode != mode:
         raise BadRequest("options.fusion.mode", f"when given, must be the job's mode ({mode!r}), not {fusion_mode!r}")
+    if kind is not SourceKind.LIVE and checked.fusion is not None and "max_lag" in checked.fusion.model_fields_set:
+        raise BadRequest("options.fusion.max_lag", "applies to live jobs only (a recorded or synthetic job's "
+                                                   "source waits for fusion: its frames are never skipped for lag)")
     if kind is SourceKind.LIVE and "poses" in checked.model_fields_set:
         raise BadRequest("options.poses", "a live job's poses are its bridge's (each frame's T_map_cam); "
                                           "poses applies to sequence and synthetic jobs")

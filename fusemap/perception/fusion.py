@@ -28,6 +28,7 @@ import numpy as np
 
 from fusemap.ops.geometry import cuboid_volume, intersection_volume, iou_matrix, nms_3d
 from fusemap.perception.depthseg import DepthSegmentation, segment_depth
+from fusemap.perception.keyframes import KeyframeGate
 from fusemap.perception.modes import BRANCHES, MODES, selects_proposals
 from fusemap.perception.rectify import depthseg_labelled, rectify_instances
 from fusemap.types import CLASS_LIST, GEOMETRY_FROM_3D, Cuboids, Instances2D, top_labels
@@ -46,6 +47,15 @@ class FusionSettings:
     min_points: int = 20               # Algorithm 1 needs at least this many object points
     trim_percentile: float = 2.0       # per-axis trimming of the rectified points
     min_score: float = 0.05
+    # the keyframe policy (fusemap.perception.keyframes; 0 turns each off: every frame is mapped)
+    keyframe_translation: float = 0.0  # metres the camera moves from the last mapped frame's pose that make a keyframe
+    keyframe_rotation: float = 0.0     # degrees it turns likewise
+    keyframe_interval: float = 0.0     # seconds after the last mapped frame's stamp that make one anyway
+    max_lag: float = 0.0               # seconds a frame may wait in fusion before it is skipped (a live job's bound)
+
+    def keyframe_gate(self) -> KeyframeGate:
+        """A new gate of this policy, for one stream of frames."""
+        return KeyframeGate(self.keyframe_translation, self.keyframe_rotation, self.keyframe_interval)
 
     @classmethod
     def from_options(cls, options: dict) -> "FusionSettings":
@@ -77,7 +87,9 @@ class FusionSettings:
 # model (services/api/schemas.py FusionOptions) states the same ranges in its OpenAPI document.
 RANGES = {"propsel_iou": (0, True, 1, False), "downweight": (0, False, 1, False), "nms_iou": (0, True, 1, False),
           "min_points": (1, False, 1_000_000, False), "trim_percentile": (0, False, 50, True),
-          "min_score": (0, False, 1, False)}
+          "min_score": (0, False, 1, False), "keyframe_translation": (0, False, 100, False),
+          "keyframe_rotation": (0, False, 180, False), "keyframe_interval": (0, False, 3600, False),
+          "max_lag": (0, False, 60, False)}
 
 
 INSIDE = 0.8            # a rectified box this much inside a 3D proposal's is a view of that object

@@ -123,6 +123,15 @@ def fused_message(job: str, seq: int, stamp: float, mode: str, fused: Cuboids, l
                            view_K=None if view is None else view.camera.K)
 
 
+def skipped_message(job: str, seq: int, stamp: float, mode: str, reason: str, timings=None) -> FusedDetections:
+    """The fused message of a frame fusion skipped (``reason``: one of ``proto.SKIP_REASONS``):
+    no detections, so the source's window and the job's counts move on, and the mapper, which
+    integrates nothing of it, does not wait for it."""
+    return FusedDetections(job, seq, stamp, mode, np.zeros((0, 3)), np.zeros((0, 3)),
+                           np.zeros((0, len(CLASS_LISTS["benchbot"])), np.float32), np.zeros(0, np.float32), [],
+                           timings=dict(timings or {}), skipped=reason)
+
+
 def view_from_message(msg: FusedDetections) -> DepthView | None:
     """The frame's subsampled depth and camera a fused message carries (None without them or a pose)."""
     if msg.view_depth is None or msg.T_map_cam is None:

@@ -124,7 +124,7 @@ class JobRequest(_Request):
 def frame_counts(job: "Job") -> FrameCounts:
     """A job's frames along the pipeline, as ``GET /jobs/{id}`` gives them."""
     return FrameCounts(total=job.frames_total, sent=job.frames_sent, fused=job.frames_fused, failed=job.frames_failed,
-                       integrated=job.frames_integrated, resent=job.frames_resent,
+                       skipped=job.frames_skipped, skipped_lag=job.frames_skipped_lag, integrated=job.frames_integrated, resent=job.frames_resent,
                        missing=len(job.missing_seqs) + job.missing_unknown, failed_seqs=compact_ranges(job.failed_seqs),
                        missing_seqs=compact_ranges(job.missing_seqs))
 

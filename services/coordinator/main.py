@@ -44,7 +44,12 @@ class CoordinatorService(Service):
         self.coordinator = JobCoordinator(self.session, state_dir=s.jobs_state_dir, window=s.job_window,
                                           timing=timing, max_active_jobs=s.jobs_max_active,
                                           retain_jobs=s.jobs_retain, retain_seconds=s.jobs_retain_seconds,
-                                          owner_lost=s.jobs_owner_lost, metrics=self.metrics, **coordinator_options)
+                                          owner_lost=s.jobs_owner_lost, metrics=self.metrics,
+                                          live_fusion={"max_lag": s.live_max_lag,
+                                                       "keyframe_translation": s.live_keyframe_translation,
+                                                       "keyframe_rotation": s.live_keyframe_rotation,
+                                                       "keyframe_interval": s.live_keyframe_interval},
+                                          **coordinator_options)
         self.answering = ThreadPoolExecutor(8, thread_name_prefix="commands")
         self.declare(self.session.declare_queryable(keys.COORDINATOR_JOBS, self._on_command))
         self.announce()

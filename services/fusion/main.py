@@ -26,6 +26,15 @@ A frame must carry its job's token: the job's start gives the token's SHA-256, a
 token does not hash to it is dropped (``frames_refused_total``, logged once per job), so a peer that may put frames
 cannot put them into another's job.
 
+Not every frame is fused. The job's keyframe policy (``options.fusion.keyframe_*``,
+:mod:`fusemap.perception.keyframes`; off for recorded jobs by default, on for live ones) skips a
+frame whose camera has not moved or turned enough since the last frame fused; and a live job's
+``max_lag`` skips a frame that waited longer than that for its turn (fusion cannot keep up with
+the camera), so the map never falls behind it without bound. A skipped frame's fused message
+carries no detections and ``skipped`` (``keyframe`` or ``lag``): the job counts it
+(``frames.skipped``), the source's window moves on, the mapper integrates nothing of it and does
+not wait for it (``frames_skipped_total{reason}``).
+
 Algorithm 1 reuses the depth segmentation the 3D branch's reply carries (rebuilt on the frame);
 only when that reply is late, failed or carries none does the fusion segment the frame itself.
 
@@ -42,6 +51,7 @@ from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor, wait
 
 from fusemap.perception.fusion import BRANCHES, VIEW_STEP, FusionSettings, fuse_frame
+from fusemap.perception.keyframes import KeyframeGate
 from fusemap.runtime.bus import publish
 from fusemap.runtime.dispatch import DispatchError, Dispatcher
 from fusemap.runtime.logs import log_event
@@ -50,7 +60,7 @@ from fusemap.runtime.service import Service, run_service
 from fusemap.runtime.settings import FusionServiceSettings
 from fusemap.ops.geometry import GeometryError
 from fusemap.runtime.wire import (
-    cuboids_from_message, frame_from_message, fused_message, instances_from_message, job_message,
+    cuboids_from_message, frame_from_message, fused_message, instances_from_message, job_message, skipped_message,
 )
 from fusemap.runtime.wire_segmentation import segmentation_from_message
 from proto import Control, Detections2D, Detections3D, FrameError, FrameMessage, ProtoError, keys
@@ -70,6 +80,7 @@ class FusionService(Service):
         self.pool = ThreadPoolExecutor(s.fusion_threads, thread_name_prefix="fuse")
         self.lock = threading.Lock()
         self.job_settings: dict[str, FusionSettings] = {}     # the jobs this instance owns: their settings
+        self.gates: dict[str, KeyframeGate] = {}              # each owned job's keyframe policy (its last keyframe)
         self.frame_keys: dict[str, str] = {}                   # job -> SHA-256 (hex) of the token its frames carry
         self.refusals_logged: set[str] = set()                 # owned jobs whose refused frame was logged
         self.stopping = threading.Event()                       # close() has begun: no frame is failed now
@@ -89,6 +100,7 @@ class FusionService(Service):
             settings = FusionSettings.from_options(msg.options)
             with self.lock:
                 self.job_settings[job] = settings
+                self.gates.setdefault(job, settings.keyframe_gate())
                 if msg.token_sha256:
                     self.frame_keys[job] = msg.token_sha256
             self.job_keys.declare(job, "frames", lambda: self.session.declare_subscriber(keys.frames(job),
@@ -98,6 +110,7 @@ class FusionService(Service):
             self.job_keys.release(job)
             with self.lock:
                 self.job_settings.pop(job, None)
+                self.gates.pop(job, None)
                 self.frame_keys.pop(job, None)
                 self.refusals_logged.discard(job)
                 for ident in [i for i in self.replay if i[0] == job]:
@@ -121,9 +134,9 @@ class FusionService(Service):
 
     def _admit(self, frame: FrameMessage, payload: bytes, settings: FusionSettings) -> None:
         """A frame of an owned job: refused without its job's token; skipped while the same frame
-        is being fused; answered from the replay cache once fused; else fused on the pool. Only an
-        authentic frame counts as the job's (job, seq), so another's frame never holds up the
-        job's own."""
+        is being fused; answered from the replay cache once fused (or skipped); skipped when the
+        job's keyframe policy finds nothing new in it; else fused on the pool. Only an authentic
+        frame counts as the job's (job, seq), so another's frame never holds up the job's own."""
         if not self._authentic(frame):
             return
         ident = (frame.job, frame.seq)
@@ -134,12 +147,27 @@ class FusionService(Service):
             fused = self.replay.get(ident)
             if fused is None:
                 self.fusing.add(ident)
+                gate = self.gates.get(frame.job)
+                keyframe = gate is None or gate.admit(frame.T_map_cam, frame.stamp)
         if fused is not None:
             publish(self.session, keys.fused(frame.job), fused)
             self.metrics.inc("frames_replayed_total", help="frames received again whose fused message was published again")
             return
         self.metrics.inc("frames_received_total", help="frames received")
-        self.pool.submit(self._process, frame, payload, settings)
+        if not keyframe:
+            self._skip(frame, settings, "keyframe", {})
+            return
+        self.pool.submit(self._process, frame, payload, settings, time.monotonic())
+
+    def _skip(self, message: FrameMessage, settings: FusionSettings, reason: str, timings: dict) -> None:
+        """Publish the frame's skipped message (kept for a replay, so a re-send is skipped
+        again): the job counts it, the source's window moves on, the mapper does not wait for it."""
+        skipped = skipped_message(message.job, message.seq, message.stamp, settings.mode, reason, timings).encode()
+        with self.lock:
+            self._keep((message.job, message.seq), skipped)
+        publish(self.session, keys.fused(message.job), skipped)
+        self.metrics.inc("frames_skipped_total", help="frames not mapped: no keyframe, or waited past the job's "
+                                                      "max_lag", reason=reason)
 
     def _authentic(self, frame: FrameMessage) -> bool:
         """Whether the frame carries its job's token (its SHA-256 is the one the job's start, or
@@ -174,9 +202,14 @@ class FusionService(Service):
         while self.replay_bytes > self.REPLAY_BYTES and self.replay:
             self.replay_bytes -= len(self.replay.popitem(last=False)[1])
 
-    def _process(self, message: FrameMessage, payload: bytes, settings: FusionSettings) -> None:
+    def _process(self, message: FrameMessage, payload: bytes, settings: FusionSettings, received: float) -> None:
         """Fuse one frame and publish its FusedDetections (kept for a replay), or, when anything
-        on the way fails, its FrameError."""
+        on the way fails, its FrameError. A frame that waited for its turn longer than the job's
+        ``max_lag`` since it was ``received`` (monotonic seconds) is skipped instead."""
+        waited = time.monotonic() - received
+        if settings.max_lag and waited > settings.max_lag:
+            self._skip(message, settings, "lag", {"wait": waited})
+            return
         t0 = time.perf_counter()
         ident = (message.job, message.seq)
         try:

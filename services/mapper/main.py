@@ -34,6 +34,9 @@ it from the next end-of-stream. The snapshot's ``missing`` is None before an end
 then the announced seqs not integrated (frames received and waiting for an earlier one are not
 missing), for a complete map those it completed without (saved with the map). A fused frame
 whose seq is already integrated or waiting is ignored and counted (``duplicate_frames_total``).
+A skipped frame's (``FusedDetections.skipped``: fusion's keyframe policy or a live job's lag
+bound) is integrated in no way; its seq is not waited for and not missing, whether or not the
+end-of-stream's ``skip`` names it (``frames_skipped_total{reason}``).
 
 Fused frames are integrated in ``seq`` order (:class:`fusemap.mapping.in_order.InOrder`: a frame
 waits up to 2 s, or while up to 16 others wait, for an earlier one that is neither integrated nor
@@ -97,6 +100,7 @@ class MapperService(Service):
         self.expected: dict[str, Expectation] = {}            # job -> its last end-of-stream (incomplete maps)
         self.deleted: set[str] = set()                        # jobs a delete control dropped: late messages ignored
         self._order: dict[str, InOrder] = {}                  # job -> fused frames waiting for an earlier one
+        self.skipped: dict[str, set] = {}                     # job -> seqs fusion skipped (not mapped, not waited for)
         self.store: MapStore | None = None
         self._answers: dict[str, dict] = {}                  # job -> its last snapshots, encoded (_answer)
         self.job_keys = JobKeys()                              # the keys of the jobs this instance holds
@@ -204,6 +208,7 @@ class MapperService(Service):
                 return 0
             if msg.action == "ended":
                 self.job_keys.release(msg.job, "fused", "lifecycle")
+                self.skipped.pop(msg.job, None)
                 self.metrics.set("jobs_owned", len(self.job_keys.jobs("fused")))
                 m = self.maps.get(msg.job)
                 return m.frames if m is not None else 0
@@ -271,7 +276,13 @@ class MapperService(Service):
             if m.complete:
                 self.metrics.inc("late_frames_total", help="fused frames of a complete map: ignored")
                 return
-            self._integrate(m, self._order_of(m).push(msg.seq, (msg, detections), time.monotonic()))
+            if msg.skipped is not None:                      # nothing to map: the frames after it need not wait
+                self.skipped.setdefault(msg.job, set()).add(msg.seq)
+                self.metrics.inc("frames_skipped_total", help="skipped frames fusion announced (not mapped)",
+                                 reason=msg.skipped)
+                self._integrate(m, self._order_of(m).due(time.monotonic()))
+            else:
+                self._integrate(m, self._order_of(m).push(msg.seq, (msg, detections), time.monotonic()))
             self._maybe_finish(msg.job)
 
     def _order_of(self, m: ObjectMap) -> InOrder:
@@ -283,7 +294,7 @@ class MapperService(Service):
 
             def done(seq: int) -> bool:
                 exp = self.expected.get(job)
-                return seq in m.seqs or (exp is not None and seq in exp.skip)
+                return seq in m.seqs or seq in self.skipped.get(job, ()) or (exp is not None and seq in exp.skip)
 
             order = self._order[job] = InOrder(done=done)
         return order
@@ -342,6 +353,7 @@ class MapperService(Service):
         self.maps.pop(job, None)
         self.expected.pop(job, None)
         self._order.pop(job, None)
+        self.skipped.pop(job, None)
         self._dirty.pop(job, None)
         self.store.delete(job)
         self._legacy_path(job).unlink(missing_ok=True)
@@ -360,14 +372,16 @@ class MapperService(Service):
         if m.complete:
             del self.expected[job]
             return
-        missing = exp.seqs.difference(m.seqs)
+        skipped = self.skipped.get(job, ())
+        missing = exp.seqs.difference(m.seqs, skipped)
         order = self._order.get(job)
         if order is not None and len(order) and (force or missing.issubset(order.pending)):
             self._integrate(m, order.flush())               # all announced frames are here: no more to wait for
-            missing = exp.seqs.difference(m.seqs)
+            missing = exp.seqs.difference(m.seqs, skipped)
         if missing and not force:
             return
         self._order.pop(job, None)
+        self.skipped.pop(job, None)
         removed = m.finish(missing)
         del self.expected[job]
         self._save(m)
@@ -389,7 +403,8 @@ class MapperService(Service):
         if exp is None:
             return None
         order = self._order.get(m.job)
-        return sorted(exp.seqs.difference(m.seqs, order.pending if order is not None else ()))
+        return sorted(exp.seqs.difference(m.seqs, order.pending if order is not None else (),
+                                          self.skipped.get(m.job, ())))
 
     def _watch_grace(self) -> None:
         """Every 0.5 s, for every job: save a changed map, release frames held too long for an

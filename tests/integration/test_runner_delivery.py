@@ -220,7 +220,7 @@ def test_a_mapper_restarted_mid_job_gets_the_frames_it_lost_again(stack):
         body = wait_state(client, job)
         assert body["state"] == "completed" and body["error"] is None, body
         f = body["frames"]
-        assert f == {"total": frames, "sent": frames, "fused": frames, "failed": 0, "integrated": frames, "resent": 8,
+        assert f == {"total": frames, "sent": frames, "fused": frames, "failed": 0, "skipped": 0, "skipped_lag": 0, "integrated": frames, "resent": 8,
                      "missing": 0, "failed_seqs": "", "missing_seqs": ""}, f
         assert client.get(f"/jobs/{job}/map").json()["frames"] == frames
     m = stack.mapper.maps[job]

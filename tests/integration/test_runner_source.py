@@ -114,7 +114,7 @@ def pipeline(bus_config, tmp_path):
 
 def delivered(n: int, total: int | None = None) -> dict:
     """The frames of a job whose map holds every one of its ``n`` frames (none failed, lost or re-sent)."""
-    return {"total": n if total is None else total, "sent": n, "fused": n, "failed": 0, "integrated": n, "resent": 0,
+    return {"total": n if total is None else total, "sent": n, "fused": n, "failed": 0, "skipped": 0, "skipped_lag": 0, "integrated": n, "resent": 0,
             "missing": 0, "failed_seqs": "", "missing_seqs": ""}
 
 

@@ -655,6 +655,46 @@ def test_a_bridges_end_of_stream_short_of_the_frames_fused_is_refused():
         in_mapping(total=5).bridge_end(5, 1.0)
 
 
+# -- skipped frames (fusion's keyframe policy, a live job's lag bound) ------------------------------------------
+def test_skipped_frames_are_done_with_skipped_at_the_end_of_stream_and_complete_the_job():
+    d = started()
+    d.source_status("streaming", 6, 6, "", 0.25)
+    for q in (0, 3, 5):
+        assert d.fused(q, 0.5) is True
+    for q, why in ((1, "keyframe"), (2, "keyframe"), (4, "lag")):
+        assert d.skipped(q, why, 0.5) is True
+    assert d.skipped(4, "lag", 0.6) is False and d.failed(2, ERR, 0.6) is False   # heard of already
+    assert (len(d.skipped_seqs), d.skipped_lag) == (3, 1)
+    # every frame sent is fused or skipped: no wait for the quiet time
+    assert d.source_status("ended", 6, 6, "", 1.0) == [eos(6, 1, 2, 4), QueryMap()]
+    assert d.snapshot(3, False, [], 1.5) == []               # the mapper does not name them missing
+    assert d.snapshot(3, True, [], 2.0) == [COMPLETED]
+    assert (d.frames_integrated, d.missing_seqs, d.missing_unknown) == (3, set(), 0)
+
+
+def test_skipped_frames_are_never_resent():
+    d = Delivery(Timing(resend_wait=1.0), 0.0, source_instance=SOURCE)
+    d.source_status("streaming", 5, 5, "", 0.25)
+    for q in range(5):
+        d.fused(q, 0.5) if q < 2 else d.skipped(q, "keyframe", 0.5)
+    assert d.source_status("ended", 5, 5, "", 1.0) == [eos(5, 2, 3, 4), QueryMap()]
+    assert d.snapshot(2, False, [3, 4], 5.0) == []            # a mapper that names them still: not lost
+    assert d.snapshot(2, True, [3, 4], 6.0) == [COMPLETED] and d.missing_seqs == set()
+
+
+def test_a_live_job_tells_the_mapper_again_of_frames_skipped_after_its_end_of_stream():
+    d = live()
+    d.fused(0, 1.1)
+    d.skipped(1, "lag", 1.1)
+    assert d.bridge_end(4, 1.2) == [eos(4, 1)]
+    assert d.snapshot(1, False, [2, 3], 1.3) == []
+    d.fused(2, 1.4)
+    d.skipped(3, "lag", 1.4)                                  # skipped after the end-of-stream went out
+    assert d.snapshot(2, False, [3], 1.5) == [eos(4, 1, 3)]
+    assert d.snapshot(2, False, [], 1.6) == []
+    assert d.snapshot(2, True, [], 1.7) == [COMPLETED] and d.skipped_lag == 2
+
+
 # -- the verdict ---------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("args,verdict", [
     ((10, 10, set(), set(), 0, None, 3), (JobState.COMPLETED, None)),
@@ -684,8 +724,8 @@ SOURCE_STATES = ("opening", "streaming", "streaming", "ended", "ended", "failed"
 
 def _random_event(d: Delivery, rng: random.Random, total: int, now: float):
     """One random event at ``now``: (its name, what it returned)."""
-    kind = rng.choices(["tick", "status", "sources", "fused", "failed", "snapshot", "cancel", "unaware"],
-                       weights=[30, 8, 4, 20, 5, 30, 1, 3])[0]
+    kind = rng.choices(["tick", "status", "sources", "fused", "failed", "snapshot", "cancel", "unaware", "skipped"],
+                       weights=[30, 8, 4, 20, 5, 30, 1, 3, 6])[0]
     if kind == "tick":
         return kind, d.tick(now)
     if kind == "unaware":
@@ -700,6 +740,8 @@ def _random_event(d: Delivery, rng: random.Random, total: int, now: float):
         return kind, d.fused(rng.randrange(max(total, 1)), now)
     if kind == "failed":
         return kind, d.failed(rng.randrange(max(total, 1)), f"fusion: error {rng.randint(0, 9)}", now)
+    if kind == "skipped":
+        return kind, d.skipped(rng.randrange(max(total, 1)), rng.choice(["keyframe", "lag"]), now)
     if kind == "snapshot":
         missing = None if rng.random() < 0.3 else sorted(rng.sample(range(max(total, 1)), rng.randint(0, min(total, 4))))
         return kind, d.snapshot(rng.randint(0, total), rng.random() < 0.12, missing, now)
@@ -733,15 +775,15 @@ def test_random_event_sequences_keep_the_invariants():
                     assert action.state.ended
                 if isinstance(action, PublishEndOfStream):
                     assert list(action.skip) == sorted(set(action.skip)), where
-                    assert set(action.skip) <= d.failed_seqs | d.given_up, where
+                    assert set(action.skip) <= d.failed_seqs | d.given_up | d.skipped_seqs, where
                 if isinstance(action, Resend):
                     assert not d.live, where
                     assert action.seqs == () or action.unsent == (), where
-                    assert not set(action.seqs + action.unsent) & (d.failed_seqs | d.given_up), where
+                    assert not set(action.seqs + action.unsent) & (d.failed_seqs | d.given_up | d.skipped_seqs), where
                     resent += len(action.seqs)
             assert ends <= 1, f"{where}: a second End"
             assert d.ended is (ends == 1), where
-            assert not d.fused_seqs & d.failed_seqs, where
+            assert not d.fused_seqs & d.failed_seqs and not d.skipped_seqs & (d.fused_seqs | d.failed_seqs), where
             assert d.frames_resent == resent, where
     # the sequences reach every action and every end state, so the invariants were put to the test
     assert set(seen) >= {"PublishEndOfStream", "Resend", "GiveUp", "PublishCancel", "PollSource", "QueryMap",

@@ -73,8 +73,14 @@ def test_an_allowed_request_gives_its_source_kind(source, options, kind):
      "when given, must be the job's mode ('fused'), not '3d'"),
     ("office:2", "fused", {"fusion": {"min_score": 1.5}}, "options.fusion.min_score", "must be a number in [0, 1]"),
     ("live", "fused", {"fusion": {"speed": 1}}, "options.fusion", (
-        "unknown fusion option 'speed'; known: ['downweight', 'min_points', 'min_score', 'mode', 'nms_iou', "
+        "unknown fusion option 'speed'; known: ['downweight', 'keyframe_interval', 'keyframe_rotation', "
+        "'keyframe_translation', 'max_lag', 'min_points', 'min_score', 'mode', 'nms_iou', "
         "'propsel_iou', 'trim_percentile', 'unconfirmed']")),
+    ("office:2", "fused", {"fusion": {"keyframe_rotation": 200}}, "options.fusion.keyframe_rotation",
+     "must be a number in [0, 180]"),
+    ("office:2", "fused", {"fusion": {"max_lag": 0.5}}, "options.fusion.max_lag",
+     "applies to live jobs only (a recorded or synthetic job's source waits for fusion: its frames are never "
+     "skipped for lag)"),
     ("office:2", "fused", {"seed": "1"}, "options.seed", "Input should be a valid integer"),
     ("office:2", "fused", {"seed": -1}, "options.seed", "must be an integer from 0 to 2147483647"),
     ("office:2", "fused", {"frames": 0}, "options.frames", "must be an integer from 1 to 2000"),

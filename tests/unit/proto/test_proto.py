@@ -70,6 +70,8 @@ def _messages(rng):
         proto.Control("job-1", "start", {"mode": "3d"}, token_sha256="ab" * 32),
         proto.SourceRequest("job-1", "office:2", "synthetic", token="a-job-token"),
         dataclasses.replace(_frame(rng), token="a-job-token"),
+        proto.FusedDetections("job-1", 9, 13.0, "fused+propsel", np.zeros((0, 3)), np.zeros((0, 3)),
+                              np.zeros((0, C), np.float32), np.zeros(0, np.float32), [], skipped="keyframe"),
     ]
 
 
@@ -253,3 +255,16 @@ def test_a_bad_detections3d_segmentation_is_rejected_naming_the_field(change, fi
     with pytest.raises(ProtoError, match=words) as err:
         proto.Detections3D.decode(encode(body))
     assert err.value.field == field
+
+
+def test_a_skipped_fused_message_names_a_known_reason_and_carries_no_detections():
+    rng = np.random.default_rng(3)
+    empty = proto.FusedDetections("job-1", 9, 13.0, "3d", np.zeros((0, 3)), np.zeros((0, 3)),
+                                  np.zeros((0, C), np.float32), np.zeros(0, np.float32), [], skipped="lag")
+    assert proto.FusedProgress.decode(empty.encode()).skipped == "lag"
+    assert proto.FusedProgress.decode(_messages(rng)[4].encode()).skipped is None
+    with pytest.raises(ProtoError, match=r"skipped: 'tired' is not one of \['keyframe', 'lag'\]"):
+        proto.FusedDetections.decode(dataclasses.replace(empty, skipped="tired").encode())
+    full = dataclasses.replace(_messages(rng)[4], skipped="keyframe")
+    with pytest.raises(ProtoError, match="skipped: a skipped frame carries no detections, this one 2"):
+        proto.FusedDetections.decode(full.encode())
