@@ -57,7 +57,7 @@ from fusemap.runtime.stack import Stack, stack_bus  # noqa: E402
 from fusemap.sequence import open_sequence  # noqa: E402
 from fusemap.sim.generate import generate_sequence  # noqa: E402
 from fusemap.types.units import parse_size  # noqa: E402
-from proto import keys  # noqa: E402
+from proto import MapUpdate, keys  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
 
 KEYS = ("frames", "detections2d", "detections3d", "fused", "map/updates")
@@ -84,12 +84,14 @@ def busy_seconds() -> float:
 
 
 class Tap:
-    """The bench's own subscriber on the jobs' keys: arrival time and payload size of each sample."""
+    """The bench's own subscriber on the jobs' keys: arrival time and payload size of each sample,
+    and when each frame's first map update came (the mapper publishes one per frame integrated)."""
 
     def __init__(self, router: str):
         self.session = open_session(stack_bus(router, "admin"))
         self.lock = threading.Lock()
         self.samples = defaultdict(list)            # (job, key) -> [(time, bytes)]
+        self.updates = defaultdict(dict)            # job -> {seq: time of its first map update}
         self.subs = [self.session.declare_subscriber(k, self._on)
                      for k in (keys.ALL_JOB_FRAMES, keys.ALL_JOB_FUSED, keys.ALL_JOB_MAP_UPDATES)]
 
@@ -97,12 +99,27 @@ class Tap:
         t = time.perf_counter()
         parts = str(sample.key_expr).split("/")    # fusemap/jobs/{job}/frames|fused|map/updates
         n = len(sample.payload) if sample.payload is not None else 0
+        key = "/".join(parts[3:])
+        seq = MapUpdate.decode(sample.payload.to_bytes()).seq if key == "map/updates" else None
         with self.lock:
-            self.samples[(parts[2], "/".join(parts[3:]))].append((t, n))
+            self.samples[(parts[2], key)].append((t, n))
+            if seq is not None:
+                self.updates[parts[2]].setdefault(seq, t)
 
     def of(self, job: str, key: str) -> list:
         with self.lock:
             return list(self.samples.get((job, key), []))
+
+    def first_updates(self, job: str) -> dict:
+        """seq -> when the job's first map update of that frame came."""
+        with self.lock:
+            return dict(self.updates.get(job, {}))
+
+    def latest_seq(self, job: str) -> int | None:
+        """The newest frame of the job with a map update so far (None before any)."""
+        with self.lock:
+            seqs = self.updates.get(job)
+            return max(seqs) if seqs else None
 
     def close(self) -> None:
         for s in self.subs:
