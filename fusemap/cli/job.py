@@ -62,6 +62,9 @@ def register(sub) -> None:
                      help="the pipeline mode (default: %(default)s)")
     job.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                      help="source option (seed=1, frames=60, size=320x240, time=night, pose_noise=odometry); repeat for more")
+    job.add_argument("--fusion", action="append", default=[], metavar="KEY=VALUE",
+                     help="a fusion setting (options.fusion, the value as JSON: keyframe_translation=0.05, "
+                          "keyframe_rotation=5, min_score=0.1; docs/architecture.md); repeat for more")
     job.add_argument("--reader", action="append", default=[], metavar="KEY=VALUE",
                      help="a recording's reader option (options.reader: rgb_topic=/camera/color/image_raw, "
                           "camera=freiburg1, intrinsics=[525,525,319.5,239.5], depth_scale=5000); the value is "
@@ -110,10 +113,11 @@ def _option(text: str):
     return key, int(value) if value.lstrip("-").isdigit() else value
 
 
-def _reader_option(text: str):
+def _json_option(flag: str, text: str):
+    """``KEY=VALUE`` of ``flag``: (key, the value read as JSON, else the text)."""
     key, sep, value = text.partition("=")
     if not sep or not key:
-        raise ValueError(f"--reader takes KEY=VALUE, got {text!r}")
+        raise ValueError(f"{flag} takes KEY=VALUE, got {text!r}")
     try:
         return key, json.loads(value)
     except ValueError:
@@ -302,7 +306,9 @@ def run_job(args) -> int:
     try:
         options = dict(_option(o) for o in args.option)
         if args.reader:
-            options["reader"] = dict(_reader_option(o) for o in args.reader)
+            options["reader"] = dict(_json_option("--reader", o) for o in args.reader)
+        if args.fusion:
+            options["fusion"] = dict(_json_option("--fusion", o) for o in args.fusion)
         if args.poses is not None:
             options["poses"] = args.poses
         if args.gravity is not None:

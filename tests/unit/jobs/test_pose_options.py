@@ -113,3 +113,21 @@ def test_fusemap_job_sends_reader_options(monkeypatch, capsys):
     JobOptions.model_validate(sent[0])
     assert main(["job", "--source", "runs/robot.bag", "--reader", "rgb_topic"]) == 2
     assert "--reader takes KEY=VALUE, got 'rgb_topic'" in capsys.readouterr().err
+
+
+def test_fusemap_job_sends_fusion_options_as_the_api_takes_them(monkeypatch, capsys):
+    from fusemap.cli import job as cli_job, main
+
+    sent = []
+
+    def submit(api, source, mode, options, token_file=None):
+        sent.append(options)
+        raise cli_job.JobError("stop here")
+
+    monkeypatch.setattr(cli_job, "_submit", submit)
+    assert main(["job", "--source", "tum/rgbd_dataset_freiburg1_rpy", "--fusion", "keyframe_translation=0.05",
+                 "--fusion", "keyframe_rotation=5", "--fusion", "unconfirmed=drop"]) == 2
+    assert sent == [{"fusion": {"keyframe_translation": 0.05, "keyframe_rotation": 5, "unconfirmed": "drop"}}]
+    JobOptions.model_validate(sent[0])
+    assert main(["job", "--source", "office:5", "--fusion", "max_lag"]) == 2
+    assert "--fusion takes KEY=VALUE, got 'max_lag'" in capsys.readouterr().err
