@@ -2,7 +2,7 @@
 map's lag behind the camera, the frames skipped, and its OMQ against the same frames mapped offline.
 
     OMP_NUM_THREADS=1 python bench/bench_live.py [--scene office:5] [--seconds 60] [--fps 30]
-        [--size 640x480] [--cache DIR] [--workers 1] [--no-offline]
+        [--size 640x480] [--loops 1] [--cache DIR] [--workers 1] [--no-offline]
         [--set FUSEMAP_LIVE_MAX_LAG=0.5 ...]
 
 The scene's loop is rendered once into a sequence folder of ``--seconds`` x ``--fps`` frames
@@ -10,7 +10,9 @@ The scene's loop is rendered once into a sequence folder of ``--seconds`` x ``--
 local stack (router, detector workers, fusion, mapper, source, API as separate processes, from
 docker-compose.yml, with the live policy's defaults or ``--set``'s) gets a ``live`` job, and a
 bridge publishes its frames at ``--fps`` in real time, each stamped with its camera time, then
-its end-of-stream. Measured in one run on this machine:
+its end-of-stream. ``--loops N`` drives the loop N times over (the camera comes back to where it
+started, so the stream goes on seamlessly: 20 loops of 60 s are a 20-minute job). Measured in one
+run on this machine:
 
 - the lag of each frame mapped: from its publication to its map update (the mapper publishes one
   per frame integrated), as percentiles and the largest; and the camera's lead over the map, the
@@ -18,12 +20,14 @@ its end-of-stream. Measured in one run on this machine:
 - the job's frame counts: sent, fused (mapped), skipped for no keyframe and for lag;
 - the live map's OMQ, and the OMQ of every frame mapped offline in one process (the issue's
   reference: within 0.02), and of the keyframes alone offline;
-- resident memory of every process of the stack at the end.
+- resident memory of every process of the stack, sampled every 5 s while the camera runs: at the
+  end of the first loop (or of the first fifth of the stream), at the end, and the most.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -80,40 +84,46 @@ def rendered(args) -> Path:
     return folder
 
 
-def camera_messages(folder: Path, fps: float, job: str) -> list[FrameMessage]:
-    """The frames as the camera sends them: stamped ``i / fps`` seconds of camera time."""
-    out = []
-    for f in open_sequence(folder):
-        m = frame_message(job, f)
-        m.stamp = f.seq / fps
-        out.append(m)
-    return out
+def camera_messages(folder: Path, job: str) -> list[FrameMessage]:
+    """The loop's frames as messages of the job (seq and stamp set as they are sent)."""
+    return [frame_message(job, f) for f in open_sequence(folder)]
 
 
-def feed(bridge: LiveBridge, messages: list[FrameMessage], fps: float, sent_at: dict, tap: Tap, job: str) -> list:
-    """Publish the frames in real time at ``fps``; returns the camera's lead over the map
-    (seconds) sampled every 0.1 s: now minus the publication time of the newest frame mapped."""
-    lead, t0, next_sample = [], time.perf_counter(), 0.0
-    for i, m in enumerate(messages):
+def feed(bridge: LiveBridge, loop: list[FrameMessage], loops: int, fps: float, sent_at: dict, tap: Tap,
+         job: str, procs: dict) -> tuple[list, list]:
+    """Publish ``loops`` times the loop's frames in real time at ``fps``, numbered on and stamped
+    ``seq / fps`` seconds of camera time. Returns the camera's lead over the map (seconds), sampled
+    every 0.1 s (now minus the publication time of the newest frame mapped), and the stack's
+    resident memory ({process: MB}) every 5 s."""
+    lead, memory, t0, next_lead, next_rss = [], [], time.perf_counter(), 0.0, 0.0
+    for i in range(loops * len(loop)):
+        m = dataclasses.replace(loop[i % len(loop)], seq=i, stamp=i / fps)
         due = t0 + i / fps
         while True:
             now = time.perf_counter()
-            if now >= next_sample:
-                next_sample = now + 0.1
+            if now >= next_lead:
+                next_lead = now + 0.1
                 mapped = tap.latest_seq(job)
                 if mapped is not None:
                     lead.append(now - sent_at[mapped])
+            if now >= next_rss:
+                next_rss = now + 5.0
+                memory.append({name: rss_mb(p.pid) for name, p in procs.items()})
             if now >= due:
                 break
             time.sleep(min(due - now, 0.005))
-        sent_at[m.seq] = time.perf_counter()
+        sent_at[i] = time.perf_counter()
         bridge.send(m)
-    return lead
+    memory.append({name: rss_mb(p.pid) for name, p in procs.items()})
+    return lead, memory
 
 
-def offline(messages: list[FrameMessage], gt: dict, fusion: dict | None) -> tuple[int, float]:
-    """(frames mapped, OMQ) of the frames mapped in one process (``fusion``: a keyframe policy)."""
-    res = Pipeline(modes=[MODE], fusion=fusion).run(frame_from_message(m) for m in messages)[MODE]
+def offline(loop: list[FrameMessage], loops: int, fps: float, gt: dict, fusion: dict | None) -> tuple[int, float]:
+    """(frames mapped, OMQ) of the frames the camera sent, mapped in one process (``fusion``: a
+    keyframe policy)."""
+    frames = (frame_from_message(dataclasses.replace(loop[i % len(loop)], seq=i, stamp=i / fps))
+              for i in range(loops * len(loop)))
+    res = Pipeline(modes=[MODE], fusion=fusion).run(frames)[MODE]
     return res.frames, evaluate(res.map.object_map(), gt).OMQ
 
 
@@ -123,6 +133,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--size", default="640x480")
+    ap.add_argument("--loops", type=int, default=1, help="times the camera drives the loop")
     ap.add_argument("--cache", type=Path, default=None, help="keep the rendered loop here")
     ap.add_argument("--workers", type=int, default=1, help="detector workers of each kind")
     ap.add_argument("--no-offline", action="store_true", help="skip the one-process reference maps")
@@ -152,16 +163,16 @@ def main(argv=None) -> int:
                 with Client(stack.url, timeout=60) as api:
                     created = api.create_job("live", MODE)
                     job = created.id
-                    messages = camera_messages(folder, args.fps, job)
+                    loop = camera_messages(folder, job)
+                    n = args.loops * len(loop)
                     bridge = LiveBridge(session, job, created.bridge_token)
                     sent_at: dict[int, float] = {}
                     t0 = time.perf_counter()
-                    lead = feed(bridge, messages, args.fps, sent_at, tap, job)
+                    lead, memory = feed(bridge, loop, args.loops, args.fps, sent_at, tap, job, stack.procs)
                     fed = time.perf_counter() - t0
-                    bridge.end(len(messages))
+                    bridge.end(n)
                     done = api.wait_for_job(job, timeout=600, poll=0.25)
                     doc = api.get_map(job)
-                    memory = {name: rss_mb(p.pid) for name, p in stack.procs.items()}
             finally:
                 session.close()
                 tap.close()
@@ -171,8 +182,7 @@ def main(argv=None) -> int:
     lags = np.array([t - sent_at[seq] for seq, t in tap.first_updates(job).items() if seq in sent_at])
     fr = done.frames
     live_omq = evaluate(doc.model_dump(by_alias=True), gt).OMQ
-    print(f"\nlive job {job}: {done.state.value}; {len(messages)} frames in {fed:.1f} s "
-          f"({len(messages) / fed:.1f} frames/s sent)")
+    print(f"\nlive job {job}: {done.state.value}; {n} frames in {fed:.1f} s ({n / fed:.1f} frames/s sent)")
     print(f"  frames: sent {fr.sent}, mapped {fr.integrated}, skipped {fr.skipped} "
           f"(no keyframe {fr.skipped - fr.skipped_lag}, lag {fr.skipped_lag}), failed {fr.failed}")
     if len(lags):
@@ -185,11 +195,14 @@ def main(argv=None) -> int:
     if not args.no_offline:
         keyframes = {k: float(policy[f"FUSEMAP_LIVE_{k.upper()}"]) for k in
                      ("keyframe_translation", "keyframe_rotation", "keyframe_interval")}
-        n_all, omq_all = offline(messages, gt, None)
-        n_kf, omq_kf = offline(messages, gt, keyframes)
+        n_all, omq_all = offline(loop, args.loops, args.fps, gt, None)
+        n_kf, omq_kf = offline(loop, args.loops, args.fps, gt, keyframes)
         print(f"  OMQ offline, every frame ({n_all}): {omq_all:.3f} (live {live_omq - omq_all:+.3f}; goal within 0.02); "
               f"keyframes only ({n_kf}): {omq_kf:.3f}")
-    print("  resident memory (MB): " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(memory.items())))
+    early = memory[min(len(memory) - 1, max(1, len(memory) // max(args.loops, 5)))]
+    print("  resident memory (MB), after the first loop (or fifth) / at the end / the most: "
+          + ", ".join(f"{k} {early[k]:.0f}/{memory[-1][k]:.0f}/{max(m[k] for m in memory):.0f}"
+                      for k in sorted(memory[-1])))
     return 0
 
 
