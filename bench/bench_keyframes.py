@@ -57,10 +57,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--scenes", nargs="+", default=None)
     ap.add_argument("--policy", type=policy, action="append", default=None, metavar="T,R,I",
-                    help="a keyframe policy: metres, degrees, seconds (default: 0.05,5,1, a live job's)")
+                    help="a keyframe policy: metres, degrees, seconds (default: 0.1,10,2, a live job's)")
     add_model_args(ap)
     args = ap.parse_args(argv)
-    args.policy = args.policy or [policy("0.05,5,1")]
+    args.policy = args.policy or [policy("0.1,10,2")]
     args.width, args.height = parse_size(args.size)
     return args
 

@@ -196,12 +196,12 @@ class CoordinatorSettings(ServiceSettings):
     live_max_lag: float = Field(0.5, ge=0, le=60, description="a live job's default `options.fusion.max_lag`: "
                                                             "seconds a frame may wait in fusion for its turn before "
                                                             "it is skipped, counted (0: never)")
-    live_keyframe_translation: float = Field(0.05, ge=0, le=100, description="a live job's default "
+    live_keyframe_translation: float = Field(0.1, ge=0, le=100, description="a live job's default "
                                              "`options.fusion.keyframe_translation`: metres the camera moves from "
                                              "the last mapped frame that make a frame worth mapping (0: off)")
-    live_keyframe_rotation: float = Field(5.0, ge=0, le=180, description="a live job's default "
+    live_keyframe_rotation: float = Field(10.0, ge=0, le=180, description="a live job's default "
                                           "`options.fusion.keyframe_rotation`: degrees it turns likewise (0: off)")
-    live_keyframe_interval: float = Field(1.0, ge=0, le=3600, description="a live job's default "
+    live_keyframe_interval: float = Field(2.0, ge=0, le=3600, description="a live job's default "
                                           "`options.fusion.keyframe_interval`: seconds after the last mapped frame "
                                           "that make one anyway (0: never)")
     jobs_max_active: int = Field(4, ge=1, le=1024, description="jobs queued or running at once; a new job beyond "
