@@ -495,7 +495,7 @@ function renderJobs() {
   if (!jobs.length) { ul.innerHTML = '<li class="muted">no jobs yet: POST /jobs, or run <code>fusemap job</code></li>'; return; }
   ul.innerHTML = jobs.map((j) => `<li data-job="${esc(j.id)}" class="${state.job && state.job.id === j.id ? 'current' : ''}">
       <span class="src" title="${esc(j.id)} · ${esc(j.mode)}">${esc(j.source)} <span class="muted">${esc(j.mode)}</span></span>
-      <span class="muted small">${j.frames.fused}/${j.frames.total ?? '?'}</span>
+      <span class="muted small" title="frames fused / in the source${j.frames.skipped ? ', and those skipped (keyframes, lag)' : ''}">${j.frames.fused}/${j.frames.total ?? '?'}${j.frames.skipped ? ` (${j.frames.skipped} skipped)` : ''}</span>
       <span class="badge ${esc(j.state)}">${esc(j.state)}</span></li>`).join('');
   for (const li of ul.querySelectorAll('li[data-job]')) li.addEventListener('click', () => openJob(li.dataset.job));
 }
