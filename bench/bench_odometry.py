@@ -3,20 +3,25 @@
 convention) against the ground truth, with ``evo`` when it is installed (requirements-train.txt)
 and with our own Umeyama ATE always (the two printed side by side as a cross-check); then the
 map's OMQ on the synthetic test scenes with the true, the noisy (fusemap.sim.pose_noise) and
-the odometry-corrected poses.
+the odometry-corrected poses; beside the streaming tracker's, the poses of the offline
+refinement (``refine_poses``: a pose graph over the keyframes with loop closures) and their map.
 
     python bench/bench_odometry.py [--sequence /work/data/rgbd_dataset_freiburg1_rpy] [--first-half]
                                    [--step 1] [--split test] [--scenes miniroom:5 ...] [--frames 60]
                                    [--dense 16] [--size 320x240] [--no-omq] [--no-tum]
                                    [--set depth_ranges=[4,8] --set agreement_slack=0.05 ...]
-                                   [--cache DIR]
+                                   [--cache DIR] [--no-refine] [--refine radius=0.6 --refine far=0 ...]
 
 TUM: every ``--step``-th frame of the whole sequence (``--first-half``: the first half, where
 parameters are chosen). Synthetic: each scene's loop rendered at ``--dense`` times ``--frames``
 frames for the odometry (it needs small steps), every ``--dense``-th frame mapped (day).
 Choose nothing on the test split (variation 5) or the second half of fr1_rpy.
 
-``--set NAME=VALUE`` passes a setting to :class:`RgbdOdometry` (the value read as JSON).
+``--set NAME=VALUE`` passes a setting to :class:`RgbdOdometry` (the value read as JSON);
+``--refine NAME=VALUE`` one to ``refine_poses`` (or its ``LoopCloser``); ``--no-refine`` measures
+the streaming tracker alone. The refined columns: its ATE, the keyframes, the loop closures the
+images agreed with and those the line process kept, and its cost in ms a frame (beside the
+tracker's).
 ``--cache DIR`` keeps each synthetic scene's rendered loop there (its colour and depth images,
 about 0.5 GB a scene at 320x240 and 960 frames) and reads it back on the next run, so comparing
 odometry settings with ``--no-omq`` costs the odometry alone (about 100 s a scene on two cores).
@@ -25,6 +30,8 @@ odometry settings with ``--no-omq`` costs the odometry alone (about 100 s a scen
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
 import json
 import sys
 import time
@@ -36,13 +43,16 @@ import numpy as np  # noqa: E402
 
 from machine import describe  # noqa: E402
 from fusemap.sequence import open_sequence  # noqa: E402
-from fusemap.sequence.odometry import RgbdOdometry  # noqa: E402
+from fusemap.sequence.odometry import LoopCloser, RgbdOdometry, refine_poses  # noqa: E402
 from fusemap.sim.dataset import split_scenes  # noqa: E402
 from fusemap.sim.world import World  # noqa: E402
 from fusemap.types.frame import Frame  # noqa: E402
 from fusemap.types.units import parse_size  # noqa: E402
 
 TUM_DEFAULT = Path("/work/data/rgbd_dataset_freiburg1_rpy")
+# the settings --refine takes: refine_poses's own and its LoopCloser's
+REFINE_SETTINGS = (set(inspect.signature(refine_poses).parameters)
+                   | set(inspect.signature(LoopCloser).parameters)) - {"graph", "closer"}
 
 
 def umeyama(src, dst) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +107,7 @@ def evo_numbers(est, gt, stamps):
 def run_tum(args) -> None:
     seq = open_sequence(args.sequence)
     n = len(seq) // 2 if args.first_half else len(seq)
-    track = RgbdOdometry(**args.odometry)
+    track = RgbdOdometry(keep_graph=not args.no_refine, **args.odometry)
     est, gt, stamps = [], [], []
     t0 = time.perf_counter()
     for i in range(0, n, args.step):
@@ -120,6 +130,19 @@ def run_tum(args) -> None:
         print(f"  ATE RMSE first half {ate_rmse(est[:h], gt[:h]):.4f} m, second half (held out) "
               f"{ate_rmse(est[h:], gt[h:]):.4f} m")
     print("  evo: " + ("not installed" if ev is None else f"ATE RMSE {ev[0]:.4f} m, RPE (1 s) {ev[1]:.4f} m"))
+    if args.no_refine:
+        return
+    t0 = time.perf_counter()
+    ref = refine_poses(track.graph, **args.refine)
+    secs = time.perf_counter() - t0
+    refined = ref.poses
+    rt, rr = rpe(refined, gt, stamps)
+    h = len(est) // 2
+    print(f"  refined (pose graph over {ref.keyframes} keyframes, loop closures tried {ref.tried}, agreed "
+          f"{ref.found}, kept {ref.kept}; {1000 * secs / len(est):.0f} ms a frame more): ATE RMSE "
+          f"{ate_rmse(refined, gt):.4f} m   RPE (1 s) {rt:.4f} m, {rr:.2f} deg"
+          + ("" if args.first_half else f"   first half {ate_rmse(refined[:h], gt[:h]):.4f} m, second half "
+             f"{ate_rmse(refined[h:], gt[h:]):.4f} m"))
 
 
 def rendered_loop(world: World, scene: str, poses, args):
@@ -163,8 +186,9 @@ def run_scene(args, scene: str, pipe) -> dict:
     poses, stamps = world.trajectory(dense)
     noisy = world.reported_trajectory(dense, "odometry")
     K = world.intrinsics(args.width, args.height)
-    track = RgbdOdometry(**args.odometry)
+    track = RgbdOdometry(keep_graph=not args.no_refine, **args.odometry)
     est, mapped = [], {"true": [], "noisy": [], "odometry": []}
+    t0 = time.perf_counter()
     for i, rgb, depth, instance, semantic in rendered_loop(world, scene, poses, args):
         f = Frame(seq=i, stamp=float(stamps[i]), rgb=rgb, depth=depth, K=K, T_map_cam=noisy[i],
                   instance=instance, semantic=semantic)
@@ -175,7 +199,15 @@ def run_scene(args, scene: str, pipe) -> dict:
                                           T_map_cam=np.array(T), instance=f.instance, semantic=f.semantic))
     est = np.array(est)
     row = {"scene": scene, "ate_noisy": ate_rmse(noisy, poses), "ate_odometry": ate_rmse(est, poses),
-           "rpe_odometry": rpe(est, poses, stamps)[0], "lost": track.lost}
+           "rpe_odometry": rpe(est, poses, stamps)[0], "lost": track.lost,
+           "ms_odometry": 1000 * (time.perf_counter() - t0) / len(est)}
+    if not args.no_refine:
+        t0 = time.perf_counter()
+        ref = refine_poses(track.graph, **args.refine)
+        row.update(ate_refined=ate_rmse(ref.poses, poses), keyframes=ref.keyframes, loops_found=ref.found,
+                   loops_kept=ref.kept, ms_refined=1000 * (time.perf_counter() - t0) / len(est))
+        mapped["refined"] = [dataclasses.replace(f, T_map_cam=np.array(ref.poses[f.seq * args.dense]))
+                             for f in mapped["odometry"]]
     if pipe is not None:
         from fusemap.eval import evaluate
         gt = world.ground_truth()
@@ -212,9 +244,16 @@ def main(argv=None) -> int:
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", type=odometry_setting,
                     help="a setting of RgbdOdometry, the value as JSON (depth_ranges=[4,8], agreement_slack=0.05)")
+    ap.add_argument("--refine", action="append", default=[], metavar="NAME=VALUE", type=odometry_setting,
+                    help="a setting of refine_poses, the value as JSON (radius=0.3, min_agreement=0.6)")
+    ap.add_argument("--no-refine", action="store_true", help="the streaming tracker's poses only")
     ap.add_argument("--cache", type=Path, default=None, help="keep the synthetic scenes' rendered loops here")
     args = ap.parse_args(argv)
     args.odometry = dict(args.set)
+    args.refine = dict(args.refine)
+    bad = sorted(set(args.refine) - REFINE_SETTINGS)
+    if bad:
+        ap.error(f"--refine: no setting {', '.join(bad)} (the settings: {', '.join(sorted(REFINE_SETTINGS))})")
     try:
         RgbdOdometry(**args.odometry)
     except (TypeError, ValueError) as e:
@@ -237,21 +276,32 @@ def main(argv=None) -> int:
     scenes = args.scenes or split_scenes(args.split)
     print(f"\nsynthetic scenes ({args.split if args.scenes is None else 'chosen'}), day, {args.frames * args.dense} frames of odometry, every {args.dense}. "
           f"mapped, {args.width}x{args.height}")
+    refine = not args.no_refine
     print(f"{'scene':12s} {'ATE noisy':>10s} {'ATE odo':>10s} {'RPE odo':>10s} {'lost':>5s}"
-          + ("" if pipe is None else f" {'OMQ true':>9s} {'OMQ noisy':>9s} {'OMQ odo':>9s}"))
+          + (f" {'ATE refined':>11s} {'keyfr':>5s} {'loops':>5s} {'kept':>5s}" if refine else "")
+          + f" {'ms odo':>6s}" + (f" {'ms ref':>6s}" if refine else "")
+          + ("" if pipe is None else f" {'OMQ true':>9s} {'OMQ noisy':>9s} {'OMQ odo':>9s}")
+          + (f" {'OMQ ref':>9s}" if pipe is not None and refine else ""))
     rows = []
     for scene in scenes:
         rows.append(run_scene(args, scene, pipe))
-        print(_row(rows[-1], pipe is not None), flush=True)
+        print(_row(rows[-1]), flush=True)
     if len(rows) > 1:
         mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "scene"}
-        print(_row({**mean, "scene": "mean", "lost": int(round(mean["lost"]))}, pipe is not None))
+        print(_row({**mean, "scene": "mean"}))
     return 0
 
 
-def _row(r: dict, omq: bool) -> str:
-    return (f"{r['scene']:12s} {r['ate_noisy']:10.4f} {r['ate_odometry']:10.4f} {r['rpe_odometry']:10.4f} {r['lost']:5d}"
-            + (f" {r['omq_true']:9.3f} {r['omq_noisy']:9.3f} {r['omq_odometry']:9.3f}" if omq else ""))
+def _row(r: dict) -> str:
+    """A scene's line of the table (the columns it has: refined and OMQ ones when measured)."""
+    line = f"{r['scene']:12s} {r['ate_noisy']:10.4f} {r['ate_odometry']:10.4f} {r['rpe_odometry']:10.4f} {r['lost']:5.0f}"
+    if "ate_refined" in r:
+        line += f" {r['ate_refined']:11.4f} {r['keyframes']:5.0f} {r['loops_found']:5.0f} {r['loops_kept']:5.0f}"
+    line += f" {r['ms_odometry']:6.0f}" + (f" {r['ms_refined']:6.0f}" if "ms_refined" in r else "")
+    if "omq_true" in r:
+        line += f" {r['omq_true']:9.3f} {r['omq_noisy']:9.3f} {r['omq_odometry']:9.3f}"
+        line += f" {r['omq_refined']:9.3f}" if "omq_refined" in r else ""
+    return line
 
 
 if __name__ == "__main__":

@@ -52,3 +52,21 @@ def test_settings_come_from_the_command_line_and_wrong_ones_are_refused(capsys):
     with pytest.raises(SystemExit):
         bench.main(["--no-tum", "--no-synthetic", "--set", "depth_ranges=[]"])
     assert "depth_ranges" in capsys.readouterr().err
+
+
+def test_refinement_settings_are_checked_and_the_table_shows_the_refined_columns(capsys):
+    bench = load_script()
+    with pytest.raises(SystemExit):
+        bench.main(["--no-tum", "--no-synthetic", "--refine", "bogus=1"])
+    assert "bogus" in capsys.readouterr().err
+    assert {"radius", "max_correspondence_distance", "min_agreement", "depth_diff_max"} <= bench.REFINE_SETTINGS
+    row = {"scene": "office:4", "ate_noisy": 0.1, "ate_odometry": 0.08, "rpe_odometry": 0.01, "lost": 5,
+           "ms_odometry": 100.0}
+    plain = bench._row(row)
+    refined = bench._row({**row, "ate_refined": 0.02, "keyframes": 200, "loops_found": 40, "loops_kept": 38,
+                          "ms_refined": 20.0})
+    assert "0.0200" not in plain and "0.0200" in refined and " 38 " in refined
+    with_omq = bench._row({**row, "ate_refined": 0.02, "keyframes": 200, "loops_found": 40, "loops_kept": 38,
+                           "ms_refined": 20.0, "omq_true": 0.5, "omq_noisy": 0.2, "omq_odometry": 0.3,
+                           "omq_refined": 0.45})
+    assert with_omq.endswith("0.300     0.450")
