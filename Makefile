@@ -13,7 +13,7 @@ DEMO_KEEP  ?=
 # the newest job's id, from the API (the demo's viewer URL names it)
 DEMO_LAST_JOB = import json, sys, urllib.request; print(json.load(urllib.request.urlopen(f"http://127.0.0.1:{sys.argv[1]}/jobs", timeout=10))["jobs"][-1]["id"])
 
-.PHONY: install install-train system-deps browser-deps demo test test-fast bench train train-2d train-3d class-sizes clean
+.PHONY: install install-train system-deps browser-deps demo test test-fast bench train train-2d train-3d quantize-2d class-sizes clean
 
 install: $(VENV)/.installed
 install-train: $(VENV)/.installed-train
@@ -74,6 +74,10 @@ train: train-2d train-3d class-sizes
 
 train-2d: install-train
 	$(BIN)/python -m training.train_instance2d --out fusemap/models/weights/instance2d.onnx
+
+# the 2D model in INT8 (not committed: 1.5x faster at 640x480, AP50 -0.003 / -0.011 on test; docs/benchmarks.md)
+quantize-2d: install-train
+	$(BIN)/python -m training.quantize_instance2d --out fusemap/models/weights/instance2d_int8.onnx
 
 train-3d: install-train
 	$(BIN)/python -m training.train_pointcls --out fusemap/models/weights/pointcls.onnx

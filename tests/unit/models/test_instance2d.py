@@ -240,3 +240,25 @@ def test_cli_eval_2d_json(capsys):
         assert 0 <= res[t]["AP50"] <= 1 and res[t]["AP50:95"] <= res[t]["AP50"]
         assert set(res[t]["small"]) >= {"AP50", "AP50:95"}
     assert res["ms_per_frame"] > 0 and res["split"] == "val"
+
+
+def test_the_int8_model_made_from_the_committed_one_finds_what_it_finds(tmp_path):
+    """training/quantize_instance2d.py on the committed model (calibrated here on four frames):
+    onnxruntime runs the INT8 file as the 2D model, its metadata kept, and it finds the same
+    objects on a frame as the float model, as masks that mostly overlap."""
+    from fusemap.models.instance2d import prepare_input
+    from fusemap.sim.world import World
+    from training.quantize_instance2d import quantize   # lazy: training's requirements
+
+    frames = list(World.build("office:1", 0, "day").frames(4, 160, 120))
+    out = quantize(DEFAULT_MODEL, tmp_path / "int8.onnx", [prepare_input(f.rgb, f.depth) for f in frames])
+    assert out.stat().st_size < 0.5 * DEFAULT_MODEL.stat().st_size          # INT8 weights in the body
+    fp32, int8 = Instance2DModel(DEFAULT_MODEL), Instance2DModel(out)
+    assert (int8.class_list, int8.center_threshold, int8.min_pixels) == \
+        (fp32.class_list, fp32.center_threshold, fp32.min_pixels)
+    a, b = fp32.predict(frames[1].rgb, frames[1].depth), int8.predict(frames[1].rgb, frames[1].depth)
+    assert len(a) >= 3 and abs(len(a) - len(b)) <= max(1, len(a) // 4), (len(a), len(b))
+    # each float instance's best INT8 match by mask IoU, over the float instances
+    inter = np.einsum("ahw,bhw->ab", a.masks.astype(np.float32), b.masks.astype(np.float32))
+    union = a.masks.sum((1, 2))[:, None] + b.masks.sum((1, 2))[None, :] - inter
+    assert np.median((inter / np.maximum(union, 1)).max(1)) > 0.7
