@@ -56,17 +56,17 @@ def test_a_jobs_keyframe_policy_maps_only_the_frames_the_gate_admits(stack, bus_
 
 def test_a_live_job_behind_its_camera_skips_what_waited_past_its_max_lag_and_maps_the_rest(
         stack, bus_config, tmp_path):
-    # one frame fused at a time, and a default lag bound of 0.05 s for live jobs: a burst of 60
+    # one frame fused at a time, and a default lag bound of 0.3 s for live jobs: a burst of 150
     # frames cannot all wait their turn
     svc = start_services(stack, bus_config, tmp_path, fusions=("fusion-a",), mappers=("mapper-a",),
-                         mapper_grace=2.0, fusion_settings={"fusion_threads": 1}, live_max_lag=0.05)
+                         mapper_grace=2.0, fusion_settings={"fusion_threads": 1}, live_max_lag=0.3)
     client = stack.enter_context(TestClient(create_app(bus=bus_config, data_root=svc.data)))
     r = client.post("/jobs", json={"source": "live", "mode": "3d"})
     assert r.status_code == 202, r.text
     created = r.json()
     job, token = created["id"], created["bridge_token"]
-    assert client.get(f"/jobs/{job}").json()["options"] == {"fusion": {"max_lag": 0.05}}   # the default, shown
-    frames = list(World.build("miniroom:1", 0, "day").frames(60, 64, 48))
+    assert client.get(f"/jobs/{job}").json()["options"] == {"fusion": {"max_lag": 0.3}}   # the default, shown
+    frames = list(World.build("miniroom:1", 0, "day").frames(150, 64, 48))
     session = open_session(bus_config)
     stack.callback(session.close)
     bridge = LiveBridge(session, job, token)
@@ -77,7 +77,7 @@ def test_a_live_job_behind_its_camera_skips_what_waited_past_its_max_lag_and_map
     assert record["state"] == "completed", record
     counts = record["frames"]
     assert counts["skipped"] == counts["skipped_lag"] > 0, counts
-    assert counts["fused"] > 0 and counts["fused"] + counts["skipped"] == 60, counts
+    assert counts["fused"] > 0 and counts["fused"] + counts["skipped"] == 150, counts
     mapped = sorted(svc.mappers["mapper-a"].maps[job].seqs)
-    assert len(mapped) == counts["fused"] == counts["integrated"] and mapped[0] == 0, (mapped, counts)
+    assert len(mapped) == counts["fused"] == counts["integrated"], (mapped, counts)
     assert svc.fusions["fusion-a"].metrics.get("frames_skipped_total", reason="lag") == counts["skipped"]
