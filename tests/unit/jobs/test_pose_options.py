@@ -78,8 +78,10 @@ def test_the_source_service_refuses_a_bad_gravity_option_with_the_schemas_words(
     assert (e.value.field, e.value.problem) == ("options.poses", "must be 'recording' or 'odometry'")
 
 
-def test_fusemap_job_sends_gravity_and_poses_as_options(monkeypatch):
-    from fusemap.cli import job as cli_job, main
+@pytest.fixture
+def submitted(monkeypatch) -> list:
+    """What ``fusemap job`` submits, (source, options) each, instead of submitting it (exit 2)."""
+    from fusemap.cli import job as cli_job
 
     sent = []
 
@@ -88,25 +90,25 @@ def test_fusemap_job_sends_gravity_and_poses_as_options(monkeypatch):
         raise cli_job.JobError("stop here")
 
     monkeypatch.setattr(cli_job, "_submit", submit)
+    return sent
+
+
+def test_fusemap_job_sends_gravity_and_poses_as_options(submitted):
+    from fusemap.cli import main
+
     assert main(["job", "--source", "seqs/desk", "--poses", "odometry", "--gravity", "planes"]) == 2
-    assert sent == [("seqs/desk", {"poses": "odometry", "gravity": "planes"})]
+    assert submitted == [("seqs/desk", {"poses": "odometry", "gravity": "planes"})]
     with pytest.raises(SystemExit):
         main(["job", "--source", "seqs/desk", "--gravity", "down"])
 
 
-def test_fusemap_job_sends_reader_options(monkeypatch, capsys):
-    from fusemap.cli import job as cli_job, main
+def test_fusemap_job_sends_reader_options(submitted, capsys):
+    from fusemap.cli import main
 
-    sent = []
-
-    def submit(api, source, mode, options, token_file=None):
-        sent.append(options)
-        raise cli_job.JobError("stop here")
-
-    monkeypatch.setattr(cli_job, "_submit", submit)
     assert main(["job", "--source", "runs/robot.bag", "--reader", "rgb_topic=/camera/color/image_raw",
                  "--reader", "intrinsics=[525, 525, 319.5, 239.5]", "--reader", "max_difference=0.03",
                  "--poses", "odometry"]) == 2
+    sent = [options for _, options in submitted]
     assert sent == [{"reader": {"rgb_topic": "/camera/color/image_raw", "intrinsics": [525, 525, 319.5, 239.5],
                                 "max_difference": 0.03}, "poses": "odometry"}]
     # the options the CLI builds are the ones the API's schema takes
@@ -115,18 +117,12 @@ def test_fusemap_job_sends_reader_options(monkeypatch, capsys):
     assert "--reader takes KEY=VALUE, got 'rgb_topic'" in capsys.readouterr().err
 
 
-def test_fusemap_job_sends_fusion_options_as_the_api_takes_them(monkeypatch, capsys):
-    from fusemap.cli import job as cli_job, main
+def test_fusemap_job_sends_fusion_options_as_the_api_takes_them(submitted, capsys):
+    from fusemap.cli import main
 
-    sent = []
-
-    def submit(api, source, mode, options, token_file=None):
-        sent.append(options)
-        raise cli_job.JobError("stop here")
-
-    monkeypatch.setattr(cli_job, "_submit", submit)
     assert main(["job", "--source", "tum/rgbd_dataset_freiburg1_rpy", "--fusion", "keyframe_translation=0.05",
                  "--fusion", "keyframe_rotation=5", "--fusion", "unconfirmed=drop"]) == 2
+    sent = [options for _, options in submitted]
     assert sent == [{"fusion": {"keyframe_translation": 0.05, "keyframe_rotation": 5, "unconfirmed": "drop"}}]
     JobOptions.model_validate(sent[0])
     assert main(["job", "--source", "office:5", "--fusion", "max_lag"]) == 2
