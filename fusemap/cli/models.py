@@ -66,6 +66,10 @@ def _register_eval_2d(subparsers) -> None:
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
     p.add_argument("--center-threshold", type=float, default=None, metavar="T",
                    help="override the model's centre threshold")
+    p.add_argument("--size", default="320x240", metavar="WxH", help="frame size rendered (default 320x240)")
+    p.add_argument("--max-width", type=int, default=0, metavar="PIXELS",
+                   help="run the model on frames shrunk to at most this wide, as FUSEMAP_DETECTOR2D_MAX_WIDTH does "
+                        "(default 0: at the frame's size)")
     p.add_argument("--json", action="store_true", help="print the scores as one JSON document")
     p.set_defaults(func=run_eval_2d)
 
@@ -74,6 +78,7 @@ def run_eval_2d(args) -> int:
     from fusemap.eval.detection2d import evaluate_frames, format_results, render_eval_frames  # lazy: onnxruntime
     from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel  # lazy: onnxruntime, eval-2d only
     from fusemap.models.onnx_runtime import ModelError  # lazy: onnxruntime, only the model commands run one
+    from fusemap.models.scaled import ScaledInput  # lazy: eval-2d only
 
     if args.frames_per_scene < 1:
         print("fusemap models eval-2d: --frames-per-scene must be at least 1", file=sys.stderr)
@@ -87,10 +92,17 @@ def run_eval_2d(args) -> int:
     except ModelError as e:
         print(f"fusemap models eval-2d: {e}", file=sys.stderr)
         return 2
+    try:
+        size = parse_size(args.size)
+        scaled = ScaledInput(model, args.max_width) if args.max_width else model
+    except ValueError as e:
+        print(f"fusemap models eval-2d: {e}", file=sys.stderr)
+        return 2
     print(f"rendering {args.split} frames ...", file=sys.stderr, flush=True)
-    frames = render_eval_frames(args.split, args.frames_per_scene)
-    res = evaluate_frames(model, frames)
-    res |= {"split": args.split, "model": str(model.path), "frames_per_scene": args.frames_per_scene}
+    frames = render_eval_frames(args.split, args.frames_per_scene, size)
+    res = evaluate_frames(scaled, frames)
+    res |= {"split": args.split, "model": str(model.path), "frames_per_scene": args.frames_per_scene,
+            "size": f"{size[0]}x{size[1]}", "max_width": args.max_width}
     if args.json:
         print(json.dumps(res, indent=1))
     else:

@@ -35,8 +35,9 @@ def render_eval_frames(split: str, frames_per_scene: int, size=(320, 240), times
 
 def evaluate_frames(model, frames: list[dict], center_threshold=None, threads: int = 1,
                     foreground_threshold=None) -> dict:
-    """Mask AP and timing of ``model`` (an ``Instance2DModel`` or a path to one) on ``frames``."""
-    if not isinstance(model, Instance2DModel):
+    """Mask AP and timing of ``model`` (an ``Instance2DModel``, one wrapped in
+    :class:`fusemap.models.scaled.ScaledInput`, or a path to one) on ``frames``."""
+    if not hasattr(model, "predict"):
         model = Instance2DModel(model, threads=threads, center_threshold=center_threshold,
                                 foreground_threshold=foreground_threshold)
     else:

@@ -17,6 +17,7 @@ from pathlib import Path
 from fusemap.models.branch3d import Branch3D
 from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel
 from fusemap.models.maskrcnn import MaskRCNNModel
+from fusemap.models.scaled import ScaledInput
 
 
 def _instance2d(path, threads):
@@ -33,11 +34,13 @@ MODELS_2D = {"instance2d": _instance2d, "maskrcnn": _maskrcnn}
 METHODS_3D = ("segments", "votenet")
 
 
-def load_2d(name: str = "instance2d", path: str | Path | None = None, threads: int = 1):
-    """The 2D model ``name`` (from ``path``, default its committed file)."""
+def load_2d(name: str = "instance2d", path: str | Path | None = None, threads: int = 1, max_width: int = 0):
+    """The 2D model ``name`` (from ``path``, default its committed file); ``max_width`` > 0 runs
+    it on frames shrunk to at most that many pixels wide (:class:`fusemap.models.scaled.ScaledInput`)."""
     if name not in MODELS_2D:
         raise ValueError(f"2D model must be one of {sorted(MODELS_2D)}, got {name!r}")
-    return MODELS_2D[name](path, threads)
+    model = MODELS_2D[name](path, threads)
+    return ScaledInput(model, max_width) if max_width else model
 
 
 def load_3d(method: str = "segments", path: str | Path | None = None, threads: int = 1):

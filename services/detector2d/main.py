@@ -6,7 +6,8 @@ Announces itself with the liveliness token ``fusemap/workers/detector2d/{worker}
 Frames on ``fusemap/workers/detector2d/{worker}/infer`` with Detections2D, or with an error
 reply naming what is wrong with the frame. Settings (:class:`fusemap.runtime.settings.Detector2DSettings`):
 the model (``instance2d``, ours, or ``maskrcnn``, a user's torchvision export), its file, threads,
-and onnxruntime's execution providers (``FUSEMAP_DETECTOR2D_PROVIDERS``: the CPU by default, CUDA
+the widest frame it runs on (``FUSEMAP_DETECTOR2D_MAX_WIDTH``: wider ones are shrunk, their
+instances taken back up: :mod:`fusemap.models.scaled`), and onnxruntime's execution providers (``FUSEMAP_DETECTOR2D_PROVIDERS``: the CPU by default, CUDA
 on a GPU node; a preferred provider this onnxruntime lacks falls back to the next one named with a
 WARNING line, and when none of them can run the worker stops at start, naming the variable).
 """
@@ -33,7 +34,7 @@ class Detector2DService(Worker):
         except ProviderError as e:
             raise SettingsError(f"{env_name(Detector2DSettings, 'detector2d_providers')}="
                                 f"{s.detector2d_providers!r}: {e}") from None
-        self.model = model or load_2d(s.detector2d_model, s.detector2d_model_path, s.threads)
+        self.model = model or load_2d(s.detector2d_model, s.detector2d_model_path, s.threads, s.detector2d_max_width)
         super().__init__(s, bus=bus)                   # announced on the bus once the model is loaded
 
     def infer(self, job: str, frame) -> tuple[bytes, float]:
