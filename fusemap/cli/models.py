@@ -78,7 +78,7 @@ def run_eval_2d(args) -> int:
     from fusemap.eval.detection2d import evaluate_frames, format_results, render_eval_frames  # lazy: onnxruntime
     from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel  # lazy: onnxruntime, eval-2d only
     from fusemap.models.onnx_runtime import ModelError  # lazy: onnxruntime, only the model commands run one
-    from fusemap.models.scaled import ScaledInput  # lazy: eval-2d only
+    from fusemap.models.scaled import ScaledInput  # lazy: numpy, eval-2d only
 
     if args.frames_per_scene < 1:
         print("fusemap models eval-2d: --frames-per-scene must be at least 1", file=sys.stderr)
