@@ -67,9 +67,9 @@ def _register_eval_2d(subparsers) -> None:
     p.add_argument("--center-threshold", type=float, default=None, metavar="T",
                    help="override the model's centre threshold")
     p.add_argument("--size", default="320x240", metavar="WxH", help="frame size rendered (default 320x240)")
-    p.add_argument("--max-width", type=int, default=0, metavar="PIXELS",
+    p.add_argument("--max-width", type=int, default=None, metavar="PIXELS",
                    help="run the model on frames shrunk to at most this wide, as FUSEMAP_DETECTOR2D_MAX_WIDTH does "
-                        "(default 0: at the frame's size)")
+                        "(0: at the frame's size; default: the model's own, 320)")
     p.add_argument("--json", action="store_true", help="print the scores as one JSON document")
     p.set_defaults(func=run_eval_2d)
 
@@ -79,6 +79,7 @@ def run_eval_2d(args) -> int:
     from fusemap.models.instance2d import DEFAULT_MODEL, Instance2DModel  # lazy: onnxruntime, eval-2d only
     from fusemap.models.onnx_runtime import ModelError  # lazy: onnxruntime, only the model commands run one
     from fusemap.models.scaled import ScaledInput  # lazy: numpy, eval-2d only
+    from fusemap.models.registry import DEFAULT_MAX_WIDTH  # lazy: onnxruntime, eval-2d only
 
     if args.frames_per_scene < 1:
         print("fusemap models eval-2d: --frames-per-scene must be at least 1", file=sys.stderr)
@@ -94,7 +95,8 @@ def run_eval_2d(args) -> int:
         return 2
     try:
         size = parse_size(args.size)
-        scaled = ScaledInput(model, args.max_width) if args.max_width else model
+        width = DEFAULT_MAX_WIDTH["instance2d"] if args.max_width is None else args.max_width
+        scaled = ScaledInput(model, width) if width else model
     except ValueError as e:
         print(f"fusemap models eval-2d: {e}", file=sys.stderr)
         return 2
@@ -102,7 +104,7 @@ def run_eval_2d(args) -> int:
     frames = render_eval_frames(args.split, args.frames_per_scene, size)
     res = evaluate_frames(scaled, frames)
     res |= {"split": args.split, "model": str(model.path), "frames_per_scene": args.frames_per_scene,
-            "size": f"{size[0]}x{size[1]}", "max_width": args.max_width}
+            "size": f"{size[0]}x{size[1]}", "max_width": width}
     if args.json:
         print(json.dumps(res, indent=1))
     else:

@@ -34,13 +34,22 @@ MODELS_2D = {"instance2d": _instance2d, "maskrcnn": _maskrcnn}
 METHODS_3D = ("segments", "votenet")
 
 
-def load_2d(name: str = "instance2d", path: str | Path | None = None, threads: int = 1, max_width: int = 0):
-    """The 2D model ``name`` (from ``path``, default its committed file); ``max_width`` > 0 runs
-    it on frames shrunk to at most that many pixels wide (:class:`fusemap.models.scaled.ScaledInput`)."""
+#: the widest frame each 2D model runs on by default (wider ones are shrunk): ours was trained at
+#: 320x240, where its objects are the size it learned them at (at 640x480 its validation mask AP50
+#: is 0.25 run as it is and 0.39 shrunk, docs/benchmarks.md); a Mask R-CNN export resizes itself
+DEFAULT_MAX_WIDTH = {"instance2d": 320, "maskrcnn": 0}
+
+
+def load_2d(name: str = "instance2d", path: str | Path | None = None, threads: int = 1,
+            max_width: int | None = None):
+    """The 2D model ``name`` (from ``path``, default its committed file), run on frames shrunk to
+    at most ``max_width`` pixels wide (:class:`fusemap.models.scaled.ScaledInput`; None: the
+    model's :data:`DEFAULT_MAX_WIDTH`, 0: every frame at its own size)."""
     if name not in MODELS_2D:
         raise ValueError(f"2D model must be one of {sorted(MODELS_2D)}, got {name!r}")
     model = MODELS_2D[name](path, threads)
-    return ScaledInput(model, max_width) if max_width else model
+    width = DEFAULT_MAX_WIDTH[name] if max_width is None else int(max_width)
+    return ScaledInput(model, width) if width else model
 
 
 def load_3d(method: str = "segments", path: str | Path | None = None, threads: int = 1):

@@ -1,7 +1,7 @@
 """A 2D model run on a smaller copy of the frame, its instances taken back to the frame's size.
 
-    model = ScaledInput(load_2d("instance2d"), max_width=320)
-    inst = model.predict(rgb_640x480, depth)        # run at 320x240; masks and boxes at 640x480
+    model = ScaledInput(Instance2DModel(), max_width=320)   # load_2d("instance2d") does it by default
+    inst = model.predict(rgb_640x480, depth)                # run at 320x240; masks and boxes at 640x480
 
 The 2D model costs about four times as much at 640x480 as at 320x240, and ours was trained at
 320x240, where objects are the size it learned them at. A frame wider than ``max_width`` is

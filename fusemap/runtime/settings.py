@@ -107,10 +107,11 @@ class Detector2DSettings(DetectorSettings):
         "instance2d", description="2D model: our trained `instance2d`, or `maskrcnn` (a torchvision export)")
     detector2d_model_path: Path | None = Field(
         None, description="ONNX file of the 2D model (default: the committed instance2d; required for maskrcnn)")
-    detector2d_max_width: int = Field(
-        0, ge=0, le=4096, description="run the 2D model on frames shrunk by a whole factor to at most this many "
-                                      "pixels wide, its masks taken back up (320: a 640x480 frame at 320x240, about "
-                                      "4x cheaper; 0: every frame at its own size)")
+    detector2d_max_width: int | None = Field(
+        None, ge=0, le=4096, description="run the 2D model on frames shrunk by a whole factor to at most this many "
+                                         "pixels wide, its masks taken back up (0: every frame at its own size; "
+                                         "default: the model's own, 320 for instance2d, trained at 320x240, where "
+                                         "a 640x480 frame runs about 3x cheaper and finds more; 0 for maskrcnn)")
     detector2d_providers: str = Field(
         "CPUExecutionProvider",
         description="comma-separated onnxruntime execution providers of the 2D model, in order of preference: "
