@@ -62,7 +62,7 @@ def test_the_tum_sample_opens_and_maps():
     results = bench.Pipeline(modes=("fused+propsel",)).run(iter(seq), job="sample")
     objects = results["fused+propsel"].map.snapshot()
     assert results["fused+propsel"].frames == 5
-    assert len(objects) == 21                # what the committed models make of the five frames (every run)
+    assert len(objects) == 17                # what the committed models make of the five frames (every run; 21 with the 2D model at 640x480)
     cameras = [f.T_map_cam[:3, 3] for f in seq]
     near = [min(((c - o) ** 2).sum() ** 0.5 for c in cameras) for o in objects.centroids]
     assert max(near) < 5.0                   # the map lies in the room the camera saw
