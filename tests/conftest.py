@@ -14,11 +14,17 @@ from contextlib import contextmanager
 
 import pytest
 
-for _name in ("FUSEMAP_LIVE_MAX_LAG", "FUSEMAP_LIVE_KEYFRAME_TRANSLATION", "FUSEMAP_LIVE_KEYFRAME_ROTATION",
-              "FUSEMAP_LIVE_KEYFRAME_INTERVAL"):
-    os.environ.setdefault(_name, "0")
-
 from tests.waiting import wait_until
+
+LIVE_POLICY_OFF = ("FUSEMAP_LIVE_MAX_LAG", "FUSEMAP_LIVE_KEYFRAME_TRANSLATION", "FUSEMAP_LIVE_KEYFRAME_ROTATION",
+                   "FUSEMAP_LIVE_KEYFRAME_INTERVAL")
+
+
+def pytest_configure(config):
+    """The suite's live jobs map every frame (the module docstring); set when pytest starts, so a
+    benchmark that imports :func:`free_port` from here keeps its own environment."""
+    for name in LIVE_POLICY_OFF:
+        os.environ.setdefault(name, "0")
 
 
 def free_port() -> int:
