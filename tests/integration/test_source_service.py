@@ -58,8 +58,18 @@ class Bus:
         self.statuses.append((time.monotonic(), SourceStatus.decode(payload_bytes(sample))))
 
     def ask(self, request: SourceRequest, instance: str = "src1"):
-        """The instance's answer to a SourceRequest: a SourceStatus or an ErrorReply."""
-        (reply,) = list(self.session.get(keys.source_open(instance), payload=request.encode(), timeout=20))
+        """The instance's answer to a SourceRequest: a SourceStatus or an ErrorReply. A get that
+        comes back at once with no reply found no queryable (an instance started a moment ago,
+        not yet known to the router): asked again, for up to 20 s; one that waited its timeout
+        out is not (the instance got it: a second ask would be a second request)."""
+        deadline = time.monotonic() + 20
+        while True:
+            t0 = time.monotonic()
+            replies = list(self.session.get(keys.source_open(instance), payload=request.encode(), timeout=20))
+            if replies or time.monotonic() - t0 >= 5 or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        (reply,) = replies
         if reply.ok is None:
             return ErrorReply.decode(payload_bytes(reply.err))
         return SourceStatus.decode(payload_bytes(reply.ok))
